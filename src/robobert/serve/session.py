@@ -1,0 +1,181 @@
+"""One connected robot's state on the server: its instruction, observation history and action queue.
+
+No torch here: a session only keeps numpy frames and checks them against the policy's
+:class:`PolicySpec`; the :mod:`robobert.serve.engine` turns its observation window into actions.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import itertools
+import time
+from typing import Any
+
+import numpy as np
+
+from robobert.serve.protocol import BAD_REQUEST, Observation, ProtocolError
+
+_session_ids = itertools.count(1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """What a robot must send and what it gets back.
+
+    cameras: camera names the policy expects, each frame ``(H, W, 3)`` uint8.
+    action_dim: A; n_obs_steps: To; horizon: T; n_action_steps: Ta.
+    proprio_dim: P (0 when the policy takes no proprioception).
+    gripper_index: action dimension binarised to +-1 (None: none).
+    """
+
+    cameras: tuple[str, ...]
+    action_dim: int
+    n_obs_steps: int
+    horizon: int
+    n_action_steps: int
+    proprio_dim: int = 0
+    gripper_index: int | None = -1
+
+    @classmethod
+    def from_policy_config(cls, cfg: Any) -> "PolicySpec":
+        """Read the fields from a ``PolicyConfig`` (``robobert.policy``)."""
+        return cls(
+            cameras=tuple(cfg.cameras),
+            action_dim=int(cfg.action_dim),
+            n_obs_steps=int(cfg.n_obs_steps),
+            horizon=int(cfg.horizon),
+            n_action_steps=int(cfg.n_action_steps),
+            proprio_dim=int(getattr(cfg, "proprio_dim", 0) or 0),
+            gripper_index=getattr(cfg, "gripper_index", -1),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "cameras": list(self.cameras)}
+
+
+def _bad(message: str) -> ProtocolError:
+    return ProtocolError(BAD_REQUEST, message)
+
+
+@dataclasses.dataclass
+class _Frame:
+    images: dict[str, np.ndarray]   # camera -> (H, W, 3) uint8
+    proprio: np.ndarray | None      # (P,) float32
+    timestamp: float                # seconds, robot clock
+
+
+class RobotSession:
+    """State of one connected robot.
+
+    ``history`` holds the last ``n_obs_steps`` frames; ``queue`` the planned ``(timestamp, action)``
+    pairs not yet handed out by ``act`` requests. A changed instruction or a reset clears the queue
+    (a new instruction re-plans); a reset also clears the history.
+    """
+
+    def __init__(self, spec: PolicySpec, control_period: float, instruction: str | None = None):
+        self.id = next(_session_ids)
+        self.spec = spec
+        self.control_period = control_period
+        self.instruction = instruction
+        self.history: collections.deque[_Frame] = collections.deque(maxlen=spec.n_obs_steps)
+        self.queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self.image_shapes: dict[str, tuple[int, int]] = {}
+        self.chunks_served = 0
+        self.requests = 0
+
+    # -- state changes -------------------------------------------------------------------------
+    def reset(self, instruction: str | None = None) -> None:
+        """Forget the observation history, the planned actions and the image sizes."""
+        self.history.clear()
+        self.queue.clear()
+        self.image_shapes.clear()
+        if instruction is not None:
+            self.instruction = instruction
+
+    def set_instruction(self, instruction: str | None) -> bool:
+        """Switch to ``instruction`` (None keeps the current one); True if it changed (queue cleared)."""
+        if instruction is None or instruction == self.instruction:
+            return False
+        self.instruction = instruction
+        self.queue.clear()
+        return True
+
+    def require_instruction(self) -> str:
+        if not self.instruction:
+            raise _bad("no instruction yet: send one in 'hello', 'reset' or this request")
+        return self.instruction
+
+    # -- observations --------------------------------------------------------------------------
+    def check(self, obs: Observation) -> None:
+        """Check camera names, image sizes and proprioception against the policy and the session."""
+        expected, got = set(self.spec.cameras), set(obs.images)
+        missing, unknown = sorted(expected - got), sorted(map(str, got - expected))
+        if missing:
+            raise _bad(f"missing camera(s) {missing}; the policy expects {list(self.spec.cameras)}")
+        if unknown:
+            raise _bad(f"unknown camera(s) {unknown}; the policy expects {list(self.spec.cameras)}")
+        for cam, img in obs.images.items():
+            hw = tuple(img.shape[1:3])
+            known = self.image_shapes.get(cam)
+            if known is not None and known != hw:
+                raise _bad(f"camera {cam!r} sends {hw[0]}x{hw[1]} images but this session started with "
+                           f"{known[0]}x{known[1]}; send 'reset' to change resolution")
+        if self.spec.proprio_dim:
+            if obs.proprio is None:
+                raise _bad(f"the policy needs 'observation.proprio' with {self.spec.proprio_dim} values per frame")
+            if obs.proprio.shape[1] != self.spec.proprio_dim:
+                raise _bad(f"observation.proprio has {obs.proprio.shape[1]} values per frame; "
+                           f"the policy expects {self.spec.proprio_dim}")
+        elif obs.proprio is not None:
+            raise _bad("this policy takes no proprioception: leave 'observation.proprio' out")
+
+    def add(self, obs: Observation, now: float | None = None) -> float:
+        """Append the frames newer than the latest one kept; return the newest frame's timestamp.
+
+        Frames without timestamps are stamped with the server's clock ``now`` (newest) and
+        ``control_period`` apart. Re-sent frames (timestamp not newer than the last kept) are skipped,
+        so a client may always send its last ``n_obs_steps`` frames.
+        """
+        self.check(obs)
+        k = obs.num_frames
+        if obs.timestamps is None:
+            now = time.time() if now is None else now
+            stamps = now - self.control_period * np.arange(k - 1, -1, -1, dtype=np.float64)
+        else:
+            stamps = obs.timestamps
+        last = self.history[-1].timestamp if self.history else -np.inf
+        for i in range(k):
+            if stamps[i] <= last:
+                continue
+            images = {cam: np.array(img[i]) for cam, img in obs.images.items()}
+            proprio = None if obs.proprio is None else np.array(obs.proprio[i])
+            self.history.append(_Frame(images, proprio, float(stamps[i])))
+        for cam, img in obs.images.items():
+            self.image_shapes[cam] = tuple(img.shape[1:3])
+        return float(stamps[-1])
+
+    def window(self) -> tuple[dict[str, np.ndarray], np.ndarray | None, float]:
+        """The policy's input: images camera -> ``(To, H, W, 3)`` uint8, proprio ``(To, P)`` or None,
+        and the newest frame's timestamp. The start of an episode is padded by repeating its first frame."""
+        if not self.history:
+            raise _bad("no observation received yet")
+        frames = list(self.history)
+        frames = [frames[0]] * (self.spec.n_obs_steps - len(frames)) + frames
+        images = {cam: np.stack([f.images[cam] for f in frames]) for cam in self.spec.cameras}
+        proprio = None
+        if self.spec.proprio_dim:
+            proprio = np.stack([f.proprio for f in frames]).astype(np.float32)
+        return images, proprio, frames[-1].timestamp
+
+    # -- actions -------------------------------------------------------------------------------
+    def timestamps_for(self, obs_timestamp: float, n: int) -> np.ndarray:
+        """``(n,)`` float64: when each action of a chunk planned at ``obs_timestamp`` is due."""
+        return obs_timestamp + self.control_period * np.arange(n, dtype=np.float64)
+
+    def enqueue(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
+        self.queue.clear()
+        self.queue.extend(zip(timestamps.tolist(), actions))
+
+    def pop_action(self) -> tuple[float, np.ndarray]:
+        return self.queue.popleft()
