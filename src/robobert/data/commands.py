@@ -1,0 +1,58 @@
+"""CLI verbs of the data area: ``robobert convert`` and ``robobert augment-preview``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("convert", help="convert a dataset (CALVIN split folder, play-table recording, ...) "
+                                              "into the fast store",
+                              description="Convert the annotated windows of SRC into a store at DST. "
+                                          "Resumable: re-run the same command after an interruption.")
+    p.add_argument("src", help="dataset folder, e.g. task_ABC_D/training")
+    p.add_argument("dst", help="store folder to create")
+    p.add_argument("--format", default="auto", help="source format (default: detect); see --list-formats")
+    p.add_argument("--scenes", default="", help="comma-separated scenes to keep, e.g. A,B,C (needs scene_info.npy)")
+    p.add_argument("--chunk-frames", type=int, default=256, help="frames per durable chunk (resume granularity)")
+    p.add_argument("--workers", type=int, default=4, help="threads decoding frames")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store at DST once the new one is complete")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_convert)
+
+    q = subparsers.add_parser("augment-preview", help="write a PNG grid of one window under each augmentation")
+    q.add_argument("store", help="store folder written by `robobert convert`")
+    q.add_argument("--out", default="augment_preview.png", help="PNG file to write")
+    q.add_argument("--index", type=int, default=0, help="sample index in the store's windows")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_preview)
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from robobert.data.convert import convert
+    from robobert.data.sources import DataError
+
+    scenes = tuple(s.strip() for s in args.scenes.split(",") if s.strip())
+    try:
+        store = convert(args.src, args.dst, format=args.format, scenes=scenes, chunk_frames=args.chunk_frames,
+                        workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
+    except DataError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {store.path}: {store.n_frames} frames, {len(store.annotations)} annotated windows, "
+          f"cameras {', '.join(store.cameras)}")
+    return 0
+
+
+def _preview(args: argparse.Namespace) -> int:
+    from robobert.data.preview import write_preview
+    from robobert.data.sources import DataError
+
+    try:
+        path = write_preview(args.store, args.out, index=args.index, seed=args.seed)
+    except (DataError, IndexError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {path}")
+    return 0

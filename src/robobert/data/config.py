@@ -1,0 +1,107 @@
+"""Configs of the data area: where the store is, how windows are cut, which augmentations run.
+
+``DataConfig`` describes the training/validation datasets (``build_datasets``), ``AugmentConfig``
+the four augmentations of the paper (``Augmenter``), with the paper's values as defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from robobert.config import Config, require
+
+LanguageMode = Literal["standard", "natural", "natural+standard"]
+WindowEnd = Literal["pad", "drop"]
+
+
+@dataclasses.dataclass
+class AugmentConfig(Config):
+    """The paper's four augmentations (section "Data Augmentation"), each switchable.
+
+    Defaults are the values of the paper's ablation: salt-and-pepper SNR 0.95 applied with
+    probability 0.8, random translation of amplitude 15 % of the image size, HSV colour jitter 0.4,
+    robotic mixup with ``lambda ~ Beta(0.4, 0.4)``. Translation is off by default because the paper
+    found it harmful on CALVIN (Table 3); the other three are on.
+    """
+
+    salt_pepper: bool = True
+    salt_pepper_snr: float = 0.95
+    """Fraction of pixels left intact; ``1 - snr`` of the pixels become black or white (half each)."""
+    salt_pepper_prob: float = 0.8
+    """Probability that a sample's window is corrupted at all."""
+
+    translate: bool = False
+    translate_amplitude: float = 0.15
+    """Largest shift as a fraction of the image width/height; one shift per sample and camera."""
+    translate_padding: Literal["zeros", "border"] = "zeros"
+
+    color_jitter: bool = True
+    jitter_hue: float = 0.02
+    """Largest hue shift, in fractions of the colour circle (kept small: block colours name tasks)."""
+    jitter_saturation: float = 0.4
+    """Saturation gain drawn in ``[1 - s, 1 + s]``."""
+    jitter_value: float = 0.4
+    """Value (brightness) gain drawn in ``[1 - v, 1 + v]``."""
+
+    mixup: bool = True
+    mixup_alpha: float = 0.4
+    mixup_proprio: bool = True
+    """Also mix ``proprio`` (it is part of the observation ``x`` of the paper's formula)."""
+
+    def validate(self) -> None:
+        require(0.0 < self.salt_pepper_snr <= 1.0, f"salt_pepper_snr must be in (0, 1], got {self.salt_pepper_snr}")
+        require(0.0 <= self.salt_pepper_prob <= 1.0, f"salt_pepper_prob must be in [0, 1], got {self.salt_pepper_prob}")
+        require(0.0 <= self.translate_amplitude < 1.0,
+                f"translate_amplitude must be in [0, 1), got {self.translate_amplitude}")
+        require(0.0 <= self.jitter_hue <= 0.5, f"jitter_hue must be in [0, 0.5], got {self.jitter_hue}")
+        require(0.0 <= self.jitter_saturation < 1.0,
+                f"jitter_saturation must be in [0, 1), got {self.jitter_saturation}")
+        require(0.0 <= self.jitter_value < 1.0, f"jitter_value must be in [0, 1), got {self.jitter_value}")
+        require(self.mixup_alpha > 0.0, f"mixup_alpha must be > 0, got {self.mixup_alpha}")
+
+    @classmethod
+    def none(cls) -> "AugmentConfig":
+        """Every augmentation switched off (images are still converted to float in [0, 1])."""
+        return cls(salt_pepper=False, translate=False, color_jitter=False, mixup=False)
+
+
+@dataclasses.dataclass
+class DataConfig(Config):
+    """Where the converted store lives and how training samples are cut from it.
+
+    A sample is a window ending at observation frame ``t`` of an annotated window ``[s, e]``:
+    observations ``t-To+1 .. t`` and actions ``t-To+1 .. t-To+T`` (docs/contracts.md), with
+    ``t-To+1 >= s`` and ``t <= e``. Actions past ``e`` are handled by ``window_end``: ``"pad"``
+    repeats the action of frame ``e`` and marks it in ``action_is_pad``; ``"drop"`` keeps only
+    windows whose actions all lie inside ``[s, e]``.
+    """
+
+    path: str = ""
+    """Folder of a store written by ``robobert convert``."""
+    val_path: str | None = None
+    """Optional separate store for validation (e.g. CALVIN's ``validation/`` split); when set,
+    ``val_fraction`` is ignored and every episode of ``path`` is used for training."""
+    cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
+    n_obs_steps: int = 2
+    horizon: int = 16
+    window_end: WindowEnd = "pad"
+    use_proprio: bool = True
+    """Include ``proprio`` (the store's ``robot_obs``) in each sample."""
+    scenes: tuple[str, ...] = ()
+    """Keep only annotations recorded in these scenes (``"A"`` matches ``calvin_scene_A``); empty: all."""
+    val_fraction: float = 0.1
+    """Fraction of recording episodes held out for validation (0 disables the split)."""
+    seed: int = 0
+    """Seed of the episode split (the split is a deterministic function of the seed)."""
+    exclude_sentences: tuple[str, ...] = ()
+    """Sentences never used for training (e.g. the evaluation sentences), on top of the source's."""
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+
+    def validate(self) -> None:
+        require(self.n_obs_steps >= 1, f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        require(self.horizon >= self.n_obs_steps,
+                f"horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
+        require(len(self.cameras) >= 1, "cameras must name at least one camera")
+        require(len(set(self.cameras)) == len(self.cameras), f"cameras has duplicates: {self.cameras}")
+        require(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")

@@ -1,0 +1,189 @@
+"""``robobert convert``: any registered source -> the fast store, once, resumable and validated.
+
+The store is written into ``DST.partial`` chunk by chunk (``progress.json`` lists the finished
+chunks), validated (frame counts, shapes, finite actions, SHA-256 of every array), given its
+manifest and only then renamed to ``DST``. An interrupted conversion resumes from its last
+finished chunk; an error leaves any existing ``DST`` untouched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from numpy.lib.format import open_memmap
+
+from robobert.data.sources import Annotation, DataError, Source, match_scenes, open_source
+from robobert.data.stats import action_stats, stats_to_json
+from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
+
+PROGRESS = "progress.json"
+
+
+def _scene_of(frame: int, scenes: dict[str, tuple[int, int]] | None) -> str | None:
+    if not scenes:
+        return None
+    for name, (a, b) in scenes.items():
+        if a <= frame <= b:
+            return name
+    return None
+
+
+def plan_conversion(source: Source, scenes: tuple[str, ...] = ()) -> tuple[np.ndarray, list[dict]]:
+    """Which source frames go into the store, and the annotation records of the manifest.
+
+    Returns ``frame_ids`` (sorted, unique: the union of the kept annotation windows) and one record
+    per kept annotation with its row range in the store, episode index and scene.
+    """
+    where = str(source.path)
+    episodes = source.episodes()
+    all_scenes = source.scenes()
+    selected = match_scenes(all_scenes, scenes, where) if scenes else all_scenes
+    kept: list[tuple[Annotation, int, str | None]] = []
+    starts = np.array([e[0] for e in episodes])
+    for i, a in enumerate(source.annotations()):
+        k = int(np.searchsorted(starts, a.start, side="right")) - 1
+        if k < 0 or a.end > episodes[k][1]:
+            raise DataError(f"{where}: annotation {i} ({a.start}..{a.end}, '{a.task}') is not inside one "
+                            "episode of ep_start_end_ids")
+        scene = _scene_of(a.start, all_scenes)
+        if scenes and (scene not in selected or _scene_of(a.end, all_scenes) != scene):
+            continue
+        kept.append((a, k, scene))
+    if not kept:
+        raise DataError(f"{where}: no annotation windows to convert" + (f" in scenes {list(scenes)}" if scenes else ""))
+    frame_ids = np.unique(np.concatenate([np.arange(a.start, a.end + 1) for a, _, _ in kept]))
+    records = []
+    for a, k, scene in kept:
+        row = int(np.searchsorted(frame_ids, a.start))
+        records.append({"start": row, "length": a.end - a.start + 1, "task": a.task, "sentence": a.sentence,
+                        "episode": k, "scene": scene, "frame_start": a.start})
+    return frame_ids.astype(np.int64), records
+
+
+def _atomic_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tuple[str, ...] = (),
+            chunk_frames: int = 256, workers: int = 4, overwrite: bool = False, progress: bool = True,
+            source: Source | None = None, on_chunk: Callable[[int], None] | None = None) -> Store:
+    """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened and verified).
+
+    ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
+    decode frames in parallel. Re-running after an interruption resumes; if ``dst`` already holds a
+    store it is replaced only with ``overwrite`` (after the new one is complete). ``source``
+    overrides opening ``src``; ``on_chunk(i)`` is called after chunk ``i`` is durable.
+    """
+    dst = Path(dst)
+    source = source or open_source(src, format)
+    if dst.exists() and not overwrite:
+        raise DataError(f"{dst} already exists; pass overwrite=True (--overwrite) to replace it")
+    spec = source.frame_spec()
+    missing = [c for c in source.cameras if c not in spec] + [k for k in ("actions",) if k not in spec]
+    if missing:
+        raise DataError(f"{source.path}: frames lack {missing}")
+    frame_ids, records = plan_conversion(source, tuple(scenes))
+    n = len(frame_ids)
+    plan = {"fingerprint": source.fingerprint(), "scenes": list(scenes), "chunk_frames": chunk_frames,
+            "frames_sha256": hashlib.sha256(frame_ids.tobytes()).hexdigest(),
+            "spec": {k: [list(s.shape), s.dtype] for k, s in spec.items()}}
+    plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()
+    tmp = dst.parent / (dst.name + ".partial")
+    done: set[int] = set()
+    if tmp.exists():
+        try:
+            prog = json.loads((tmp / PROGRESS).read_text())
+            if prog.get("plan_id") == plan_id:
+                done = set(prog["done"])
+        except (OSError, json.JSONDecodeError, KeyError):
+            pass
+        if not done:
+            shutil.rmtree(tmp)
+    tmp.mkdir(parents=True, exist_ok=True)
+    arrays = {}
+    for key, s in spec.items():
+        path = tmp / f"{key}.npy"
+        mode = "r+" if done and path.is_file() else "w+"
+        arrays[key] = open_memmap(path, mode=mode, dtype=np.dtype(s.dtype), shape=(n, *s.shape))
+    _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+
+    n_chunks = (n + chunk_frames - 1) // chunk_frames
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n, initial=sum(min(chunk_frames, n - c * chunk_frames) for c in done),
+               desc=f"convert {Path(src).name}", unit="frame", disable=not progress)
+    pool = ThreadPoolExecutor(max_workers=max(1, workers))
+    try:
+        for c in range(n_chunks):
+            if c in done:
+                continue
+            lo, hi = c * chunk_frames, min(n, (c + 1) * chunk_frames)
+            for row, frame in zip(range(lo, hi), pool.map(source.read_frame, frame_ids[lo:hi].tolist())):
+                for key, arr in arrays.items():
+                    arr[row] = frame[key]
+            for arr in arrays.values():
+                arr.flush()
+            done.add(c)
+            _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+            bar.update(hi - lo)
+            if on_chunk is not None:
+                on_chunk(c)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        bar.close()
+
+    try:
+        stats = action_stats(arrays["actions"])
+    except ValueError as e:
+        raise DataError(f"{source.path}: {e}") from e
+    del arrays
+    np.save(tmp / "frame_ids.npy", frame_ids)
+    manifest_arrays = {}
+    for key in [*spec, "frame_ids"]:
+        path = tmp / f"{key}.npy"
+        arr = np.load(path, mmap_mode="r")
+        expected = (n, *spec[key].shape) if key in spec else (n,)
+        if arr.shape != expected:
+            raise DataError(f"{path}: shape {arr.shape}, expected {expected}")
+        manifest_arrays[key] = {"shape": list(arr.shape), "dtype": arr.dtype.str, "sha256": file_sha256(path)}
+    manifest = {
+        "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True,
+        "source": {"format": source.format_name, "path": Path(src).name, "scenes": list(scenes)},
+        "cameras": list(source.cameras), "n_frames": n, "arrays": manifest_arrays,
+        "action_stats": stats_to_json(stats), "episodes": [list(e) for e in source.episodes()],
+        "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
+        "annotations": records,
+    }
+    (tmp / PROGRESS).unlink()
+    _atomic_json(tmp / MANIFEST, manifest)
+    store = Store(tmp, verify=True)
+    _install(tmp, dst)
+    store.path = dst
+    return store
+
+
+def _install(tmp: Path, dst: Path) -> None:
+    """Rename the finished ``tmp`` to ``dst``; an existing ``dst`` is removed only after the swap."""
+    old = None
+    if dst.exists():
+        if not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
+            raise DataError(f"{dst} exists and is not a store; refusing to replace it")
+        old = dst.parent / (dst.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        dst.rename(old)
+    tmp.rename(dst)
+    if old is not None:
+        shutil.rmtree(old)

@@ -1,0 +1,112 @@
+"""``build_datasets``: the training and validation datasets of a store, and a raw-source backend.
+
+``build_datasets(cfg, language=...)`` opens the store at ``cfg.path``, keeps the annotations of
+``cfg.scenes``, holds out episodes for validation, builds the language pool from the *training*
+annotations (minus the exclusion list) and returns two :class:`WindowDataset`.
+:class:`SourceFrames` serves the same samples straight from a source's per-frame files (as the
+official code reads CALVIN), which is slow and exists for comparison and small datasets.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from robobert.data.config import DataConfig, LanguageMode
+from robobert.data.convert import plan_conversion
+from robobert.data.language import LanguagePool
+from robobert.data.sources import DataError, Source, match_scenes
+from robobert.data.stats import action_stats
+from robobert.data.store import Store, StoredAnnotation, is_store
+from robobert.data.windows import WindowDataset, split_by_episode
+
+
+class SourceFrames:
+    """A :class:`~robobert.data.windows.FrameTable` over a source, reading one file per frame.
+
+    Rows are the source frames inside annotated windows, in the order the store would hold them.
+    The last ``cache_frames`` decoded frames are kept, so one sample decodes each frame once.
+    """
+
+    def __init__(self, source: Source, scenes: tuple[str, ...] = (), cache_frames: int = 64) -> None:
+        self.source = source
+        self.cameras = tuple(source.cameras)
+        self.frame_ids, records = plan_conversion(source, scenes)
+        self.annotations = [StoredAnnotation(**r) for r in records]
+        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self._cache_frames = cache_frames
+        self._stats: dict[str, np.ndarray] | None = None
+
+    def _frame(self, row: int) -> dict[str, np.ndarray]:
+        frame = self._cache.get(row)
+        if frame is None:
+            frame = self.source.read_frame(int(self.frame_ids[row]))
+            self._cache[row] = frame
+            if len(self._cache) > self._cache_frames:
+                self._cache.popitem(last=False)
+        return frame
+
+    def get(self, key: str, start: int, stop: int) -> np.ndarray:
+        return np.stack([self._frame(r)[key] for r in range(start, stop)])
+
+    @property
+    def action_stats(self) -> dict[str, np.ndarray]:
+        """Computed on first use by reading every frame (the store computes them at conversion)."""
+        if self._stats is None:
+            self._stats = action_stats(self.get("actions", 0, len(self.frame_ids)))
+        return self._stats
+
+
+def _select_scenes(store: Store, annotations: list[StoredAnnotation], scenes: tuple[str, ...]
+                   ) -> list[StoredAnnotation]:
+    if not scenes:
+        return annotations
+    chosen = match_scenes(store.manifest.get("scenes") or None, scenes, str(store.path))
+    kept = [a for a in annotations if a.scene in chosen]
+    if not kept:
+        raise DataError(f"{store.path}: no annotations in scenes {list(scenes)}")
+    return kept
+
+
+def make_pool(annotations: Iterable[StoredAnnotation], language: LanguageMode, exclude: Iterable[str]) -> LanguagePool:
+    """The language pool of ``annotations`` (their ``(task, sentence)`` pairs)."""
+    return LanguagePool([(a.task, a.sentence) for a in annotations], language, exclude)
+
+
+def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude: Iterable[str] = ()
+                   ) -> tuple[WindowDataset, WindowDataset | None]:
+    """``(train, val)`` datasets of the store at ``cfg.path`` (``val`` is None when nothing is held out).
+
+    ``exclude`` adds sentences (e.g. evaluation sentences) to ``cfg.exclude_sentences``; excluded
+    sentences never appear as instructions, in training or validation.
+    """
+    if not cfg.path:
+        raise DataError("DataConfig.path is empty: point it to a store written by `robobert convert`")
+    path = Path(cfg.path)
+    if path.exists() and not is_store(path) and not (path / "manifest.json").exists():
+        raise DataError(f"{path} is not a converted store; run `robobert convert {path} STORE` first")
+    store = Store(path)
+    excluded = tuple(cfg.exclude_sentences) + tuple(exclude)
+    anns = _select_scenes(store, store.annotations, tuple(cfg.scenes))
+    if cfg.val_path:
+        train_anns, val_store = anns, Store(cfg.val_path)
+        val_anns = _select_scenes(val_store, val_store.annotations, tuple(cfg.scenes)) if cfg.scenes else \
+            val_store.annotations
+    else:
+        tr, va = split_by_episode(anns, cfg.val_fraction, cfg.seed)
+        train_anns, val_anns, val_store = [anns[i] for i in tr], [anns[i] for i in va], store
+    common = dict(cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
+                  window_end=cfg.window_end, use_proprio=cfg.use_proprio)
+    if cfg.use_proprio and "robot_obs" not in store.keys:
+        raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")
+    train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common)
+    if len(train) == 0:
+        raise DataError(f"{store.path}: no training window fits n_obs_steps={cfg.n_obs_steps}, "
+                        f"horizon={cfg.horizon}, window_end='{cfg.window_end}'")
+    val = None
+    if val_anns:
+        val = WindowDataset(val_store, val_anns, make_pool(val_anns, language, excluded), **common)
+    return train, val

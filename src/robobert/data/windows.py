@@ -1,0 +1,126 @@
+"""Training samples: To observation frames + T actions cut inside annotated windows.
+
+A sample ending at observation row ``t`` of an annotation window ``[s, e]`` holds observations
+``t-To+1 .. t`` and actions ``t-To+1 .. t-To+T`` (docs/contracts.md), with ``s <= t-To+1`` and
+``t <= e``. Past ``e`` the policy config decides: ``"pad"`` repeats the action of row ``e`` and sets
+``action_is_pad``; ``"drop"`` keeps only samples whose ``T`` actions lie inside the window.
+The validation split holds out whole recording episodes, chosen deterministically from a seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from robobert.data.config import WindowEnd
+from robobert.data.language import LanguagePool
+from robobert.data.store import StoredAnnotation
+
+
+class FrameTable(Protocol):
+    """Row-addressed per-frame arrays (a :class:`~robobert.data.store.Store`, or a raw source adapter)."""
+
+    cameras: tuple[str, ...]
+    annotations: list[StoredAnnotation]
+    action_stats: dict[str, np.ndarray]
+
+    def get(self, key: str, start: int, stop: int) -> np.ndarray:
+        """Rows ``start .. stop-1`` of per-frame array ``key`` as ``(stop-start, ...)``."""
+
+
+def window_index(annotations: Sequence[StoredAnnotation], n_obs_steps: int, horizon: int,
+                 window_end: WindowEnd) -> np.ndarray:
+    """``(M, 2) int64`` of ``(annotation position, observation end row t)`` for every valid sample."""
+    if window_end not in ("pad", "drop"):
+        raise ValueError(f"window_end must be 'pad' or 'drop', got {window_end!r}")
+    rows = []
+    for i, a in enumerate(annotations):
+        first = a.start + n_obs_steps - 1
+        last = a.end if window_end == "pad" else a.end - horizon + n_obs_steps
+        if last >= first:
+            t = np.arange(first, last + 1, dtype=np.int64)
+            rows.append(np.stack([np.full_like(t, i), t], axis=1))
+    return np.concatenate(rows) if rows else np.zeros((0, 2), np.int64)
+
+
+def split_by_episode(annotations: Sequence[StoredAnnotation], val_fraction: float, seed: int
+                     ) -> tuple[list[int], list[int]]:
+    """Positions of the training and validation annotations; whole episodes go to validation.
+
+    ``round(val_fraction * n_episodes)`` episodes (at least one when ``val_fraction > 0``, at most
+    ``n_episodes - 1``) are drawn by a ``numpy`` generator seeded with ``seed``.
+    """
+    episodes = sorted({a.episode for a in annotations})
+    if val_fraction <= 0 or len(episodes) < 2:
+        return list(range(len(annotations))), []
+    n_val = min(len(episodes) - 1, max(1, round(val_fraction * len(episodes))))
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    val_eps = {episodes[i] for i in order[:n_val]}
+    train = [i for i, a in enumerate(annotations) if a.episode not in val_eps]
+    val = [i for i, a in enumerate(annotations) if a.episode in val_eps]
+    return train, val
+
+
+class WindowDataset(Dataset):
+    """Samples of the training batch layout (docs/contracts.md), one per valid window position.
+
+    Item ``i`` is a dict: ``images`` {camera: ``(To, H, W, 3) uint8``}, ``proprio`` ``(To, P)
+    float32`` (when ``use_proprio``), ``actions`` ``(T, A) float32``, ``action_is_pad`` ``(T,) bool``,
+    ``instruction`` str (drawn uniformly from the task's pool with torch's RNG, so DataLoader
+    worker seeding applies), ``task`` str. ``action_stats`` are the store's (computed at conversion).
+    """
+
+    def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
+                 cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
+                 use_proprio: bool = True) -> None:
+        missing = [c for c in cameras if c not in frames.cameras]
+        if missing:
+            raise ValueError(f"cameras {missing} are not in the data (has {list(frames.cameras)})")
+        self.frames = frames
+        self.annotations = list(annotations)
+        self.pool = pool
+        self.cameras = tuple(cameras)
+        self.n_obs_steps = n_obs_steps
+        self.horizon = horizon
+        self.window_end = window_end
+        self.use_proprio = use_proprio
+        self.index = window_index(self.annotations, n_obs_steps, horizon, window_end)
+        unknown = sorted({a.task for a in self.annotations} - set(pool.tasks))
+        if unknown:
+            raise ValueError(f"tasks {unknown} have no sentences in the language pool")
+
+    @property
+    def action_stats(self) -> dict[str, np.ndarray]:
+        return self.frames.action_stats
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return tuple(sorted({a.task for a in self.annotations}))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range for {len(self)} samples")
+        pos, t = (int(v) for v in self.index[i])
+        a = self.annotations[pos]
+        o0 = t - self.n_obs_steps + 1
+        n_real = min(self.horizon, a.end - o0 + 1)
+        actions = self.frames.get("actions", o0, o0 + n_real)
+        if n_real < self.horizon:
+            actions = np.concatenate([actions, np.repeat(actions[-1:], self.horizon - n_real, axis=0)])
+        item = {
+            "images": {c: torch.from_numpy(self.frames.get(c, o0, t + 1)) for c in self.cameras},
+            "actions": torch.from_numpy(np.ascontiguousarray(actions, dtype=np.float32)),
+            "action_is_pad": torch.arange(self.horizon) >= n_real,
+            "instruction": self.pool.choose(a.task, float(torch.rand(()))),
+            "task": a.task,
+        }
+        if self.use_proprio:
+            item["proprio"] = torch.from_numpy(self.frames.get("robot_obs", o0, t + 1).astype(np.float32))
+        return item
