@@ -85,12 +85,12 @@ class Store:
     def __init__(self, path: str | Path, verify: bool = False) -> None:
         self.path = Path(path)
         mpath = self.path / MANIFEST
+        hint = ""
+        if Path(str(self.path) + ".partial").exists():
+            hint = " (a conversion into it was interrupted; re-run the same `robobert convert` to resume)"
         if not self.path.is_dir():
-            raise DataError(f"store not found: {self.path}")
+            raise DataError(f"store not found: {self.path}{hint}")
         if not mpath.is_file():
-            hint = ""
-            if Path(str(self.path) + ".partial").exists():
-                hint = " (a conversion into it was interrupted; re-run `robobert convert` to resume)"
             raise DataError(f"{self.path}: not a complete store, {MANIFEST} is missing{hint}")
         try:
             manifest = json.loads(mpath.read_text())
