@@ -1,0 +1,136 @@
+"""``robobert train``: the CLI over :func:`robobert.train.train`.
+
+    robobert train --preset tiny --data STORE --out RUN --recipe two-stage --steps-stage1 N --steps-stage2 M
+    robobert train --config run_config.json [--out RUN]        # a full RunConfig, overrides on top
+    robobert train --out RUN --resume                          # continue a stopped or killed run
+
+Several GPUs / nodes: ``accelerate launch -m robobert.cli train ...`` or
+``torchrun --nproc_per_node 4 -m robobert.cli train ...`` (DDP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a policy with the two-stage recipe (or one stage)",
+        description="Behaviour cloning of RoboBERT on a converted store. Writes RUN/run_config.json, one "
+                    "folder per stage (checkpoints, metrics.csv, loss_curve.png, policy/) and RUN/policy. "
+                    "Interrupt with Ctrl-C (a checkpoint is written) and continue with --resume.")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its run_config.json")
+    p.add_argument("--config", help="a run_config.json to start from (other options override it)")
+    p.add_argument("--preset", default=None, help="policy preset: tiny or paper (default: tiny)")
+    p.add_argument("--data", help="store folder written by `robobert convert`")
+    p.add_argument("--val-data", help="separate store for validation (default: held-out episodes of --data)")
+    p.add_argument("--scenes", help="comma-separated scenes to train on, e.g. A,B,C")
+    p.add_argument("--recipe", choices=["two-stage", "stage1", "stage2", "direct"], help="default: two-stage")
+    p.add_argument("--init-from", help="policy folder stage 2 starts from (recipe stage2)")
+    p.add_argument("--steps-stage1", type=int, help="optimizer steps of stage 1")
+    p.add_argument("--steps-stage2", type=int, help="optimizer steps of stage 2")
+    p.add_argument("--steps", type=int, help="optimizer steps of every stage the recipe runs")
+    p.add_argument("--stage2-language", choices=["natural", "natural+standard"], help="stage-2 language pool")
+    p.add_argument("--batch-size", type=int, help="per-process batch size")
+    p.add_argument("--grad-accum", type=int, help="micro-batches per optimizer step")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--encoder-lr", type=float, help="learning rate of the pretrained encoders")
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--warmup", type=int, help="warm-up steps of each stage")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"])
+    p.add_argument("--checkpoint-every", type=int)
+    p.add_argument("--val-every", type=int, help="validate every N steps (0: at the end only)")
+    p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--no-augment", action="store_true", help="switch every augmentation off")
+    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train)
+
+
+_OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "encoder_lr": "encoder_lr",
+              "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
+              "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
+              "seed": "seed"}
+
+
+def build_run_config(args: argparse.Namespace):
+    """The RunConfig the command line describes (``--config`` file or defaults, then overrides)."""
+    from robobert.config import ConfigError
+    from robobert.data import AugmentConfig
+    from robobert.policy import make_preset
+    from robobert.train.config import RunConfig
+    from robobert.train.recipe import align_data_with_policy
+
+    if args.config:
+        cfg = RunConfig.load(args.config)
+        if args.preset:
+            cfg = align_data_with_policy(cfg.replace(policy=make_preset(args.preset)))
+    else:
+        cfg = align_data_with_policy(RunConfig(policy=make_preset(args.preset or "tiny")))
+    cfg = cfg.replace(out=args.out, recipe=args.recipe or cfg.recipe)
+    data = cfg.data
+    if args.data:
+        data = data.replace(path=args.data)
+    if args.val_data:
+        data = data.replace(val_path=args.val_data)
+    if args.scenes:
+        data = data.replace(scenes=tuple(s.strip() for s in args.scenes.split(",") if s.strip()))
+    if args.no_augment:
+        data = data.replace(augment=AugmentConfig.none())
+    if not data.path:
+        raise ConfigError("no training data: pass --data STORE (a folder written by `robobert convert`)")
+    stages = {}
+    for name in ("stage1", "stage2", "direct"):
+        stage = cfg.stage(name)
+        tc = stage.train
+        changes = {field: getattr(args, opt) for opt, field in _OVERRIDES.items() if getattr(args, opt) is not None}
+        steps = {"stage1": args.steps_stage1, "stage2": args.steps_stage2}.get(name) or args.steps
+        if steps is not None:
+            changes["steps"] = steps
+        if args.no_tensorboard:
+            changes["tensorboard"] = False
+        if args.wandb:
+            changes["wandb"] = True
+        stage = stage.replace(train=tc.replace(**changes))
+        if name == "stage2" and args.stage2_language:
+            stage = stage.replace(language=args.stage2_language)
+        if name == "stage2" and args.init_from:
+            stage = stage.replace(init_from=args.init_from)
+        stages[name] = stage
+    return cfg.replace(data=data, **stages)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from robobert.config import ConfigError
+    from robobert.data import DataError
+    from robobert.train.checkpoint import CheckpointError
+    from robobert.train.recipe import load_run_config, train
+    from robobert.train.trainer import NonFiniteLossError
+
+    try:
+        if args.resume:
+            if args.config or args.data or args.preset:
+                print("note: --resume continues with RUN/run_config.json; --config/--data/--preset are ignored",
+                      file=sys.stderr)
+            cfg = load_run_config(args.out)
+        else:
+            cfg = build_run_config(args)
+        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu)
+    except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    for stage in result.stages:
+        val = ", ".join(f"{k.split('/')[-1]} {v:.4g}" for k, v in stage.metrics.items() if k != "val/batches")
+        print(f"{stage.name}: {stage.step} steps" + (f"; validation: {val}" if val else "")
+              + ("" if stage.completed else " (stopped; resume with --resume)"))
+    if not result.completed:
+        print(f"stopped; continue with: robobert train --out {args.out} --resume")
+        return 130
+    print(f"policy: {Path(result.policy_dir)}")
+    return 0

@@ -1,0 +1,140 @@
+"""Typed configs of a training run: the optimisation of one stage, the stages, the recipe.
+
+``TrainConfig``  how one stage optimises (AdamW, learning rates, cosine warm-up, batch, clipping,
+                 precision, EMA, checkpoint / validation / log cadence, seed).
+``StageConfig``  one stage of the recipe: which parameters train (``freeze``), which language pool
+                 feeds it, where its weights start from, and its ``TrainConfig``.
+``RunConfig``    everything a run needs: policy, data (with its augmentation config), the three stage
+                 definitions and the recipe that picks among them. Saved as ``run_config.json`` in the run folder;
+                 ``robobert train --resume --out RUN`` needs nothing else.
+
+The paper's recipe: stage 1 trains on the "standard" language with the vision encoder frozen but for
+its last block; stage 2 starts from stage 1's (EMA) weights with a fresh optimiser and warm-up, unfreezes
+everything the policy config unfreezes and trains on natural language. ``direct`` is the "NL. directly"
+ablation: one stage on natural language from the start, everything unfrozen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from robobert.config import Config, require
+from robobert.data.config import DataConfig
+from robobert.policy.configuration import PolicyConfig
+from robobert.train.ema import EMAConfig
+
+RECIPES = ("stage1", "stage2", "two-stage", "direct")
+STAGE_NAMES = ("stage1", "stage2", "direct")
+
+
+@dataclasses.dataclass
+class TrainConfig(Config):
+    """Optimisation of one stage. ``steps`` counts optimizer steps (each of ``grad_accum`` micro-batches)."""
+
+    steps: int = 1000
+    batch_size: int = 32                     # per process and micro-batch
+    grad_accum: int = 1
+    lr: float = 1e-4
+    encoder_lr: float | None = None          # pretrained encoders (text, vision); None: same as lr
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    fused: Literal["auto", "on", "off"] = "auto"   # fused AdamW kernel (CUDA / recent CPU builds)
+    schedule: Literal["cosine", "constant"] = "cosine"
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.0                # cosine floor, as a fraction of each group's lr
+    grad_clip: float | None = 1.0            # max global grad norm; None: no clipping
+    precision: Literal["auto", "fp32", "bf16"] = "auto"   # autocast; auto: bf16 on GPUs, fp32 on CPU
+    ema: EMAConfig = dataclasses.field(default_factory=EMAConfig)
+    checkpoint_every: int = 500              # optimizer steps; a checkpoint is always written at the end
+    keep_checkpoints: int = 2                # most recent step checkpoints kept (the last good one always)
+    val_every: int = 0                       # 0: validate only at the end
+    val_batches: int = 4                     # held-out batches per validation pass
+    log_every: int = 10
+    num_workers: int = 0                     # DataLoader worker processes
+    seed: int = 0
+    tensorboard: bool = True
+    wandb: bool = False
+    find_unused_parameters: bool = False     # DDP option, for policies with conditionally used parts
+
+    def validate(self) -> None:
+        require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
+        require(self.batch_size >= 1, f"train.batch_size must be >= 1, got {self.batch_size}")
+        require(self.grad_accum >= 1, f"train.grad_accum must be >= 1, got {self.grad_accum}")
+        require(self.lr > 0, f"train.lr must be positive, got {self.lr}")
+        require(self.encoder_lr is None or self.encoder_lr >= 0, "train.encoder_lr must be >= 0")
+        require(self.weight_decay >= 0, "train.weight_decay must be >= 0")
+        require(all(0 <= b < 1 for b in self.betas), f"train.betas must lie in [0, 1), got {self.betas}")
+        require(self.eps > 0, "train.eps must be positive")
+        require(self.warmup_steps >= 0, "train.warmup_steps must be >= 0")
+        require(0.0 <= self.min_lr_ratio <= 1.0, "train.min_lr_ratio must lie in [0, 1]")
+        require(self.grad_clip is None or self.grad_clip > 0, "train.grad_clip must be positive or null")
+        require(self.checkpoint_every >= 1, "train.checkpoint_every must be >= 1")
+        require(self.keep_checkpoints >= 1, "train.keep_checkpoints must be >= 1")
+        require(self.val_every >= 0 and self.val_batches >= 0, "train.val_every / val_batches must be >= 0")
+        require(self.log_every >= 1, "train.log_every must be >= 1")
+        require(self.num_workers >= 0, "train.num_workers must be >= 0")
+
+    @property
+    def samples_per_step(self) -> int:
+        """Samples per optimizer step and process."""
+        return self.batch_size * self.grad_accum
+
+
+@dataclasses.dataclass
+class StageConfig(Config):
+    """One stage: ``freeze`` is the argument of ``policy.apply_freezing``; ``language`` the pool."""
+
+    freeze: Literal["stage1", "stage2", "direct"] = "stage1"
+    language: Literal["standard", "natural", "natural+standard"] = "standard"
+    init_from: str | None = None             # a policy folder (weights only); None: fresh / previous stage
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+
+def _default_stage1() -> StageConfig:
+    return StageConfig(freeze="stage1", language="standard")
+
+
+def _default_stage2() -> StageConfig:
+    return StageConfig(freeze="stage2", language="natural")
+
+
+def _default_direct() -> StageConfig:
+    return StageConfig(freeze="direct", language="natural")
+
+
+@dataclasses.dataclass
+class RunConfig(Config):
+    """A whole training run, written to ``<out>/run_config.json``.
+
+    ``recipe`` picks the stages: ``stage1`` -> [stage1]; ``stage2`` -> [stage2] (needs
+    ``stage2.init_from``); ``two-stage`` -> [stage1, stage2] with stage 2 starting from stage 1's
+    exported policy; ``direct`` -> [direct].
+    """
+
+    out: str = "runs/robobert"
+    recipe: Literal["stage1", "stage2", "two-stage", "direct"] = "two-stage"
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    stage1: StageConfig = dataclasses.field(default_factory=_default_stage1)
+    stage2: StageConfig = dataclasses.field(default_factory=_default_stage2)
+    direct: StageConfig = dataclasses.field(default_factory=_default_direct)
+
+    def validate(self) -> None:
+        require(bool(self.out), "run.out (the run folder) must be set")
+        if self.recipe == "stage2":
+            require(self.stage2.init_from is not None,
+                    "recipe 'stage2' needs stage2.init_from (a stage-1 policy folder): pass --init-from")
+        require(self.stage1.freeze == "stage1", "stage1.freeze must be 'stage1'")
+        require(self.stage2.freeze == "stage2", "stage2.freeze must be 'stage2'")
+        require(self.direct.freeze == "direct", "direct.freeze must be 'direct'")
+
+    def stage_names(self) -> list[str]:
+        """The stages this recipe runs, in order."""
+        return {"stage1": ["stage1"], "stage2": ["stage2"], "two-stage": ["stage1", "stage2"],
+                "direct": ["direct"]}[self.recipe]
+
+    def stage(self, name: str) -> StageConfig:
+        require(name in STAGE_NAMES, f"unknown stage {name!r}; known: {list(STAGE_NAMES)}")
+        return getattr(self, name)

@@ -1,0 +1,386 @@
+"""The training loop of one stage, on Hugging Face Accelerate (CPU, one GPU, DDP over many).
+
+One optimizer step = ``grad_accum`` micro-batches, each: device transfer -> augmentation -> language
+encoding -> robotic mixup -> diffusion loss (docs/contracts.md), under bf16 autocast on GPUs. Then
+gradient clipping, AdamW, the cosine schedule and the EMA update. Checkpoints every
+``checkpoint_every`` steps and at the end; ``resume=True`` continues from the newest one exactly
+(parameters, optimizer, schedule, EMA, RNG states and the data position are all restored).
+
+A NaN/inf loss or gradient norm stops the stage with :class:`NonFiniteLossError`; no checkpoint is
+written after it, so the last good one stays the newest. SIGINT (Ctrl-C) finishes the current step,
+writes a checkpoint and returns; a second Ctrl-C aborts at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from robobert.train.batches import TrainStep, check_batch, to_device
+from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from robobert.train.config import RunConfig, StageConfig
+from robobert.train.ema import EMA
+from robobert.train.logging import CSV_NAME, PNG_NAME, MetricsLogger, plot_loss_curve
+from robobert.train.optim import build_optimizer, build_scheduler
+from robobert.train.sampler import DataPosition, EpochBatchSampler, epoch_seed
+from robobert.train.validation import validate
+
+DONE = "DONE.json"
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or the gradient norm became NaN/inf; the message names the stage and the step."""
+
+
+@dataclasses.dataclass
+class StageResult:
+    """Outcome of :func:`run_stage`. ``completed`` is False when the stage stopped early (resumable)."""
+
+    name: str
+    folder: Path
+    policy_dir: Path | None
+    step: int
+    completed: bool
+    resumed_from: int | None = None
+    metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    samples_per_s: float = float("nan")
+    data_wait_share: float = float("nan")
+
+
+# ------------------------------------------------------------------------------------- data
+
+class _SeededSamples(Dataset):
+    """Each sample's own randomness (e.g. the instruction drawn from the language pool) comes from a
+    seed fixed by (run seed, epoch, index), whatever process or DataLoader worker reads it and
+    whatever the global RNG state is: resuming mid-epoch or changing ``num_workers`` reads the same
+    samples."""
+
+    def __init__(self, dataset: Dataset, seed: int, epoch: int):
+        self.dataset, self.base = dataset, epoch_seed(seed, epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, i: int) -> Any:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed((self.base * 1_000_033 + int(i)) % (2**63 - 1))
+            return self.dataset[i]
+
+
+class BatchStream:
+    """Endless per-process batches across epochs; ``position`` is the next batch to be read."""
+
+    def __init__(self, dataset: Dataset, *, batch_size: int, seed: int, num_workers: int, start: DataPosition,
+                 rank: int, world_size: int, pin_memory: bool):
+        self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
+        self.num_workers, self.rank, self.world_size, self.pin_memory = num_workers, rank, world_size, pin_memory
+        self.position = DataPosition(start.epoch, start.batch)
+        self._it: Iterator | None = None
+
+    def _open(self) -> None:
+        sampler = EpochBatchSampler(len(self.dataset), self.batch_size, seed=self.seed,  # type: ignore[arg-type]
+                                    epoch=self.position.epoch, start_batch=self.position.batch,
+                                    rank=self.rank, world_size=self.world_size)
+        if len(sampler) == 0:
+            self.position = DataPosition(self.position.epoch + 1, 0)
+            return self._open()
+        loader = DataLoader(_SeededSamples(self.dataset, self.seed, self.position.epoch), batch_sampler=sampler,
+                            num_workers=self.num_workers, pin_memory=self.pin_memory,
+                            generator=torch.Generator().manual_seed(epoch_seed(self.seed, self.position.epoch)),
+                            persistent_workers=False)
+        self._it = iter(loader)
+        self.batches_per_epoch = sampler.batches_per_epoch
+
+    def __next__(self) -> dict[str, Any]:
+        if self._it is None:
+            self._open()
+        try:
+            batch = next(self._it)  # type: ignore[arg-type]
+        except StopIteration:
+            self.position = DataPosition(self.position.epoch + 1, 0)
+            self._open()
+            batch = next(self._it)  # type: ignore[arg-type]
+        self.position = DataPosition(self.position.epoch, self.position.batch + 1)
+        if self.position.batch >= self.batches_per_epoch:
+            self.position = DataPosition(self.position.epoch + 1, 0)
+            self._it = None
+        return batch
+
+    def close(self) -> None:
+        self._it = None
+
+
+# ------------------------------------------------------------------------------------- helpers
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of ``precision`` on ``device`` (None: full fp32). "auto": bf16 on CUDA."""
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if device.type == "cuda" and torch.cuda.is_bf16_supported():
+        return torch.bfloat16
+    return None
+
+
+class _StopFlag:
+    """Set by SIGINT (first Ctrl-C); the loop checkpoints and returns at the next step boundary."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+
+    def __enter__(self) -> "_StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.getsignal(signal.SIGINT)
+
+            def handler(signum, frame):
+                if self.requested:
+                    raise KeyboardInterrupt
+                self.requested = True
+                print("\n[robobert] stopping after this step and writing a checkpoint "
+                      "(Ctrl-C again to abort now)", flush=True)
+
+            signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def export_policy(policy: Any, folder: Path) -> Path:
+    """``policy.save_pretrained`` into ``folder`` atomically (temporary folder, then rename)."""
+    tmp = folder.with_name(f".tmp-{folder.name}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    policy.save_pretrained(tmp)
+    if folder.exists():
+        shutil.rmtree(folder)
+    os.replace(tmp, folder)
+    return folder
+
+
+def make_augmenter(cfg: Any, device: torch.device, seed: int) -> tuple[Any, torch.Generator]:
+    """The data area's batched augmenter and the generator of its draws, on the training device."""
+    from robobert.data import Augmenter
+
+    return Augmenter(cfg), torch.Generator(device=device).manual_seed(seed)
+
+
+# ------------------------------------------------------------------------------------- the loop
+
+def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator: Any, *,
+              init_from: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
+              progress: bool = True) -> StageResult:
+    """Train stage ``name`` of ``run_cfg`` into ``stage_dir``; returns when done or stopped.
+
+    ``init_from``: a policy folder whose weights (only) start this stage; None: a fresh policy of
+    ``run_cfg.policy``. ``resume``: continue from the newest checkpoint in ``stage_dir`` if any.
+    ``stop_after``: stop (with a checkpoint) after this many optimizer steps in this call, as a
+    time-limited job would; the stage then reports ``completed=False``.
+    """
+    from robobert.data import build_datasets
+    from robobert.policy import RoboBERTPolicy
+
+    stage: StageConfig = run_cfg.stage(name)
+    tc = stage.train
+    stage_dir = Path(stage_dir)
+    ckpt_root = stage_dir / "checkpoints"
+    main = accelerator.is_main_process
+    device = accelerator.device
+    rank, world = accelerator.process_index, accelerator.num_processes
+
+    torch.manual_seed(tc.seed * 1000 + rank)
+    train_ds, val_ds = build_datasets(run_cfg.data, language=stage.language)
+    if init_from is not None:
+        policy = RoboBERTPolicy.from_pretrained(init_from)
+    else:
+        policy = RoboBERTPolicy(run_cfg.policy)
+    policy.set_action_stats(train_ds.action_stats)
+    policy.apply_freezing(stage.freeze)
+    groups = policy.parameter_groups(tc)
+    policy.to(device)
+    optimizer = build_optimizer(groups, tc)
+    scheduler = build_scheduler(optimizer, tc)
+    augmenter, aug_gen = make_augmenter(run_cfg.data.augment, device, tc.seed * 1000 + rank + 1)
+    generators = {"augment": aug_gen}
+    step_module = TrainStep(policy, augmenter, aug_gen)
+    step_module, optimizer = accelerator.prepare(step_module, optimizer)
+    ema = EMA(policy, tc.ema)
+
+    start_step, position, resumed_from = 0, DataPosition(), None
+    found = latest_checkpoint(ckpt_root) if resume else None
+    if found is not None:
+        state = load_checkpoint(found, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
+                                accelerator=accelerator, generators=generators)
+        start_step, position, resumed_from = state.step, state.position, state.step
+    elif main and ckpt_root.exists() and not resume:
+        shutil.rmtree(ckpt_root)
+    accelerator.wait_for_everyone()
+
+    if main:
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        (stage_dir / DONE).unlink(missing_ok=True)
+    logger = MetricsLogger(stage_dir, enabled=main, tensorboard=tc.tensorboard, wandb=tc.wandb,
+                           resume_step=start_step, run_name=f"{Path(run_cfg.out).name}-{name}",
+                           config=run_cfg.to_dict())
+    stream = BatchStream(train_ds, batch_size=tc.batch_size, seed=tc.seed, num_workers=tc.num_workers,
+                         start=position, rank=rank, world_size=world, pin_memory=device.type == "cuda")
+    autocast_dtype = resolve_precision(tc.precision, device)
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    max_norm = tc.grad_clip if tc.grad_clip is not None else float("inf")
+    bar = tqdm(total=tc.steps, initial=start_step, desc=name, disable=not (main and progress),
+               dynamic_ncols=True, unit="step")
+
+    def autocast():
+        if autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=autocast_dtype)
+
+    def val_batches():
+        if val_ds is None:
+            return []
+        return DataLoader(_SeededSamples(val_ds, tc.seed + 1, 0), batch_size=tc.batch_size, shuffle=False,
+                          num_workers=0)
+
+    def run_validation(step: int) -> dict[str, float]:
+        if not main or val_ds is None or tc.val_batches == 0:
+            return {}
+        with autocast():
+            metrics = validate(ema.model, val_batches(), device=device, seed=tc.seed,
+                               max_batches=tc.val_batches)
+        logger.log(step, metrics)
+        return metrics
+
+    def checkpoint(step: int) -> Path:
+        return save_checkpoint(ckpt_root, step, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
+                               position=stream.position, accelerator=accelerator, keep=tc.keep_checkpoints,
+                               generators=generators, extra={"stage": name, "run": str(run_cfg.out)})
+
+    step = start_step
+    last_saved = start_step if found is not None else -1
+    window_loss: list[float] = []
+    t_compute = t_data = 0.0
+    samples = 0
+    val_metrics: dict[str, float] = {}
+    checked = False
+    policy.train()
+    with _StopFlag() as stop_flag:
+        try:
+            while step < tc.steps:
+                t_step0 = time.perf_counter()
+                wait = 0.0
+                losses = []
+                logs: dict[str, float] = {}
+                for micro in range(tc.grad_accum):
+                    t0 = time.perf_counter()
+                    batch = next(stream)
+                    if not checked:
+                        check_batch(batch, policy.config.cameras)
+                        checked = True
+                    batch = to_device(batch, device)
+                    wait += time.perf_counter() - t0
+                    sync = micro == tc.grad_accum - 1
+                    ctx = contextlib.nullcontext() if sync else accelerator.no_sync(step_module)
+                    with ctx:
+                        with autocast():
+                            loss, logs = step_module(batch)
+                        value = float(loss.detach())
+                        bad = not math.isfinite(value)
+                        if world > 1:
+                            flags = torch.tensor([float(bad), float(stop_flag.requested)], device=device)
+                            flags = accelerator.reduce(flags, reduction="sum")
+                            bad, stop_flag.requested = bool(flags[0] > 0), bool(flags[1] > 0)
+                        if bad:
+                            raise NonFiniteLossError(_nonfinite_message(name, "loss", value, step + 1, ckpt_root))
+                        accelerator.backward(loss / tc.grad_accum)
+                    losses.append(value)
+                grad_norm = float(accelerator.clip_grad_norm_(trainable, max_norm))
+                if not math.isfinite(grad_norm):
+                    raise NonFiniteLossError(_nonfinite_message(name, "gradient norm", grad_norm, step + 1, ckpt_root))
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad(set_to_none=True)
+                decay = ema.update(policy)
+                step += 1
+                dt = time.perf_counter() - t_step0
+                if step - start_step > 1:  # the first step of a session warms up; not timed
+                    t_compute += dt - wait
+                    t_data += wait
+                    samples += tc.samples_per_step * world
+                window_loss.append(sum(losses) / len(losses))
+                bar.update(1)
+                if step % tc.log_every == 0 or step == tc.steps:
+                    lrs = {f"train/lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}
+                    metrics = {"train/loss": sum(window_loss) / len(window_loss), "train/grad_norm": grad_norm,
+                               "train/ema_decay": decay, "time/step_s": dt, "time/data_wait_s": wait,
+                               **lrs, **{f"train/{k}": float(v) for k, v in logs.items() if k != "loss"}}
+                    logger.log(step, metrics)
+                    bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}",
+                                    step_s=f"{dt:.3f}", data=f"{wait / max(dt, 1e-9):.0%}")
+                    window_loss = []
+                if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
+                    val_metrics = run_validation(step)
+                stopping = stop_flag.requested or (stop_after is not None and step - start_step >= stop_after)
+                if step % tc.checkpoint_every == 0 or step == tc.steps or stopping:
+                    checkpoint(step)
+                    last_saved = step
+                if stopping and step < tc.steps:
+                    bar.close()
+                    logger.close()
+                    return StageResult(name, stage_dir, None, step, False, resumed_from,
+                                       samples_per_s=_rate(samples, t_compute + t_data),
+                                       data_wait_share=_share(t_data, t_compute + t_data))
+        finally:
+            bar.close()
+            stream.close()
+    if last_saved != step:
+        checkpoint(step)
+    val_metrics = run_validation(step) or val_metrics
+    policy_dir = stage_dir / "policy"
+    if main:
+        export_policy(ema.model, policy_dir)
+        logger.close()
+        plot_loss_curve(stage_dir / CSV_NAME, stage_dir / PNG_NAME, title=f"{name}: {Path(run_cfg.out).name}")
+        summary = {"stage": name, "steps": step, "policy": "policy", "validation": val_metrics,
+                   "samples_per_s": _rate(samples, t_compute + t_data),
+                   "data_wait_share": _share(t_data, t_compute + t_data)}
+        tmp = stage_dir / f".{DONE}.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.replace(stage_dir / DONE)
+    else:
+        logger.close()
+    accelerator.wait_for_everyone()
+    return StageResult(name, stage_dir, policy_dir, step, True, resumed_from, val_metrics,
+                       samples_per_s=_rate(samples, t_compute + t_data),
+                       data_wait_share=_share(t_data, t_compute + t_data))
+
+
+def _rate(samples: int, seconds: float) -> float:
+    return samples / seconds if seconds > 0 else float("nan")
+
+
+def _share(part: float, total: float) -> float:
+    return part / total if total > 0 else float("nan")
+
+
+def _nonfinite_message(stage: str, what: str, value: float, step: int, ckpt_root: Path) -> str:
+    last = latest_checkpoint(ckpt_root)
+    keep = f"the last good checkpoint is {last}" if last else "no checkpoint had been written yet"
+    return (f"{stage}: the {what} is {value} at optimizer step {step}; training stopped ({keep}). "
+            f"Lower the learning rate or check the data, then re-run with --resume.")
