@@ -1,0 +1,327 @@
+"""RoboBERTPolicy: the public policy type that training produces, evaluation loads and serving runs.
+
+    instruction -> BERT (cached when frozen) -> perceiver connector -> queries (B, Lq, d)
+    cameras (B, To, H, W, 3) -> shared vision encoder -> tokens {cam: (B, To, N, D_vis)}
+    fusion decoder + masked max-pool -> (B, To, d) [++ proprio (B, To, P)] -> condition (B, To*(d+P))
+    ConditionalUnet1D + DDPM/DDIM -> normalised chunk (B, T, A) -> raw actions (B, T, A)
+
+At run time :meth:`act` keeps the last To frames' image tokens and a queue of planned actions
+(chunk indices To-1 .. To-1+Ta-1), and re-plans when the queue runs out or the instruction changes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from robobert.policy.configuration import PolicyConfig
+from robobert.policy.diffusion import ActionDiffusion
+from robobert.policy.fusion import FusionDecoder
+from robobert.policy.inputs import check_actions, check_finite, check_images, check_proprio
+from robobert.policy.normalize import Normalizer
+from robobert.policy.session import Frame, Session
+from robobert.policy.text import InstructionEncoder, LanguageConnector
+from robobert.policy.unet import ConditionalUnet1D
+from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
+                                    default_normalization)
+
+STAGES = ("stage1", "stage2", "direct")
+COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
+_NO_DECAY = ("norm", "embed", "latents", "bias")
+
+
+class RoboBERTPolicy(nn.Module):
+    """The RoboBERT model and its inference API (see docs/contracts.md, "The policy").
+
+    ``pretrained=False`` builds the BERT and the ViT from their configurations with random weights
+    (no download), e.g. for ``robobert info`` or tests.
+    """
+
+    def __init__(self, config: PolicyConfig, pretrained: bool = True, *, _vision_arch: dict | None = None,
+                 _text_pretrained: bool | None = None):
+        super().__init__()
+        if not isinstance(config, PolicyConfig):
+            raise TypeError(f"config must be a PolicyConfig (see make_preset), got {type(config).__name__}")
+        self.config = config
+        cfg = config
+        self.text_encoder = InstructionEncoder(cfg.text, pretrained if _text_pretrained is None else _text_pretrained)
+        self.connector = LanguageConnector(cfg.text, self.text_encoder.hidden_size, cfg.fusion.d_model)
+        self.vision = build_vision_encoder(cfg.vision, pretrained=pretrained, arch=_vision_arch)
+        self.preprocess = ImagePreprocessor(*default_normalization(cfg.vision))
+        self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
+        self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
+                                      cfg.unet.n_groups, cfg.unet.step_embed_dim)
+        self.normalizer = Normalizer(cfg.action_dim, cfg.proprio_dim, cfg.normalization)
+        self.diffusion = ActionDiffusion(cfg.diffusion)
+        self._frozen: list[nn.Module] = []
+        self._session: Session | None = None
+        self.stage = "direct"
+        self.apply_freezing("direct")
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def set_action_stats(self, stats: Mapping) -> None:
+        """Store normalisation statistics (``min``, ``max``, ``mean``, ``std`` of shape (A,); optional
+        ``proprio_mean``/``proprio_std`` (P,)) as buffers; they are saved with the checkpoint."""
+        self.normalizer.set_stats(stats)
+
+    def action_stats(self) -> dict[str, np.ndarray]:
+        return self.normalizer.stats()
+
+    @contextlib.contextmanager
+    def _inference(self):
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                yield
+        finally:
+            self.train(was_training)
+
+    # ------------------------------------------------------------------ encoders
+    def encode_instructions(self, sentences: list[str] | str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw BERT token features (before the connector): ``(B, L, D_text)`` float32, mask ``(B, L)`` bool.
+        Cached per distinct sentence while the text encoder is frozen; differentiable when trainable."""
+        return self.text_encoder(sentences)
+
+    def encode_images(self, images: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``{cam: (B, To, H, W, 3)}`` validated frames -> ``{cam: (B, To, N_cam, D_vis)}`` tokens.
+
+        Each camera is resized to its configured size; cameras whose pixels end up the same size share
+        one batched pass of the vision encoder."""
+        pixels: dict[str, torch.Tensor] = {}
+        lead: dict[str, tuple[int, int]] = {}
+        for cam in self.config.cameras:
+            x = images[cam]
+            lead[cam] = (x.shape[0], x.shape[1])
+            pixels[cam] = self.preprocess(x.reshape(-1, *x.shape[2:]), self.config.vision.size_for(cam))
+        groups: dict[tuple[int, int], list[str]] = {}
+        for cam, p in pixels.items():
+            groups.setdefault(tuple(p.shape[-2:]), []).append(cam)
+        out: dict[str, torch.Tensor] = {}
+        for cams in groups.values():
+            tokens = self.vision(torch.cat([pixels[c] for c in cams], dim=0))
+            for cam, t in zip(cams, tokens.split([pixels[c].shape[0] for c in cams], dim=0)):
+                out[cam] = t.reshape(*lead[cam], *t.shape[1:])
+        return out
+
+    def condition(self, tokens: Mapping[str, torch.Tensor], lang_emb: torch.Tensor, lang_mask: torch.Tensor,
+                  proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """Global condition of the action head, ``(B, To * (d_model + P))``."""
+        queries, query_mask = self.connector(lang_emb, lang_mask)
+        fused = self.fusion(queries, query_mask, tokens)
+        if self.config.proprio_dim:
+            fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
+        return fused.flatten(1)
+
+    def _language(self, batch: Mapping[str, Any], b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if batch.get("lang_emb") is not None:
+            emb = batch["lang_emb"].to(self.device).float()
+            if emb.ndim != 3 or emb.shape[0] != b or emb.shape[2] != self.text_encoder.hidden_size:
+                raise ValueError(f"lang_emb must have shape ({b}, L, {self.text_encoder.hidden_size}), "
+                                 f"got {tuple(emb.shape)}")
+            check_finite(emb, "lang_emb")
+            mask = batch.get("lang_mask")
+            mask = torch.ones(emb.shape[:2], dtype=torch.bool) if mask is None else mask
+            if tuple(mask.shape) != tuple(emb.shape[:2]):
+                raise ValueError(f"lang_mask must have shape {tuple(emb.shape[:2])}, got {tuple(mask.shape)}")
+            return emb, mask.to(self.device).bool()
+        instructions = batch.get("instruction")
+        if instructions is None or len(instructions) != b:
+            raise ValueError(f"the batch needs 'instruction' (a list of {b} strings) or 'lang_emb'/'lang_mask'")
+        return self.encode_instructions(list(instructions))
+
+    # ------------------------------------------------------------------ training
+    def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Epsilon-prediction diffusion loss of a training batch (docs/contracts.md, "The training batch");
+        padded action steps (``action_is_pad``) are left out. Returns (scalar, {"loss": float})."""
+        cfg = self.config
+        images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
+        b = next(iter(images.values())).shape[0]
+        actions = check_actions(batch.get("actions"), cfg.horizon, cfg.action_dim).to(self.device)
+        if actions.shape[0] != b:
+            raise ValueError(f"actions have batch size {actions.shape[0]}, images {b}")
+        pad = batch.get("action_is_pad")
+        valid = None
+        if pad is not None:
+            if tuple(pad.shape) != (b, cfg.horizon):
+                raise ValueError(f"action_is_pad must have shape ({b}, {cfg.horizon}), got {tuple(pad.shape)}")
+            valid = ~pad.to(self.device).bool()
+        proprio = check_proprio(batch.get("proprio"), cfg.proprio_dim, (b, cfg.n_obs_steps))
+        emb, mask = self._language(batch, b)
+        cond = self.condition(self.encode_images(images), emb, mask, proprio)
+        target = self.normalizer.normalize(actions)
+        loss = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
+        return loss, {"loss": float(loss.detach())}
+
+    # ------------------------------------------------------------------ inference
+    def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
+        chunk = self.diffusion.sample(lambda x, t: self.head(x, t, cond), shape, cond.device, generator)
+        return self.normalizer.unnormalize(chunk)
+
+    def predict_chunk(self, images: Mapping[str, Any], instruction: str | list[str], proprio: Any = None,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """Plan one chunk: images ``{cam: (B, To, H, W, 3)}``, one instruction or B of them, proprio
+        ``(B, To, P)`` -> raw actions ``(B, T, A)`` float32 on the policy's device (no gripper binarising)."""
+        cfg = self.config
+        imgs = check_images(images, cfg.cameras, cfg.n_obs_steps)
+        b = next(iter(imgs.values())).shape[0]
+        sentences = [instruction] * b if isinstance(instruction, str) else list(instruction)
+        if len(sentences) != b:
+            raise ValueError(f"got {len(sentences)} instructions for a batch of {b}")
+        prop = check_proprio(proprio, cfg.proprio_dim, (b, cfg.n_obs_steps))
+        with self._inference():
+            emb, mask = self.encode_instructions(sentences)
+            cond = self.condition(self.encode_images(imgs), emb, mask, prop)
+            return self._sample(cond, generator)
+
+    def new_session(self, seed: int | None = None) -> Session:
+        """A fresh rollout state; ``seed`` makes its sampling reproducible."""
+        gen = None
+        if seed is not None:
+            gen = torch.Generator(device=self.device)
+            gen.manual_seed(seed)
+        return Session(self.config.n_obs_steps, gen)
+
+    def reset(self, session: Session | None = None) -> None:
+        """Clear the history and the action queue of ``session`` (default: the policy's own)."""
+        if session is not None:
+            session.reset()
+        elif self._session is not None:
+            self._session.reset()
+
+    def _encode_frame(self, frame: Frame, session: Session) -> None:
+        if frame.tokens is None:
+            frame.tokens = self.encode_images({c: x[None, None] for c, x in frame.images.items()})
+            session.encoded_frames += 1
+
+    def _plan(self, session: Session) -> None:
+        cfg = self.config
+        for frame in session.frames:
+            self._encode_frame(frame, session)
+        frames = list(session.frames)
+        tokens = {c: torch.cat([f.tokens[c] for f in frames], dim=1) for c in cfg.cameras}
+        prop = torch.stack([f.proprio for f in frames])[None] if cfg.proprio_dim else None
+        emb, mask = self.encode_instructions([session.instruction])
+        chunk = self._sample(self.condition(tokens, emb, mask, prop), session.generator)
+        start = cfg.n_obs_steps - 1
+        actions = chunk[0, start: start + cfg.n_action_steps].float().cpu().numpy()
+        if cfg.gripper_index is not None:
+            g = actions[:, cfg.gripper_index]
+            actions[:, cfg.gripper_index] = np.where(g >= 0, 1.0, -1.0)
+        session.queue.extend(actions)
+        session.plans += 1
+
+    def act(self, obs: Mapping[str, Any], instruction: str, session: Session | None = None) -> np.ndarray:
+        """One control step: ``obs = {"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}`` -> raw action
+        ``(A,)`` float32 numpy, gripper dimension binarised to +-1. Re-plans when the queue is empty or the
+        instruction changed; a frame is encoded once, when it will be part of a planning window."""
+        cfg = self.config
+        if not isinstance(instruction, str) or not instruction:
+            raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
+        if not isinstance(obs, Mapping) or "images" not in obs:
+            raise KeyError("obs must be a dict with an 'images' entry {camera: (H, W, 3) array}")
+        if session is None:
+            if self._session is None:
+                self._session = self.new_session()
+            session = self._session
+        images = check_images(obs["images"], cfg.cameras, None, batched=False)
+        prop = check_proprio(obs.get("proprio"), cfg.proprio_dim, ())
+        frame = Frame({c: images[c].to(self.device) for c in cfg.cameras},
+                      None if prop is None else prop.to(self.device))
+        if instruction != session.instruction:
+            session.queue.clear()
+            session.instruction = instruction
+        session.push(frame)
+        with self._inference():
+            if not session.queue:
+                self._plan(session)
+            elif len(session.queue) <= cfg.n_obs_steps - 1:
+                self._encode_frame(frame, session)  # it falls inside the next planning window
+        return session.queue.popleft().astype(np.float32)
+
+    # ------------------------------------------------------------------ freezing and optimisation
+    def apply_freezing(self, stage: str) -> None:
+        """``"stage1"``: vision frozen but for its last ``num_blocks - freeze_blocks`` blocks; ``"stage2"``,
+        ``"direct"``: vision trainable. The text encoder stays frozen (eval mode) unless
+        ``text.trainable``; connector, fusion and head always train. Frozen modules stay in eval mode."""
+        if stage not in STAGES:
+            raise ValueError(f"unknown training stage {stage!r}; known: {list(STAGES)}")
+        self.requires_grad_(True)
+        frozen: list[nn.Module] = []
+        if not self.config.text.trainable:
+            self.text_encoder.requires_grad_(False)
+            frozen.append(self.text_encoder)
+        n = default_freeze_blocks(self.config.vision, self.vision.num_blocks) if stage == "stage1" else 0
+        self.vision.freeze_leading(n)
+        self._frozen = frozen + self.vision.frozen_modules()
+        self.stage = stage
+        self.train(self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for module in getattr(self, "_frozen", []):
+            module.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def _is_encoder(self, name: str) -> bool:
+        return name.startswith("text_encoder.") or (name.startswith("vision.") and self.config.vision.backbone == "clip")
+
+    def parameter_groups(self, lr: Any = None, encoder_lr: float | None = None, weight_decay: float = 0.0
+                         ) -> list[dict[str, Any]]:
+        """Optimizer groups of the trainable parameters: pretrained encoders (BERT, CLIP ViT) get
+        ``encoder_lr`` (default ``lr``); norms, biases, embeddings and latents get no weight decay.
+        ``lr`` may also be a config object with ``lr``, ``encoder_lr``, ``weight_decay`` attributes."""
+        if lr is not None and not isinstance(lr, (int, float)):
+            cfg = lr
+            lr, encoder_lr = float(cfg.lr), getattr(cfg, "encoder_lr", None)
+            weight_decay = float(getattr(cfg, "weight_decay", 0.0))
+        if lr is None:
+            raise ValueError("parameter_groups needs a learning rate")
+        encoder_lr = lr if encoder_lr is None else encoder_lr
+        buckets: dict[tuple[bool, bool], list[nn.Parameter]] = {}
+        for name, p in self.named_parameters():
+            if p.requires_grad:
+                no_decay = p.ndim < 2 or any(k in name for k in _NO_DECAY)
+                buckets.setdefault((self._is_encoder(name), no_decay), []).append(p)
+        groups = []
+        for (enc, no_decay), params in sorted(buckets.items()):
+            groups.append({"name": f"{'encoder' if enc else 'policy'}_{'no_decay' if no_decay else 'decay'}",
+                           "params": params, "lr": encoder_lr if enc else lr,
+                           "weight_decay": 0.0 if no_decay else weight_decay})
+        return groups
+
+    def parameter_counts(self) -> dict[str, dict[str, int]]:
+        """``{component: {"total": n, "trainable": n}}`` for the current freezing state."""
+        out = {}
+        for comp in COMPONENTS:
+            params = list(getattr(self, comp).parameters())
+            out[comp] = {"total": sum(p.numel() for p in params),
+                         "trainable": sum(p.numel() for p in params if p.requires_grad)}
+        return out
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, folder: str | Path) -> Path:
+        """Write ``config.json``, ``model.safetensors`` (stats included) and ``stats.json`` to ``folder``."""
+        from robobert.policy.checkpoint import save_policy
+
+        return save_policy(self, folder)
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, device: str | torch.device | None = None) -> "RoboBERTPolicy":
+        """Load a folder written by :meth:`save_pretrained`; pickles are refused."""
+        from robobert.policy.checkpoint import load_policy
+
+        return load_policy(cls, folder, device)

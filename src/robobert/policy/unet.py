@@ -1,0 +1,107 @@
+"""ConditionalUnet1D: the CNN diffusion action head, conditioned by FiLM.
+
+A 1-D U-Net over the action chunk's time axis. Every residual block modulates its features with a
+per-channel scale and bias computed from the global condition (diffusion-step embedding ++ fused
+observation). ``forward(sample (B, T, A), timestep (B,), cond (B, C)) -> epsilon (B, T, A)``.
+T must be divisible by ``2 ** (len(down_dims) - 1)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from einops import rearrange
+from torch import nn
+
+
+class StepEmbedding(nn.Module):
+    """Diffusion step ``(B,)`` -> ``(B, dim)``: sinusoidal code followed by a small MLP."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / max(half - 1, 1))
+        ang = t.float()[:, None] * freqs[None]
+        return self.mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))
+
+
+class ConvBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish, length preserved."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out),
+                                 nn.Mish())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class FiLMResidualBlock(nn.Module):
+    """Two conv blocks; between them ``h = scale(cond) * h + bias(cond)``; 1x1 residual when widths differ."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int):
+        super().__init__()
+        self.block1 = ConvBlock(c_in, c_out, kernel, groups)
+        self.block2 = ConvBlock(c_out, c_out, kernel, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x)
+        scale, bias = rearrange(self.film(cond), "b (two c) -> two b c 1", two=2)
+        h = self.block2(scale * h + bias)
+        return h + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Noise predictor over action chunks; see the module docstring for shapes."""
+
+    def __init__(self, action_dim: int, global_cond_dim: int, down_dims: tuple[int, ...] = (256, 512, 1024),
+                 kernel_size: int = 5, n_groups: int = 8, step_embed_dim: int = 256):
+        super().__init__()
+        self.step_embed = StepEmbedding(step_embed_dim)
+        cond_dim = step_embed_dim + global_cond_dim
+        dims = [action_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+        self.down = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(nn.ModuleList([
+                FiLMResidualBlock(c_in, c_out, cond_dim, kernel_size, n_groups),
+                FiLMResidualBlock(c_out, c_out, cond_dim, kernel_size, n_groups),
+                nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+            ]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, cond_dim, kernel_size, n_groups) for _ in range(2)])
+        self.up = nn.ModuleList()
+        for c_in, c_out in reversed(pairs[1:]):  # each up level undoes one down-sampling
+            self.up.append(nn.ModuleList([
+                FiLMResidualBlock(c_out * 2, c_in, cond_dim, kernel_size, n_groups),
+                FiLMResidualBlock(c_in, c_in, cond_dim, kernel_size, n_groups),
+                nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
+            ]))
+        self.final = nn.Sequential(ConvBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+                                   nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if timestep.ndim == 0:
+            timestep = timestep.expand(sample.shape[0])
+        c = torch.cat([self.step_embed(timestep.to(sample.device)), cond], dim=-1)
+        x = rearrange(sample, "b t a -> b a t")
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res2(res1(x, c), c)
+            skips.append(x)
+            x = downsample(x)
+        for block in self.mid:
+            x = block(x, c)
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = upsample(res2(res1(x, c), c))
+        return rearrange(self.final(x), "b a t -> b t a")

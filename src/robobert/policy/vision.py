@@ -1,0 +1,184 @@
+"""Vision encoders producing patch tokens, shared by all cameras, and batched image preprocessing.
+
+Two backbones behind one interface (``forward(pixels (N, 3, H, W)) -> tokens (N, n_tokens, dim)``,
+``dim``, ``num_blocks``, ``freeze_leading(n)``):
+
+- :class:`ClipPatchEncoder`: a ``transformers`` ``CLIPVisionModel``; the patch tokens of its last
+  hidden state (no CLS token, no projection), position embeddings interpolated for any input size.
+- :class:`ConvPatchEncoder`: a small from-scratch CNN for CPU presets; its final feature map's cells
+  are the tokens, with fixed 2-D sine-cosine positions (any input size).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import nn
+
+from robobert.policy.configuration import CLIP_MEAN, CLIP_STD, VisionConfig
+
+
+class ImagePreprocessor(nn.Module):
+    """Camera frames -> normalised pixels: ``(N, H, W, 3)`` uint8 or float in [0, 1] ->
+    ``(N, 3, S, S)`` float32 (resized to S when given, antialiased bilinear), ``(x - mean) / std``."""
+
+    def __init__(self, mean: tuple[float, float, float], std: tuple[float, float, float]):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, frames: torch.Tensor, size: int | None) -> torch.Tensor:
+        x = frames.to(self.mean.device)
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float().clamp(0.0, 1.0)
+        x = rearrange(x, "n h w c -> n c h w")
+        if size is not None and (x.shape[-2] != size or x.shape[-1] != size):
+            antialias = size < max(x.shape[-2:])
+            x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=antialias)
+        return (x - self.mean) / self.std
+
+
+class ClipPatchEncoder(nn.Module):
+    """CLIP ViT patch tokens: ``(N, 3, H, W) -> (N, (H//p)*(W//p), hidden)``.
+
+    Blocks for freezing: the patch/position embeddings and pre-norm go with block 0; the post-norm
+    only acts on the CLS token, which is not used, so it is always frozen.
+    """
+
+    def __init__(self, cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None):
+        super().__init__()
+        from transformers import CLIPVisionConfig, CLIPVisionModel
+
+        if arch is not None:
+            self.model = CLIPVisionModel(CLIPVisionConfig(**arch))
+        elif pretrained:
+            try:
+                self.model = CLIPVisionModel.from_pretrained(cfg.model)
+            except (OSError, ValueError) as e:
+                raise OSError(f"could not load the vision encoder {cfg.model!r} with from_pretrained ({e}); "
+                              f"give a local folder or a reachable hub id") from e
+        elif Path(cfg.model).is_dir():
+            self.model = CLIPVisionModel(CLIPVisionConfig.from_pretrained(cfg.model))
+        else:
+            self.model = CLIPVisionModel(CLIPVisionConfig(**cfg.vit))  # defaults: ViT-B/32 at 224
+        self.dim = int(self.model.config.hidden_size)
+        self.patch_size = int(self.model.config.patch_size)
+
+    @property
+    def core(self) -> nn.Module:
+        """The module holding embeddings, pre-norm, encoder and post-norm (layouts differ across versions)."""
+        return getattr(self.model, "vision_model", self.model)
+
+    @property
+    def num_blocks(self) -> int:
+        return len(self.core.encoder.layers)
+
+    def architecture(self) -> dict:
+        """The ``CLIPVisionConfig`` as a dict, saved beside checkpoints so loading needs no download."""
+        return self.model.config.to_dict()
+
+    def freeze_leading(self, n: int) -> None:
+        """Freeze embeddings + pre-norm and transformer blocks ``0 .. n-1`` (n=0: all trainable)."""
+        n = min(n, self.num_blocks)
+        for p in self.parameters():
+            p.requires_grad_(True)
+        if n > 0:
+            for mod in (self.core.embeddings, self.core.pre_layrnorm, *self.core.encoder.layers[:n]):
+                mod.requires_grad_(False)
+        self.core.post_layernorm.requires_grad_(False)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        mods = [self.core.embeddings, self.core.pre_layrnorm, *self.core.encoder.layers, self.core.post_layernorm]
+        return [m for m in mods if not any(p.requires_grad for p in m.parameters())]
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        h, w = pixels.shape[-2:]
+        if h < self.patch_size or w < self.patch_size:
+            raise ValueError(f"image {h}x{w} is smaller than the ViT patch size {self.patch_size}")
+        out = self.model(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state
+        return out[:, 1:]
+
+
+def sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
+    """Fixed 2-D sine-cosine position codes, ``(h*w, dim)``; half the channels encode rows, half columns."""
+    quarter = dim // 4
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(quarter, device=device) / max(quarter, 1))
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    ang_y = ys.reshape(-1, 1).float() * freqs
+    ang_x = xs.reshape(-1, 1).float() * freqs
+    pe = torch.cat([ang_y.sin(), ang_y.cos(), ang_x.sin(), ang_x.cos()], dim=1)
+    return F.pad(pe, (0, dim - pe.shape[1]))
+
+
+class ConvPatchEncoder(nn.Module):
+    """From-scratch CNN: ``(N, 3, H, W) -> (N, ceil(H/2^k) * ceil(W/2^k), conv_dim)``, k = #blocks."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        blocks = []
+        c_in = 3
+        for i, c_out in enumerate(cfg.conv_channels):
+            k = 5 if i == 0 else 3
+            blocks.append(nn.Sequential(
+                nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2),
+                nn.GroupNorm(min(8, c_out), c_out),
+                nn.GELU(),
+                nn.Conv2d(c_out, c_out, 3, padding=1),
+                nn.GroupNorm(min(8, c_out), c_out),
+                nn.GELU(),
+            ))
+            c_in = c_out
+        self.blocks = nn.ModuleList(blocks)
+        self.out = nn.Conv2d(c_in, cfg.conv_dim, 1)
+        self.dim = cfg.conv_dim
+
+    @property
+    def num_blocks(self) -> int:
+        return len(self.blocks)
+
+    def architecture(self) -> None:
+        return None
+
+    def freeze_leading(self, n: int) -> None:
+        for p in self.parameters():
+            p.requires_grad_(True)
+        for block in self.blocks[: min(n, self.num_blocks)]:
+            block.requires_grad_(False)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        return [b for b in self.blocks if not any(p.requires_grad for p in b.parameters())]
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        x = pixels
+        for block in self.blocks:
+            x = block(x)
+        x = self.out(x)
+        h, w = x.shape[-2:]
+        return rearrange(x, "n c h w -> n (h w) c") + sincos_2d(h, w, self.dim, x.device)
+
+
+def build_vision_encoder(cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None) -> nn.Module:
+    """The configured backbone; ``arch`` (a saved ``CLIPVisionConfig`` dict) builds a ViT with no download."""
+    if cfg.backbone == "clip":
+        return ClipPatchEncoder(cfg, pretrained=pretrained, arch=arch)
+    return ConvPatchEncoder(cfg)
+
+
+def default_normalization(cfg: VisionConfig) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(mean, std) for the backbone: CLIP's statistics for the ViT, 0.5/0.5 for the CNN, unless set."""
+    if cfg.backbone == "clip":
+        base_mean, base_std = CLIP_MEAN, CLIP_STD
+    else:
+        base_mean, base_std = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
+    return tuple(cfg.mean or base_mean), tuple(cfg.std or base_std)
+
+
+def default_freeze_blocks(cfg: VisionConfig, num_blocks: int) -> int:
+    """Leading blocks frozen in stage 1: ``freeze_blocks`` if set, else all but the last block for the
+    (pretrained) ViT, and none for the from-scratch CNN (freezing random weights would teach nothing)."""
+    if cfg.freeze_blocks is not None:
+        return min(cfg.freeze_blocks, num_blocks)
+    return num_blocks - 1 if cfg.backbone == "clip" else 0
