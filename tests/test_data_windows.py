@@ -1,0 +1,155 @@
+"""Training windows, the episode split, language pools and build_datasets on a converted store."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from robobert.data import (DataConfig, DataError, LanguagePool, Store, SyntheticSpec, build_datasets, convert,
+                           make_calvin_dataset, split_by_episode, standard_sentence, window_index)
+from robobert.data.store import StoredAnnotation
+from robobert.data.synthetic import SYNTHETIC_TASKS
+
+SPEC = SyntheticSpec(n_episodes=6, frames_per_episode=30, window=12, stride=10, static_size=20,
+                     gripper_size=10, scenes=("A", "B", "C"))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Store:
+    root = tmp_path_factory.mktemp("w")
+    src = make_calvin_dataset(root / "training", SPEC)
+    return convert(src, root / "store", progress=False)
+
+
+def _ann(start, length, episode=0, task="open_drawer"):
+    return StoredAnnotation(start=start, length=length, task=task, sentence="s", episode=episode, scene=None,
+                            frame_start=start)
+
+
+def test_window_index_pad_and_drop():
+    a = [_ann(10, 12)]
+    pad = window_index(a, n_obs_steps=2, horizon=5, window_end="pad")
+    assert pad[:, 1].tolist() == list(range(11, 22))  # t from s+To-1 to e
+    drop = window_index(a, n_obs_steps=2, horizon=5, window_end="drop")
+    assert drop[:, 1].tolist() == list(range(11, 19))  # t-To+T <= e  ->  t <= 21-5+2
+    assert len(window_index([_ann(0, 3)], 2, 16, "drop")) == 0
+    with pytest.raises(ValueError, match="window_end"):
+        window_index(a, 2, 5, "wrap")
+
+
+def test_sample_follows_the_index_convention(store):
+    cfg = DataConfig(path=str(store.path), n_obs_steps=2, horizon=16, val_fraction=0.0)
+    train, val = build_datasets(cfg)
+    assert val is None
+    rows = {int(t): k for k, (_, t) in enumerate(train.index)}
+    a = train.annotations[0]
+    t = a.start + 3
+    item = train[rows[t]]
+    np.testing.assert_array_equal(item["images"]["rgb_static"].numpy(), store.array("rgb_static")[t - 1:t + 1])
+    np.testing.assert_array_equal(item["images"]["rgb_gripper"].numpy(), store.array("rgb_gripper")[t - 1:t + 1])
+    np.testing.assert_array_equal(item["proprio"].numpy(), store.array("robot_obs")[t - 1:t + 1])
+    n_real = a.end - (t - 1) + 1  # 12-frame window: only 10 actions left from t-1
+    assert n_real == 10
+    np.testing.assert_array_equal(item["actions"][:n_real].numpy(), store.array("actions")[t - 1:t - 1 + n_real])
+    np.testing.assert_array_equal(item["actions"][n_real:].numpy(),
+                                  np.repeat(store.array("actions")[a.end][None], 16 - n_real, 0))
+    assert item["action_is_pad"].tolist() == [False] * n_real + [True] * (16 - n_real)
+    assert item["task"] == a.task and item["instruction"] == standard_sentence(a.task)
+
+
+def test_drop_keeps_only_complete_windows(store):
+    cfg = DataConfig(path=str(store.path), n_obs_steps=2, horizon=8, window_end="drop", val_fraction=0.0)
+    train, _ = build_datasets(cfg)
+    assert len(train) == len(train.annotations) * (12 - 8 + 1)
+    assert not any(bool(train[i]["action_is_pad"].any()) for i in range(len(train)))
+
+
+def test_episode_split_is_disjoint_and_deterministic(store):
+    anns = store.annotations
+    tr, va = split_by_episode(anns, 0.34, seed=3)
+    assert sorted(tr + va) == list(range(len(anns)))
+    assert {anns[i].episode for i in tr}.isdisjoint({anns[i].episode for i in va})
+    assert len({anns[i].episode for i in va}) == 2  # round(0.34 * 6)
+    assert split_by_episode(anns, 0.34, seed=3) == (tr, va)
+    others = {tuple(split_by_episode(anns, 0.34, seed=s)[1]) for s in range(8)}
+    assert len(others) > 1  # the seed matters
+    assert split_by_episode(anns, 0.0, seed=0) == (list(range(len(anns))), [])
+
+
+def test_build_datasets_contract_layout_through_dataloader(store):
+    cfg = DataConfig(path=str(store.path), val_fraction=0.34, seed=1)
+    train, val = build_datasets(cfg, language="natural")
+    assert {a.episode for a in train.annotations}.isdisjoint({a.episode for a in val.annotations})
+    batch = next(iter(DataLoader(train, batch_size=4, shuffle=True, num_workers=2)))
+    assert batch["images"]["rgb_static"].shape == (4, 2, 20, 20, 3)
+    assert batch["images"]["rgb_static"].dtype == torch.uint8
+    assert batch["images"]["rgb_gripper"].shape == (4, 2, 10, 10, 3)
+    assert batch["actions"].shape == (4, 16, 7) and batch["actions"].dtype == torch.float32
+    assert batch["action_is_pad"].shape == (4, 16) and batch["action_is_pad"].dtype == torch.bool
+    assert batch["proprio"].shape == (4, 2, 15)
+    assert isinstance(batch["instruction"], list) and len(batch["instruction"]) == 4
+    assert isinstance(batch["task"], list) and all(t in SYNTHETIC_TASKS for t in batch["task"])
+    for k in ("min", "max", "mean", "std"):
+        np.testing.assert_array_equal(train.action_stats[k], store.action_stats[k])
+
+
+def test_language_pools():
+    anns = [("rotate_red_block_left", "turn the red block left"), ("rotate_red_block_left", "rotate it left"),
+            ("open_drawer", "open the drawer")]
+    std = LanguagePool(anns, "standard")
+    assert std["rotate_red_block_left"] == ("rotate red block left",)
+    nat = LanguagePool(anns, "natural")
+    assert nat["rotate_red_block_left"] == ("rotate it left", "turn the red block left")
+    both = LanguagePool(anns, "natural+standard")
+    assert set(both["rotate_red_block_left"]) == {"rotate it left", "turn the red block left",
+                                                  "rotate red block left"}
+    ex = LanguagePool(anns, "natural", exclude=["rotate it left"])
+    assert ex["rotate_red_block_left"] == ("turn the red block left",)
+    with pytest.raises(ValueError, match="every sentence of task 'open_drawer' is excluded"):
+        LanguagePool(anns, "natural", exclude=["open the drawer"])
+    with pytest.raises(ValueError, match="unknown language mode"):
+        LanguagePool(anns, "fancy")
+    with pytest.raises(KeyError, match="close_drawer"):
+        nat["close_drawer"]
+
+
+def test_natural_pool_comes_from_training_annotations_and_respects_exclusion(store):
+    cfg = DataConfig(path=str(store.path), val_fraction=0.34, seed=1)
+    train, val = build_datasets(cfg, language="natural")
+    train_sentences = {(a.task, a.sentence) for a in train.annotations}
+    for task in train.pool.tasks:
+        assert set(train.pool[task]) == {s for t, s in train_sentences if t == task}
+    banned = sorted(train.pool.sentences())[0]
+    train2, val2 = build_datasets(cfg, language="natural+standard", exclude=[banned])
+    assert banned not in train2.pool.sentences() and (val2 is None or banned not in val2.pool.sentences())
+    seen = {train2[i]["instruction"] for i in range(len(train2))}
+    assert banned not in seen and seen <= train2.pool.sentences()
+    assert any(s == standard_sentence(t) for t in train2.pool.tasks for s in train2.pool[t])
+
+
+def test_scene_filter_at_load_time(store):
+    train, _ = build_datasets(DataConfig(path=str(store.path), scenes=("A", "C"), val_fraction=0.0))
+    assert {a.scene for a in train.annotations} == {"calvin_scene_A", "calvin_scene_C"}
+
+
+def test_clear_errors(store, tmp_path):
+    with pytest.raises(DataError, match="not a converted store"):
+        build_datasets(DataConfig(path=str(tmp_path)))
+    with pytest.raises(DataError, match="store not found"):
+        build_datasets(DataConfig(path=str(tmp_path / "missing")))
+    with pytest.raises(ValueError, match="cameras"):
+        build_datasets(DataConfig(path=str(store.path), cameras=("rgb_static", "depth")))
+    with pytest.raises(DataError, match="no training window fits"):
+        build_datasets(DataConfig(path=str(store.path), horizon=20, window_end="drop", val_fraction=0.0))
+    from robobert.config import ConfigError
+
+    with pytest.raises(ConfigError, match="horizon"):
+        DataConfig(n_obs_steps=4, horizon=2)
+
+
+def test_data_config_round_trips_json(tmp_path):
+    cfg = DataConfig(path="x", scenes=("A", "B"), exclude_sentences=("a b",))
+    cfg.save(tmp_path / "d.json")
+    assert DataConfig.load(tmp_path / "d.json") == cfg
