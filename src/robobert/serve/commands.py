@@ -1,0 +1,74 @@
+"""``robobert serve CHECKPOINT``: the policy server verb (and the robot options of ``convert``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve", help="serve a trained policy to robots over a websocket (msgpack + numpy)",
+        description="Load CHECKPOINT once and serve action chunks to robots: one session per connection "
+                    "(observation history, action queue, instruction). Binds to 127.0.0.1 unless --host says "
+                    "otherwise. Clients: robobert.client.PolicyClient / ChunkedController.")
+    p.add_argument("checkpoint", help="policy folder written by training (config.json + model.safetensors)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (0: any free port, printed at start)")
+    p.add_argument("--token", default=None, help="shared secret robots must send in their hello (default: none)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--control-period", type=float, default=1 / 30, help="seconds between two robot actions")
+    p.add_argument("--chunk", choices=["n_action_steps", "horizon"], default="n_action_steps",
+                   help="actions per reply: the policy's Ta (default) or all T-To+1 planned ones")
+    p.add_argument("--max-batch", type=int, default=8, help="robots' requests run together in one forward pass")
+    p.add_argument("--max-sessions", type=int, default=64, help="robots connected at once")
+    p.add_argument("--max-message-mb", type=float, default=16.0, help="largest accepted request (MiB)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sampler's noise")
+    p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
+    p.set_defaults(func=_serve)
+
+    # the robot-dataset options of the data area's `convert` verb live with the robot sources
+    try:
+        from robobert.data.robot_sources import extend_convert_verb
+    except ImportError:
+        return
+    extend_convert_verb(subparsers)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    import os
+
+    from robobert.config import ConfigError
+    from robobert.serve.config import ServeConfig
+    from robobert.serve.server import serve_forever
+
+    token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
+    try:
+        cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device,
+                          control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
+                          max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
+                          seed=args.seed, binarize_gripper=not args.raw_gripper)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from robobert.policy import RoboBERTPolicy
+
+    try:
+        policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
+        return 1
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    def ready(server) -> None:
+        print(f"serving {args.checkpoint} on ws://{cfg.host}:{server.port} "
+              f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'})", flush=True)
+
+    try:
+        asyncio.run(serve_forever(policy, cfg, ready=ready))
+    except OSError as e:
+        print(f"error: cannot listen on {cfg.host}:{cfg.port}: {e}", file=sys.stderr)
+        return 1
+    return 0
