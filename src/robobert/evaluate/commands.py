@@ -1,0 +1,95 @@
+"""``robobert eval``: CALVIN's long-horizon evaluation from the command line (a thin layer over
+:func:`robobert.evaluate.runner.evaluate`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from robobert.evaluate.rollout import EP_LEN
+from robobert.evaluate.sequences import NUM_CHAINS
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="long-horizon evaluation (CALVIN's protocol) on the play table or the real calvin_env",
+        description=(
+            "Evaluate a checkpoint on the first N of CALVIN's fixed chains of 5 subtasks: the policy is "
+            "reset before every subtask, gets the task's evaluation sentence, has at most 360 steps, and "
+            "the chain stops at its first failure. Re-running the same command resumes: finished chains "
+            "are kept in OUT/chains.jsonl."
+        ),
+    )
+    p.add_argument("checkpoint", nargs="?", help="checkpoint folder (config.json + model.safetensors)")
+    p.add_argument("--env", choices=("playtable", "calvin"), default="playtable")
+    p.add_argument("--scene", default="D", help="play-table scene A..D (default: the unseen D)")
+    p.add_argument("--chains", type=int, default=NUM_CHAINS, help="evaluate the first N fixed chains (default 1000)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--video", type=int, default=0, metavar="N", help="record videos of the first N chains")
+    p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
+    p.add_argument("--max-steps", type=int, default=EP_LEN, help="step limit per subtask (default 360)")
+    p.add_argument(
+        "--policy",
+        choices=("checkpoint", "expert", "noop"),
+        default="checkpoint",
+        help="what to evaluate: the checkpoint, the play table's scripted experts, or a do-nothing policy",
+    )
+    p.add_argument("--calvin-dataset", help="--env calvin: a CALVIN split folder (e.g. task_D_D/validation)")
+    p.add_argument("--out", help="output folder (default: CHECKPOINT/eval-ENV-SCENE, or runs/eval-POLICY-ENV-SCENE)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def default_out(args: argparse.Namespace) -> Path:
+    where = f"{args.env}-{args.scene}" if args.env == "playtable" else "calvin"
+    if args.policy == "checkpoint":
+        return Path(args.checkpoint) / f"eval-{where}"
+    return Path("runs") / f"eval-{args.policy}-{where}"
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from robobert.config import ConfigError
+    from robobert.evaluate.report import markdown_table
+    from robobert.evaluate.runner import EvalConfig, evaluate
+
+    if args.policy == "checkpoint":
+        if not args.checkpoint:
+            print("robobert eval: give a CHECKPOINT folder (or --policy expert|noop)", file=sys.stderr)
+            return 2
+        if not Path(args.checkpoint).is_dir():
+            print(f"robobert eval: checkpoint folder not found: {args.checkpoint}", file=sys.stderr)
+            return 2
+    try:
+        cfg = EvalConfig(
+            env=args.env,
+            scene=args.scene,
+            chains=args.chains,
+            workers=args.workers,
+            max_steps=args.max_steps,
+            video=args.video,
+            video_format=args.video_format,
+            policy=args.policy,
+            checkpoint=str(Path(args.checkpoint).resolve()) if args.checkpoint and args.policy == "checkpoint" else None,
+            calvin_dataset=args.calvin_dataset,
+            seed=args.seed,
+            device=args.device,
+            torch_threads=args.threads,
+        )
+    except ConfigError as e:
+        print(f"robobert eval: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else default_out(args)
+    try:
+        summary = evaluate(cfg, out, progress=not args.no_progress)
+    except (ConfigError, FileNotFoundError, ImportError) as e:
+        print(f"robobert eval: {e}", file=sys.stderr)
+        return 1
+    print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
+    print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
+    return 0

@@ -1,0 +1,143 @@
+"""What the long-horizon loop evaluates: anything with ``reset()`` and ``act(obs, instruction)``.
+
+Three adapters:
+
+- :class:`CheckpointPolicy` wraps a trained :class:`robobert.policy.RoboBERTPolicy`, mapping the
+  environment's observation (CALVIN's ``{"rgb_obs": {...}, "robot_obs": ...}``) to the policy's
+  (``{"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}``) following the policy's own config;
+- :class:`ExpertPolicy` runs the play table's privileged scripted experts (it maps the evaluation
+  sentence back to its task): an upper bound that checks the protocol end to end;
+- :class:`NoopPolicy` does nothing (zero motion, gripper open): a lower bound that must score 0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class EvalPolicy(Protocol):
+    """``reset()`` before every subtask; ``act(obs, instruction) -> (A,) float`` each step."""
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray: ...
+
+
+class NoopPolicy:
+    """Zero relative motion with the gripper open (+1): the do-nothing baseline."""
+
+    def __init__(self, action_dim: int = 7) -> None:
+        if action_dim < 1:
+            raise ValueError(f"action_dim must be positive, got {action_dim}")
+        self.action_dim = action_dim
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
+        action = np.zeros(self.action_dim, dtype=np.float32)
+        action[-1] = 1.0
+        return action
+
+
+def env_obs_to_policy_obs(
+    obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio_dim: int | None
+) -> dict[str, Any]:
+    """CALVIN's observation -> the policy's: ``{"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}``.
+
+    Raises KeyError naming the missing camera, ValueError when ``robot_obs`` is shorter than ``proprio_dim``.
+    """
+    rgb = obs.get("rgb_obs")
+    if not isinstance(rgb, Mapping):
+        raise KeyError("the environment's observation has no 'rgb_obs' dict of camera images")
+    images = {}
+    for cam in cameras:
+        if cam not in rgb:
+            raise KeyError(f"the policy expects camera {cam!r}; the environment offers {sorted(rgb)}")
+        images[cam] = np.asarray(rgb[cam])
+    out: dict[str, Any] = {"images": images}
+    if proprio_dim:
+        robot_obs = np.asarray(obs.get("robot_obs"), dtype=np.float32).reshape(-1)
+        if robot_obs.size < proprio_dim:
+            raise ValueError(f"the policy expects {proprio_dim} proprio values, robot_obs has {robot_obs.size}")
+        out["proprio"] = robot_obs[:proprio_dim]
+    return out
+
+
+class CheckpointPolicy:
+    """A :class:`robobert.policy.RoboBERTPolicy` behind the :class:`EvalPolicy` protocol.
+
+    Args:
+        policy: a loaded RoboBERTPolicy (``RoboBERTPolicy.from_pretrained(folder)``).
+        device: torch device the policy runs on.
+    """
+
+    def __init__(self, policy: Any, device: str = "cpu") -> None:
+        import torch
+
+        self.policy = policy.to(device) if hasattr(policy, "to") else policy
+        if hasattr(self.policy, "eval"):
+            self.policy.eval()
+        cfg = policy.config
+        self.cameras = tuple(cfg.cameras)
+        self.proprio_dim = getattr(cfg, "proprio_dim", None) or None
+        self._torch = torch
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, device: str = "cpu") -> "CheckpointPolicy":
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
+        from robobert.policy import RoboBERTPolicy
+
+        return cls(RoboBERTPolicy.from_pretrained(folder, device=device), device=device)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
+        with self._torch.inference_mode():
+            action = self.policy.act(env_obs_to_policy_obs(obs, self.cameras, self.proprio_dim), instruction)
+        action = np.asarray(action, dtype=np.float32).reshape(-1)
+        if not np.all(np.isfinite(action)):
+            raise FloatingPointError(f"the policy returned a non-finite action {action} for {instruction!r}")
+        return action
+
+
+class ExpertPolicy:
+    """The play table's scripted experts as a privileged "policy" (upper bound of the protocol).
+
+    The sentence given to :meth:`act` is mapped back to its task through ``sentence_to_task``; the
+    expert then reads the simulator's true state to plan, which no learned policy may do.
+
+    Args:
+        env: the :class:`robobert.evaluate.envs.PlayTableEvalEnv` being evaluated.
+        sentence_to_task: evaluation sentence -> task name.
+    """
+
+    def __init__(self, env: Any, sentence_to_task: Mapping[str, str]) -> None:
+        from robobert.sim.experts import ScriptedExpert
+
+        self.env = env
+        self.sentence_to_task = dict(sentence_to_task)
+        self._make = ScriptedExpert
+        self._expert: Any = None
+        self._task: str | None = None
+
+    def reset(self) -> None:
+        self._expert = None
+        self._task = None
+
+    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
+        task = self.sentence_to_task.get(instruction)
+        if task is None:
+            raise KeyError(f"the expert knows no task for the sentence {instruction!r}")
+        if self._expert is None or task != self._task:
+            self._expert = self._make(self.env.env, task)
+            self._task = task
+        return np.asarray(self._expert.act(obs), dtype=np.float32)

@@ -1,0 +1,342 @@
+"""The evaluation run: the first N fixed chains over K worker processes, resumable, with a report.
+
+Every finished chain is appended as one JSON line to ``OUT/chains.jsonl`` the moment it finishes;
+a re-run with the same output folder reads it back and never re-runs a finished chain, so an
+interrupted evaluation (Ctrl-C, a killed job) resumes where it stopped, and ``--chains`` can grow
+from one run to the next. The settings that change results (environment, scene, step limit,
+policy, seeds) are stored in ``OUT/eval_config.json`` and must match on resume. Each chain seeds
+torch and NumPy with ``seed + chain index``, so its result does not depend on which worker ran it.
+At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
+selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
+``OUT/videos/``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import queue
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import numpy as np
+
+from robobert.config import Config, ConfigError, require
+from robobert.evaluate.envs import EvalEnv
+from robobert.evaluate.policies import EvalPolicy
+from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
+from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
+
+RESULTS_FILE = "chains.jsonl"
+CONFIG_FILE = "eval_config.json"
+# settings that change what a chain's result means; the others (chains, workers, video) may change on resume
+RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset")
+
+
+@dataclass
+class EvalConfig(Config):
+    """Settings of one long-horizon evaluation.
+
+    env: "playtable" (built-in PyBullet table) or "calvin" (the real calvin_env, installed separately).
+    scene: play-table scene "A".."D" (CALVIN evaluates on the unseen "D").
+    chains: how many chains of the fixed list to evaluate (its first ``chains``).
+    total_chains: size of the fixed list (CALVIN: 1000, split evenly over the 192 initial states).
+    workers: parallel worker processes (each builds its own environment and policy).
+    max_steps: step limit per subtask (CALVIN's EP_LEN, 360).
+    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4".
+    policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
+    seed: base seed; chain i samples its diffusion noise from ``seed + i``.
+    torch_threads: intra-op threads per worker process.
+    """
+
+    env: Literal["playtable", "calvin"] = "playtable"
+    scene: str = "D"
+    chains: int = NUM_CHAINS
+    total_chains: int = NUM_CHAINS
+    workers: int = 1
+    max_steps: int = EP_LEN
+    video: int = 0
+    video_format: Literal["gif", "mp4"] = "gif"
+    policy: Literal["checkpoint", "expert", "noop"] = "checkpoint"
+    checkpoint: str | None = None
+    calvin_dataset: str | None = None
+    seed: int = 0
+    device: str = "cpu"
+    torch_threads: int = 1
+
+    def validate(self) -> None:
+        require(self.total_chains >= 1, f"total_chains must be positive, got {self.total_chains}")
+        require(1 <= self.chains <= self.total_chains, f"chains must be in 1..{self.total_chains}, got {self.chains}")
+        require(self.workers >= 1, f"workers must be at least 1, got {self.workers}")
+        require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
+        require(self.video >= 0, f"video must be >= 0, got {self.video}")
+        require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
+        if self.env == "playtable":
+            require(self.scene in ("A", "B", "C", "D"), f"play-table scene must be one of A, B, C, D; got {self.scene!r}")
+        if self.policy == "checkpoint":
+            require(bool(self.checkpoint), "policy 'checkpoint' needs the checkpoint folder")
+        if self.policy == "expert":
+            require(self.env == "playtable", "the scripted experts exist only for the built-in play table")
+        if self.env == "calvin":
+            require(bool(self.calvin_dataset), "--env calvin needs --calvin-dataset (a CALVIN split folder)")
+
+
+EnvFactory = Callable[[EvalConfig], EvalEnv]
+PolicyFactory = Callable[[EvalConfig, EvalEnv], EvalPolicy]
+
+
+def build_env(cfg: EvalConfig) -> EvalEnv:
+    """The environment ``cfg.env`` names."""
+    if cfg.env == "playtable":
+        from robobert.evaluate.envs import PlayTableEvalEnv
+
+        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed)
+    from robobert.evaluate.calvin import CalvinEvalEnv
+
+    return CalvinEvalEnv(cfg.calvin_dataset or "")
+
+
+def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
+    """The policy ``cfg.policy`` names, for the environment ``env``."""
+    from robobert.evaluate import policies
+
+    if cfg.policy == "noop":
+        return policies.NoopPolicy()
+    if cfg.policy == "expert":
+        return policies.ExpertPolicy.for_env(env)
+    return policies.CheckpointPolicy.from_pretrained(cfg.checkpoint or "", device=cfg.device)
+
+
+def chains_for(cfg: EvalConfig) -> list[EvalChain]:
+    """The chains the run evaluates: the first ``cfg.chains`` of the fixed list (CALVIN's own with ``--env calvin``
+    when calvin_models is installed)."""
+    if cfg.env == "calvin":
+        from robobert.evaluate.calvin import calvin_chains
+
+        return calvin_chains(cfg.total_chains)[: cfg.chains]
+    return first_chains(cfg.chains, cfg.total_chains)
+
+
+def load_finished(path: Path) -> dict[int, ChainResult]:
+    """Finished chains stored in a ``chains.jsonl``; a torn last line (interrupted write) is dropped."""
+    if not path.is_file():
+        return {}
+    lines = path.read_text().splitlines()
+    done: dict[int, ChainResult] = {}
+    kept = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            result = ChainResult.from_dict(json.loads(line))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            if n == len(lines):  # the write of the last chain was cut: run it again
+                break
+            raise ValueError(f"{path}, line {n}: not a chain result ({e}); remove the line or the file") from e
+        done[result.index] = result
+        kept.append(line)
+    if len(kept) != sum(1 for line in lines if line.strip()):
+        path.write_text("".join(k + "\n" for k in kept))
+    return done
+
+
+def _check_resume(out: Path, cfg: EvalConfig) -> None:
+    path = out / CONFIG_FILE
+    if path.is_file():
+        old = json.loads(path.read_text())
+        diff = {k: (old.get(k), getattr(cfg, k)) for k in RESULT_KEYS if old.get(k) != getattr(cfg, k)}
+        if diff:
+            raise ConfigError(
+                f"{out} holds an evaluation with other settings {diff} (stored, now); "
+                "use another output folder or the same settings to resume"
+            )
+    cfg.save(path)
+
+
+def _seed_everything(seed: int) -> None:
+    np.random.seed(seed % (2**32))
+    try:
+        import torch
+
+        torch.manual_seed(seed)
+    except ImportError:  # pragma: no cover - torch is a core dependency
+        pass
+
+
+def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalConfig, out: Path) -> ChainResult:
+    """One chain with the run's seeding and, for the first ``cfg.video`` chains, a rollout video."""
+    _seed_everything(cfg.seed + chain.index)
+    recorder = None
+    if chain.index < cfg.video:
+        from robobert.evaluate.video import VideoRecorder
+
+        recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}")
+    try:
+        result = run_chain(env, policy, chain, cfg.max_steps, frame_sink=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    return result
+
+
+def _worker_main(cfg_dict, env_factory, policy_factory, out, tasks, results) -> None:  # pragma: no cover - subprocess
+    cfg = EvalConfig.from_dict(cfg_dict)
+    try:
+        import torch
+
+        torch.set_num_threads(cfg.torch_threads)
+        env = env_factory(cfg)
+        policy = policy_factory(cfg, env)
+        while True:
+            item = tasks.get()
+            if item is None:
+                break
+            chain = EvalChain.from_dict(item)
+            results.put(("ok", evaluate_one(env, policy, chain, cfg, Path(out)).to_dict()))
+        env.close()
+    except KeyboardInterrupt:
+        pass
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+
+
+def _append(path: Path, result: ChainResult) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(result.to_dict()) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _progress(total: int, initial: int, show: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc="chains", unit="chain", disable=not show, dynamic_ncols=True)
+
+
+def _postfix(bar, results: dict[int, ChainResult]) -> None:
+    if results:
+        lengths = [r.successes for r in results.values()]
+        bar.set_postfix_str(f"avg len {sum(lengths) / len(lengths):.2f}")
+
+
+def evaluate(
+    cfg: EvalConfig,
+    out_dir: str | Path,
+    env_factory: EnvFactory = build_env,
+    policy_factory: PolicyFactory = build_policy,
+    chains: list[EvalChain] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) an evaluation and write its report; returns the summary.
+
+    Args:
+        cfg: the run's settings.
+        out_dir: output folder (also the resume store).
+        env_factory, policy_factory: build an environment / policy inside each worker; with
+            ``cfg.workers > 1`` they must be picklable (module-level functions).
+        chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
+    """
+    if cfg.env == "calvin" and env_factory is build_env:
+        from robobert.evaluate.calvin import require_calvin_env
+
+        require_calvin_env()  # fail here, with the install hint, rather than inside a worker
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_resume(out, cfg)
+    selected = chains if chains is not None else chains_for(cfg)
+    store = out / RESULTS_FILE
+    finished = load_finished(store)
+    by_index = {c.index: c for c in selected}
+    for idx, res in finished.items():
+        if idx in by_index and tuple(res.tasks) != tuple(by_index[idx].tasks):
+            raise ValueError(
+                f"{store}: chain {idx} was stored with tasks {res.tasks}, the fixed list now has "
+                f"{by_index[idx].tasks}; the stored results belong to another chain list"
+            )
+    done = {i: r for i, r in finished.items() if i in by_index}
+    todo = [c for c in selected if c.index not in done]
+    t0 = time.perf_counter()
+    bar = _progress(len(selected), len(done), progress)
+    _postfix(bar, done)
+    try:
+        if todo and cfg.workers == 1:
+            _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+        elif todo:
+            _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+    finally:
+        bar.close()
+    meta = {
+        "config": cfg.to_dict(),
+        "protocol": {
+            "chain_length": 5,
+            "max_steps_per_subtask": cfg.max_steps,
+            "policy_reset": "before every subtask",
+            "chains": f"first {len(selected)} of {cfg.total_chains} fixed chains",
+        },
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "wall_seconds_this_run": round(time.perf_counter() - t0, 2),
+        "chains_run_this_run": len(todo),
+    }
+    return write_report(out, done.values(), meta, title=f"{cfg.env} {cfg.scene} ({cfg.policy})")
+
+
+def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
+    env = env_factory(cfg)
+    try:
+        policy = policy_factory(cfg, env)
+        for chain in todo:
+            result = evaluate_one(env, policy, chain, cfg, out)
+            _append(store, result)
+            done[result.index] = result
+            bar.update(1)
+            _postfix(bar, done)
+    finally:
+        env.close()
+
+
+def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
+    ctx = mp.get_context("spawn")
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for chain in todo:
+        tasks.put(chain.to_dict())
+    n = min(cfg.workers, len(todo))
+    for _ in range(n):
+        tasks.put(None)
+    procs = [
+        ctx.Process(
+            target=_worker_main,
+            args=(cfg.to_dict(), env_factory, policy_factory, str(out), tasks, results),
+            daemon=True,
+        )
+        for _ in range(n)
+    ]
+    for p in procs:
+        p.start()
+    remaining = len(todo)
+    try:
+        while remaining:
+            try:
+                kind, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError(f"all evaluation workers exited with {remaining} chains left") from None
+                continue
+            if kind == "error":
+                raise RuntimeError(f"an evaluation worker failed:\n{payload}")
+            result = ChainResult.from_dict(payload)
+            _append(store, result)
+            done[result.index] = result
+            remaining -= 1
+            bar.update(1)
+            _postfix(bar, done)
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
