@@ -1,0 +1,51 @@
+"""The two cameras of the play table, rendered with PyBullet's CPU TinyRenderer.
+
+``rgb_static``: fixed, in front of the table looking back at the robot (default 200x200).
+``rgb_gripper``: rides on the hand, looking along the fingers (default 84x84, fov 75 deg).
+Images are ``(H, W, 3) uint8``; depth maps ``(H, W) float32`` in metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STATIC_EYE = (0.0, 0.98, 1.05)
+STATIC_TARGET = (0.0, 0.38, 0.0)
+STATIC_FOV = 52.0
+GRIPPER_FOV = 75.0
+NEAR, FAR = 0.02, 3.0
+
+
+def _render(p, client: int, width: int, height: int, view, proj, depth: bool):
+    out = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+                           flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+    rgb = np.asarray(out[2], dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+    if not depth:
+        return rgb, None
+    buf = np.asarray(out[3], dtype=np.float32).reshape(height, width)
+    return rgb, (FAR * NEAR / (FAR - (FAR - NEAR) * buf)).astype(np.float32)
+
+
+class Cameras:
+    """Renders both cameras; sizes are (height, width)."""
+
+    def __init__(self, p, client: int, static_size: tuple[int, int], gripper_size: tuple[int, int]):
+        self.p, self.client = p, client
+        self.static_size, self.gripper_size = static_size, gripper_size
+        h, w = static_size
+        self._static_view = p.computeViewMatrix(STATIC_EYE, STATIC_TARGET, (0, 0, 1))
+        self._static_proj = p.computeProjectionMatrixFOV(STATIC_FOV, w / h, NEAR, FAR)
+        gh, gw = gripper_size
+        self._gripper_proj = p.computeProjectionMatrixFOV(GRIPPER_FOV, gw / gh, 0.01, 2.0)
+
+    def static(self, depth: bool = False):
+        h, w = self.static_size
+        return _render(self.p, self.client, w, h, self._static_view, self._static_proj, depth)
+
+    def gripper(self, hand_pos: np.ndarray, hand_rot: np.ndarray, depth: bool = False):
+        """Wrist view from the hand pose: position (3,), rotation matrix (3, 3) (z along the fingers, y the opening direction)."""
+        forward, up = hand_rot[:, 2], hand_rot[:, 0]
+        eye = hand_pos + 0.05 * up + 0.02 * forward
+        view = self.p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist())
+        h, w = self.gripper_size
+        return _render(self.p, self.client, w, h, view, self._gripper_proj, depth)

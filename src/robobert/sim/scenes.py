@@ -1,0 +1,143 @@
+"""The four scene variants A-D of the play table.
+
+All variants share the same kinds of fixture (a drawer, a sliding door on a shelf, a button with
+an LED, a switch with a lightbulb, three blocks); they differ in table colour and texture, in
+where the fixtures stand (B and D mirror the layout: the drawer moves to the robot's left and the
+button/switch to its right) and in the block sizes, so that "train on A, B, C, test on D" asks a
+policy to generalise to an unseen arrangement.
+
+World frame: metres; the table top is the plane ``z = 0``; the robot base stands at the origin and
+faces ``+y``; ``+x`` is the robot's right (CALVIN's "right"), ``-x`` its left.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+BLOCKS = ("red_block", "blue_block", "pink_block")
+BLOCK_RGBA = {
+    "red_block": (0.85, 0.12, 0.10, 1.0),
+    "blue_block": (0.10, 0.25, 0.85, 1.0),
+    "pink_block": (0.95, 0.45, 0.70, 1.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+    """Geometry and appearance of one scene variant (positions are (x, y) on the table top, metres)."""
+
+    name: str
+    table_rgb: tuple[float, float, float]
+    table_texture: str  # "wood" | "checker" | "stripes" | "speckle"
+    fixture_rgb: tuple[float, float, float]
+    slider_x: float  # x of the shelf centre; the shelf stands at the back (y = SLIDER_Y)
+    drawer_xy: tuple[float, float]  # centre of the closed drawer tray
+    button_xy: tuple[float, float]
+    led_xy: tuple[float, float]
+    switch_xy: tuple[float, float]
+    lightbulb_xy: tuple[float, float]
+    block_size: dict[str, float]  # edge length of each cube
+    table_slots: tuple[tuple[float, float], ...]  # where blocks on the table may stand
+
+    def __post_init__(self) -> None:
+        if self.table_texture not in ("wood", "checker", "stripes", "speckle"):
+            raise ValueError(f"scene {self.name}: unknown table texture {self.table_texture!r}")
+        if set(self.block_size) != set(BLOCKS):
+            raise ValueError(f"scene {self.name}: block sizes must be given for {BLOCKS}")
+        if len(self.table_slots) < len(BLOCKS):
+            raise ValueError(f"scene {self.name}: needs at least {len(BLOCKS)} table slots")
+
+
+# Shared fixture geometry (metres).
+SLIDER_Y = 0.62  # y of the shelf centre
+SHELF_LENGTH = 0.50
+SHELF_DEPTH = 0.16
+SHELF_TOP = 0.08
+DOOR_WIDTH = 0.25
+SLIDER_RANGE = 0.25  # door travel; 0 = door covers the right half, SLIDER_RANGE = the left half
+DRAWER_RANGE = 0.22  # tray travel towards the robot
+DRAWER_OPEN = 0.20  # joint value of an open drawer in a symbolic state
+SWITCH_RANGE = 0.08
+BUTTON_TRAVEL = 0.012
+
+_SLOTS = ((-0.15, 0.32), (-0.02, 0.42), (0.09, 0.31), (-0.14, 0.47), (0.07, 0.45))
+
+
+def _mirror(xy: tuple[float, float]) -> tuple[float, float]:
+    return (-xy[0], xy[1])
+
+
+SCENES: dict[str, SceneSpec] = {
+    "A": SceneSpec(
+        name="A",
+        table_rgb=(0.62, 0.45, 0.30),
+        table_texture="wood",
+        fixture_rgb=(0.85, 0.82, 0.75),
+        slider_x=0.0,
+        drawer_xy=(0.37, 0.40),
+        button_xy=(-0.40, 0.28),
+        led_xy=(-0.40, 0.37),
+        switch_xy=(-0.38, 0.50),
+        lightbulb_xy=(-0.46, 0.64),
+        block_size={"red_block": 0.050, "blue_block": 0.050, "pink_block": 0.050},
+        table_slots=_SLOTS,
+    ),
+    "B": SceneSpec(
+        name="B",
+        table_rgb=(0.55, 0.55, 0.58),
+        table_texture="checker",
+        fixture_rgb=(0.35, 0.40, 0.50),
+        slider_x=0.03,
+        drawer_xy=(-0.38, 0.41),
+        button_xy=(0.40, 0.29),
+        led_xy=(0.40, 0.38),
+        switch_xy=(0.38, 0.51),
+        lightbulb_xy=(0.47, 0.64),
+        block_size={"red_block": 0.048, "blue_block": 0.052, "pink_block": 0.050},
+        table_slots=tuple(_mirror(s) for s in _SLOTS),
+    ),
+    "C": SceneSpec(
+        name="C",
+        table_rgb=(0.40, 0.50, 0.62),
+        table_texture="stripes",
+        fixture_rgb=(0.90, 0.90, 0.92),
+        slider_x=-0.03,
+        drawer_xy=(0.38, 0.42),
+        button_xy=(-0.38, 0.50),
+        led_xy=(-0.47, 0.50),
+        switch_xy=(-0.40, 0.29),
+        lightbulb_xy=(-0.47, 0.64),
+        block_size={"red_block": 0.054, "blue_block": 0.047, "pink_block": 0.050},
+        table_slots=_SLOTS,
+    ),
+    "D": SceneSpec(
+        name="D",
+        table_rgb=(0.72, 0.68, 0.55),
+        table_texture="speckle",
+        fixture_rgb=(0.55, 0.35, 0.25),
+        slider_x=-0.02,
+        drawer_xy=(-0.37, 0.40),
+        button_xy=(0.38, 0.50),
+        led_xy=(0.47, 0.50),
+        switch_xy=(0.40, 0.29),
+        lightbulb_xy=(0.46, 0.64),
+        block_size={"red_block": 0.052, "blue_block": 0.050, "pink_block": 0.046},
+        table_slots=tuple(_mirror(s) for s in _SLOTS),
+    ),
+}
+
+
+def get_scene(name: str) -> SceneSpec:
+    """The :class:`SceneSpec` of variant ``name`` ("A".."D"), or a ValueError naming the known ones."""
+    key = name.upper().removeprefix("CALVIN_SCENE_").removeprefix("SCENE_")
+    if key not in SCENES:
+        raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(SCENES)}")
+    return SCENES[key]
+
+
+def parse_scenes(text: str) -> list[str]:
+    """``"A,B,C"`` -> ``["A", "B", "C"]`` (validated)."""
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise ValueError("no scene given")
+    return [get_scene(n).name for n in names]
