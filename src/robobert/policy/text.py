@@ -124,12 +124,12 @@ class InstructionEncoder(nn.Module):
             raise ValueError(f"instructions must be a non-empty list of strings, got {sentences!r}")
         if not (self.cfg.cache and self.frozen):
             return self._encode(sentences)
-        missing = sorted({s for s in sentences if s not in self._cache})
-        if missing:
+        # Each new sentence is encoded on its own (no padding), so its cached features do not depend on
+        # which other sentences happened to share its first batch: results are reproducible bit for bit.
+        for s in dict.fromkeys(s for s in sentences if s not in self._cache):
             with torch.no_grad():
-                emb, mask = self._encode(missing)
-            for i, s in enumerate(missing):
-                self._cache[s] = emb[i, : int(mask[i].sum())].clone()
+                emb, _ = self._encode([s])
+            self._cache[s] = emb[0].clone()
         feats = [self._cache[s] for s in sentences]
         length = max(f.shape[0] for f in feats)
         emb = feats[0].new_zeros(len(feats), length, self.hidden_size)

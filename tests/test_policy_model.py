@@ -1,0 +1,228 @@
+"""Shapes, masking and caching of the policy's components (tiny models, synthetic inputs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from robobert.policy import RoboBERTPolicy
+from robobert.policy.configuration import FusionConfig, TextConfig, UnetConfig
+from robobert.policy.fusion import FusionDecoder
+from robobert.policy.normalize import Normalizer
+from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
+from robobert.policy.unet import ConditionalUnet1D
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def bert(tmp_path_factory):
+    return make_tiny_bert(tmp_path_factory.mktemp("bert"))
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    return make_tiny_clip(tmp_path_factory.mktemp("clip"))
+
+
+def _images(cameras, b, to, sizes, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {c: torch.randint(0, 256, (b, to, sizes[c], sizes[c], 3), dtype=torch.uint8, generator=g) for c in cameras}
+
+
+def _stats(a):
+    return {"min": -np.ones(a), "max": np.ones(a), "mean": np.zeros(a), "std": np.ones(a)}
+
+
+@pytest.mark.parametrize("cameras,action_dim,proprio_dim,vision", [
+    (("rgb_static", "rgb_gripper"), 7, 0, "conv"),
+    (("rgb_static",), 4, 15, "conv"),
+    (("front", "wrist", "side"), 10, 3, "clip"),
+])
+def test_shapes_for_camera_sets_and_action_dims(bert, clip, cameras, action_dim, proprio_dim, vision):
+    cfg = micro_config(cameras=cameras, action_dim=action_dim, proprio_dim=proprio_dim, text_encoder_path=bert,
+                       vision=vision, vision_path=clip, image_size=None)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(action_dim))
+    sizes = {c: s for c, s in zip(cameras, (40, 24, 32))}
+    b = 3
+    batch = {"images": _images(cameras, b, cfg.n_obs_steps, sizes), "actions": torch.rand(b, cfg.horizon, action_dim),
+             "action_is_pad": torch.zeros(b, cfg.horizon, dtype=torch.bool), "instruction": ["open the drawer"] * b}
+    if proprio_dim:
+        batch["proprio"] = torch.randn(b, cfg.n_obs_steps, proprio_dim)
+    loss, logs = policy.loss(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss) and logs["loss"] == pytest.approx(loss.item())
+    loss.backward()
+    tokens = policy.encode_images(batch["images"])
+    for c in cameras:
+        assert tokens[c].shape[:2] == (b, cfg.n_obs_steps) and tokens[c].shape[-1] == policy.vision.dim
+    chunk = policy.predict_chunk(batch["images"], "push the button", proprio=batch.get("proprio"))
+    assert chunk.shape == (b, cfg.horizon, action_dim)
+    obs = {"images": {c: batch["images"][c][0, 0].numpy() for c in cameras}}
+    if proprio_dim:
+        obs["proprio"] = np.zeros(proprio_dim, np.float32)
+    action = policy.act(obs, "push the button")
+    assert action.shape == (action_dim,) and action.dtype == np.float32
+    assert action[-1] in (-1.0, 1.0)
+
+
+def test_vit_tokens_follow_input_resolution(clip):
+    """Patch tokens only (no CLS), position embeddings interpolated for sizes other than the ViT's."""
+    from robobert.policy.configuration import VisionConfig
+    from robobert.policy.vision import ClipPatchEncoder
+
+    enc = ClipPatchEncoder(VisionConfig(backbone="clip", model=str(clip)))
+    for h, w in ((32, 32), (64, 48), (16, 16)):
+        out = enc(torch.randn(2, 3, h, w))
+        assert out.shape == (2, (h // 8) * (w // 8), enc.dim)
+
+
+def test_resize_to_configured_size(bert):
+    cfg = micro_config(cameras=("rgb_static", "rgb_gripper"), text_encoder_path=bert, image_size=32, vision="conv")
+    policy = RoboBERTPolicy(cfg)
+    tokens = policy.encode_images(_images(cfg.cameras, 2, 2, {"rgb_static": 200, "rgb_gripper": 84}))
+    # conv: two stride-2 blocks, 32 -> 8 per side, for both cameras whatever their native size
+    assert tokens["rgb_static"].shape[2] == tokens["rgb_gripper"].shape[2] == 64
+
+
+@pytest.mark.parametrize("connector", [True, False])
+def test_padding_does_not_change_the_condition(bert, connector):
+    """Extra padding tokens (even with garbage features) leave the fused condition unchanged."""
+    base = micro_config(text_encoder_path=bert, cameras=("rgb_static",))
+    cfg = base.replace(text=TextConfig(**{**base.text.to_dict(), "connector": connector}))
+    policy = RoboBERTPolicy(cfg).eval()
+    images = _images(cfg.cameras, 2, 2, {"rgb_static": 32})
+    tokens = policy.encode_images(images)
+    emb, mask = policy.encode_instructions(["open the drawer", "push the red block into the drawer"])
+    assert mask.dtype == torch.bool and not mask[0].all() and mask[1].all()
+    with torch.no_grad():
+        ref = policy.condition(tokens, emb, mask)
+        alone_emb, alone_mask = policy.encode_instructions(["open the drawer"])
+        alone = policy.condition({c: t[:1] for c, t in tokens.items()}, alone_emb, alone_mask)
+        extra = 5
+        garbage = torch.randn(2, extra, emb.shape[-1]) * 100
+        padded = policy.condition(tokens, torch.cat([emb, garbage], 1),
+                                  torch.cat([mask, torch.zeros(2, extra, dtype=torch.bool)], 1))
+        emb_g = emb.clone()
+        emb_g[~mask] = 1e3  # garbage in the existing padding slots
+        in_place = policy.condition(tokens, emb_g, mask)
+    torch.testing.assert_close(padded, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(in_place, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(alone, ref[:1], atol=1e-4, rtol=1e-4)
+    # and the mask matters: unmasking the garbage changes the result
+    with torch.no_grad():
+        leak = policy.condition(tokens, emb_g, torch.ones_like(mask))
+    assert not torch.allclose(leak, ref, atol=1e-3)
+
+
+def test_fusion_maxpool_over_valid_queries_only():
+    fusion = FusionDecoder(FusionConfig(d_model=16, layers=1, heads=2, ff_dim=32, dropout=0.0), 8, ("a", "b"), 2).eval()
+    q = torch.randn(2, 5, 16)
+    mask = torch.tensor([[True, True, False, False, False], [True] * 5])
+    tokens = {"a": torch.randn(2, 2, 4, 8), "b": torch.randn(2, 2, 3, 8)}
+    out = fusion(q, mask, tokens)
+    assert out.shape == (2, 2, 16)
+    out2 = fusion(torch.cat([q[:1, :2], torch.randn(1, 9, 16)], 1), torch.tensor([[True, True] + [False] * 9]),
+                  {k: v[:1] for k, v in tokens.items()})
+    torch.testing.assert_close(out2, out[:1], atol=1e-5, rtol=1e-5)
+    # each frame is fused on its own: changing frame 1's images leaves frame 0's vector alone
+    tokens2 = {k: v.clone() for k, v in tokens.items()}
+    tokens2["a"][:, 1] += 1.0
+    out3 = fusion(q, mask, tokens2)
+    torch.testing.assert_close(out3[:, 0], out[:, 0])
+    assert not torch.allclose(out3[:, 1], out[:, 1])
+    # cameras are told apart by their embeddings (attention alone is blind to key order): swapping the
+    # tokens of two cameras changes the result
+    a, b = torch.randn(2, 2, 3, 8), torch.randn(2, 2, 3, 8)
+    assert not torch.allclose(fusion(q, mask, {"a": a, "b": b}), fusion(q, mask, {"a": b, "b": a}), atol=1e-4)
+
+
+def test_text_cache_matches_uncached_and_is_reused(bert):
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=bert))
+    enc = policy.text_encoder
+    assert enc.frozen
+    sentences = ["open the drawer", "turn on the led light", "open the drawer"]
+    emb, mask = policy.encode_instructions(sentences)
+    assert len(enc._cache) == 2
+    direct, dmask = enc._encode(sentences)
+    torch.testing.assert_close(mask, dmask)
+    torch.testing.assert_close(emb[mask], direct[dmask], atol=1e-5, rtol=1e-5)
+    assert (emb[~mask] == 0).all()
+    cached = enc._cache["open the drawer"]
+    policy.encode_instructions(["open the drawer"])
+    assert enc._cache["open the drawer"] is cached
+    assert emb.shape[1] <= policy.config.text.max_length
+
+
+def test_max_length_truncates(bert):
+    cfg = micro_config(text_encoder_path=bert)
+    cfg = cfg.replace(text=TextConfig(**{**cfg.text.to_dict(), "max_length": 5}))
+    policy = RoboBERTPolicy(cfg)
+    emb, mask = policy.encode_instructions(["open the drawer and push the button and turn on the led"])
+    assert emb.shape[1] == 5 and mask.all()
+
+
+def test_trainable_text_encoder_gets_gradients_and_no_cache(bert):
+    cfg = micro_config(text_encoder_path=bert)
+    cfg = cfg.replace(text=TextConfig(**{**cfg.text.to_dict(), "trainable": True}))
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(7))
+    emb, _ = policy.encode_instructions(["open the drawer"])
+    assert emb.requires_grad and not policy.text_encoder._cache
+    batch = {"images": _images(cfg.cameras, 2, 2, {"rgb_static": 32, "rgb_gripper": 32}),
+             "actions": torch.rand(2, cfg.horizon, 7), "instruction": ["open the drawer", "push the button"]}
+    policy.loss(batch)[0].backward()
+    grads = [p.grad for p in policy.text_encoder.parameters() if p.grad is not None]
+    assert grads and any(g.abs().sum() > 0 for g in grads)
+
+
+def test_lang_emb_from_batch_is_used(bert):
+    """loss() uses batch["lang_emb"]/["lang_mask"] (robotic mixup) instead of re-encoding instructions."""
+    cfg = micro_config(text_encoder_path=bert)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(7))
+    batch = {"images": _images(cfg.cameras, 2, 2, {"rgb_static": 32, "rgb_gripper": 32}),
+             "actions": torch.rand(2, cfg.horizon, 7), "instruction": ["open the drawer", "push the button"]}
+    batch["lang_emb"], batch["lang_mask"] = policy.encode_instructions(batch["instruction"])
+    torch.manual_seed(0)
+    a = policy.loss(batch)[0]
+    torch.manual_seed(0)
+    b = policy.loss({k: v for k, v in batch.items() if k not in ("lang_emb", "lang_mask")})[0]
+    torch.manual_seed(0)
+    c = policy.loss({**batch, "lang_emb": batch["lang_emb"] * 0 + 3.0})[0]
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_unet_shapes_and_step_conditioning():
+    net = ConditionalUnet1D(5, 12, down_dims=(16, 32, 64), kernel_size=5, n_groups=8, step_embed_dim=16)
+    x, cond = torch.randn(3, 16, 5), torch.randn(3, 12)
+    out = net(x, torch.tensor([0, 5, 9]), cond)
+    assert out.shape == (3, 16, 5)
+    assert not torch.allclose(net(x, torch.tensor([1, 1, 1]), cond), net(x, torch.tensor([50, 50, 50]), cond))
+    assert not torch.allclose(net(x, torch.tensor([1, 1, 1]), cond), net(x, torch.tensor([1, 1, 1]), cond + 1))
+
+
+def test_horizon_must_divide_downsampling():
+    from robobert.config import ConfigError
+
+    with pytest.raises(ConfigError, match="divisible"):
+        micro_config(horizon=10, unet=UnetConfig(down_dims=(16, 32, 64), kernel_size=3, n_groups=4))
+
+
+def test_normalizer_limits_round_trip_and_constant_dims():
+    norm = Normalizer(3, 0, "limits")
+    with pytest.raises(RuntimeError, match="set_action_stats"):
+        norm.normalize(torch.zeros(1, 3))
+    norm.set_stats({"min": np.array([-2.0, 0.0, 1.0]), "max": np.array([2.0, 10.0, 1.0])})
+    x = torch.tensor([[-2.0, 0.0, 1.0], [2.0, 10.0, 1.0], [0.0, 5.0, 1.0]])
+    n = norm.normalize(x)
+    torch.testing.assert_close(n, torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(norm.unnormalize(n), x)
+    with pytest.raises(ValueError, match="max < min"):
+        norm.set_stats({"min": np.zeros(3), "max": -np.ones(3)})
+    with pytest.raises(ValueError, match="NaN"):
+        norm.set_stats({"min": np.array([0, np.nan, 0]), "max": np.ones(3)})
+    none = Normalizer(3, 0, "none")
+    torch.testing.assert_close(none.unnormalize(none.normalize(x * 7)), x * 7)
