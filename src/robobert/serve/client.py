@@ -77,8 +77,9 @@ class PolicyClient:
     def connect(self) -> "PolicyClient":
         from websockets.sync.client import connect
 
+        # entered as a context manager (closed by close()), as websockets >= 17.1 asks of connect()
         self._ws = connect(self.url, max_size=self._max, compression=None, open_timeout=self.timeout,
-                           close_timeout=5)
+                           close_timeout=5).__enter__()
         msg: dict[str, Any] = {"type": "hello", "protocol": P.PROTOCOL_VERSION}
         if self.token is not None:
             msg["token"] = self.token

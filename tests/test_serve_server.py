@@ -1,0 +1,224 @@
+"""The policy server in-process: chunks equal the policy's own prediction, bad requests get error
+replies while the server keeps serving, the act queue, batching across robots, latency-aware client."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from robobert.client import ChunkedController, PolicyClient, ServerError
+from robobert.serve import protocol as P
+from robobert.serve.config import ServeConfig
+from robobert.serve.engine import InferenceEngine, _Job, binarize_gripper
+from robobert.serve.server import BackgroundServer
+
+torch.set_num_threads(1)
+
+
+def make_checkpoint(folder: Path) -> Path:
+    """A micro RoboBERT policy (random weights, a tiny BERT) with action statistics, saved to ``folder``."""
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import make_tiny_bert, micro_config
+
+    bert = make_tiny_bert(folder.parent / f"{folder.name}_bert")
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=bert))
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7), "mean": np.zeros(7), "std": np.ones(7)})
+    policy.save_pretrained(folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    from robobert.policy import RoboBERTPolicy
+
+    return RoboBERTPolicy.from_pretrained(make_checkpoint(tmp_path_factory.mktemp("serve") / "ckpt"))
+
+
+def frame(rng, size=(40, 40), wrist=(24, 24)):
+    return {"rgb_static": rng.integers(0, 255, (*size, 3), dtype=np.uint8),
+            "rgb_gripper": rng.integers(0, 255, (*wrist, 3), dtype=np.uint8)}
+
+
+def test_chunk_is_the_policys_receding_horizon_with_timestamps(policy):
+    rng = np.random.default_rng(0)
+    f = frame(rng)
+    cfg = ServeConfig(port=0, seed=123, control_period=0.05)
+    with BackgroundServer(policy, cfg) as srv, PolicyClient(srv.url, instruction="open the drawer") as client:
+        assert client.spec["cameras"] == ["rgb_static", "rgb_gripper"] and client.info["chunk_length"] == 4
+        chunk = client.infer(f, timestamps=10.0)
+    window = {c: torch.from_numpy(np.stack([f[c], f[c]]))[None] for c in f}  # start padded with the first frame
+    ref = policy.predict_chunk(window, "open the drawer", generator=torch.Generator().manual_seed(123))
+    To, Ta = policy.config.n_obs_steps, policy.config.n_action_steps
+    expected = binarize_gripper(ref[0, To - 1:To - 1 + Ta].numpy(), -1)
+    np.testing.assert_allclose(chunk.actions, expected, atol=1e-5)
+    assert set(np.unique(chunk.actions[:, -1])) <= {-1.0, 1.0}
+    np.testing.assert_allclose(chunk.timestamps, 10.0 + 0.05 * np.arange(Ta))
+    assert chunk.obs_timestamp == 10.0
+
+
+def test_bad_requests_get_error_replies_and_the_server_keeps_serving(policy):
+    rng = np.random.default_rng(1)
+    good = frame(rng)
+    cfg = ServeConfig(port=0, token="s3cret", max_message_bytes=64 * 1024, transport_limit_factor=4)
+    with BackgroundServer(policy, cfg) as srv:
+        with pytest.raises(ServerError) as e:
+            PolicyClient(srv.url).connect()  # no token
+        assert e.value.code == P.UNAUTHORIZED
+        with pytest.raises(ServerError) as e:
+            PolicyClient(srv.url, token="guess").connect()
+        assert e.value.code == P.UNAUTHORIZED
+        with PolicyClient(srv.url, token="s3cret", instruction="open the drawer") as c:
+            cases = [
+                (b"\x00garbage\xff" * 10, P.BAD_MESSAGE, ""),
+                ("text frame", P.BAD_MESSAGE, "binary"),
+                (P.encode({"type": "infer", "observation": {"images": {**good, "rgb_static": good["rgb_static"][:, :, :2]}}}),
+                 P.BAD_REQUEST, "channel-last"),
+                (P.encode({"type": "infer", "observation": {"images": {**good, "rgb_static": good["rgb_static"].astype(np.float32)}}}),
+                 P.BAD_REQUEST, "uint8"),
+                (P.encode({"type": "infer", "observation": {"images": {"rgb_static": good["rgb_static"]}}}),
+                 P.BAD_REQUEST, "missing camera"),
+                (P.encode({"type": "infer", "observation": {"images": good}, "sudo": True}), P.BAD_REQUEST, "unknown field"),
+                (P.encode({"type": "infer", "observation": {"images": good, "proprio": np.zeros(3, np.float32)}}),
+                 P.BAD_REQUEST, "no proprioception"),
+                (P.encode({"type": "infer", "observation": {"images": {**good, "rgb_static": np.zeros((150, 150, 3), np.uint8)}}}),
+                 P.TOO_LARGE, "over the limit"),
+            ]
+            for payload, code, text in cases:
+                with pytest.raises(ServerError) as e:
+                    c.send_raw(payload)
+                assert e.value.code == code and text in e.value.message, (code, e.value)
+                assert c.infer(good).actions.shape == (4, 7)  # the same connection still works
+            assert srv.server.errors_sent >= len(cases) + 2
+        # a frame over the transport limit closes that connection only
+        with PolicyClient(srv.url, token="s3cret") as c:
+            with pytest.raises(Exception):
+                c.send_raw(b"\x00" * (5 * 64 * 1024))
+        with PolicyClient(srv.url, token="s3cret", instruction="open the drawer") as c:
+            assert c.infer(good).actions.shape == (4, 7)
+            assert c.ping() > 0
+
+
+def test_requests_before_hello_and_without_instruction_are_refused(policy):
+    from websockets.sync.client import connect
+
+    good = frame(np.random.default_rng(2))
+    with BackgroundServer(policy, ServeConfig(port=0)) as srv:
+        with connect(srv.url) as ws:
+            ws.send(P.encode({"type": "infer", "observation": {"images": good}}))
+            reply = P.decode(ws.recv(timeout=30))
+            assert reply["type"] == "error" and reply["code"] == P.UNAUTHORIZED
+        with PolicyClient(srv.url) as c:
+            with pytest.raises(ServerError, match="no instruction"):
+                c.infer(good)
+            assert c.infer(good, instruction="close the drawer").actions.shape == (4, 7)
+
+
+def test_act_serves_the_server_side_queue_and_replans_on_new_instruction(policy):
+    rng = np.random.default_rng(3)
+    with BackgroundServer(policy, ServeConfig(port=0)) as srv, PolicyClient(srv.url, instruction="open the drawer") as c:
+        replans = []
+        for i in range(6):
+            r = c.request({"type": "act", "observation": c.observation(frame(rng), timestamps=float(i))})
+            replans.append(r["replanned"])
+            assert r["action"].shape == (7,) and r["action"][-1] in (-1.0, 1.0)
+        assert replans == [True, False, False, False, True, False]  # Ta = 4
+        r = c.request({"type": "act", "instruction": "turn on the led",
+                       "observation": c.observation(frame(rng), timestamps=6.0)})
+        assert r["replanned"] and r["instruction"] == "turn on the led"
+        c.reset()
+        assert srv.server.sessions[c.info["session"]].history.maxlen == 2
+        assert not srv.server.sessions[c.info["session"]].history
+
+
+def test_engine_batches_different_robots_in_order(policy):
+    rng = np.random.default_rng(4)
+    windows = [{c: np.stack([v, v]) for c, v in frame(rng).items()} for _ in range(3)]
+    sentences = ["open the drawer", "turn on the led", "push the red block left"]
+    engine = InferenceEngine(policy, ServeConfig(seed=7))
+    jobs = [_Job(w, None, s, None) for w, s in zip(windows, sentences)]
+    got = engine._run(jobs)
+    batch = {c: torch.from_numpy(np.stack([w[c] for w in windows])) for c in windows[0]}
+    ref = policy.predict_chunk(batch, sentences, generator=torch.Generator().manual_seed(7))[:, 1:5].numpy()
+    for g, r in zip(got, binarize_gripper(ref, -1)):
+        np.testing.assert_allclose(g, r, atol=1e-5)
+
+
+def test_concurrent_robots_share_forward_passes(policy):
+    cfg = ServeConfig(port=0, max_batch=4, batch_wait_s=0.05)
+    with BackgroundServer(policy, cfg) as srv:
+        errors, shapes = [], []
+
+        def robot(i: int) -> None:
+            rng = np.random.default_rng(10 + i)
+            try:
+                with PolicyClient(srv.url, instruction="open the drawer") as c:
+                    for k in range(3):
+                        shapes.append(c.infer(frame(rng), timestamps=float(k)).actions.shape)
+            except Exception as e:  # reported below
+                errors.append(e)
+
+        threads = [threading.Thread(target=robot, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert not errors and shapes == [(4, 7)] * 12
+        assert srv.server.engine.requests_run == 12
+        assert srv.server.engine.batches_run < 12  # some requests ran together
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_controller_drops_passed_actions_and_requests_ahead(policy):
+    rng = np.random.default_rng(5)
+    clock = FakeClock()
+    with BackgroundServer(policy, ServeConfig(port=0, control_period=0.1)) as srv, \
+            PolicyClient(srv.url, instruction="open the drawer") as c:
+        ctl = ChunkedController(c, clock=clock, asynchronous=True, margin_s=0.0)
+        ctl.observe(frame(rng), t=0.0)
+        first = ctl.action(0.0)  # nothing queued: blocks for the first chunk (actions due at 0, .1, .2, .3)
+        assert first.shape == (7,) and ctl.stats["blocked"] == 1 and ctl.stats["chunks"] == 1
+        ctl._wait()  # an early refill may already have been sent (the round trip is known now)
+        ctl.reset("open the drawer")
+        ctl.observe(frame(rng), t=1.0)
+        ctl.asynchronous = False
+        ctl.action(1.0)  # due 1.0 -> queue holds 1.1, 1.2, 1.3
+        dropped = ctl.stats["dropped"]
+        ctl.action(1.24)  # 1.1 has passed (dropped); 1.2 is the action nearest to 1.24
+        assert ctl.stats["dropped"] == dropped + 1
+        assert len(ctl._queue) == 1 and abs(ctl._queue[0][0] - 1.3) < 1e-9
+        ctl.observe(frame(rng), t=1.56)
+        ctl.action(1.56)  # 1.3 has passed too: the queue is dry, a new chunk is planned from the frame at 1.56
+        assert ctl.stats["dropped"] == dropped + 2 and ctl.stats["chunks"] == 3
+        assert abs(ctl._queue[0][0] - 1.66) < 1e-9
+        # asynchronous: with the queue about to run dry, the next chunk is requested in the background
+        ctl.asynchronous = True
+        ctl.reset("open the drawer")
+        ctl.observe(frame(rng), t=2.0)
+        ctl.action(2.0)  # blocking first chunk: 2.0 .. 2.3
+        blocked = ctl.stats["blocked"]
+        ctl.observe(frame(rng), t=2.1)
+        ctl.action(2.1)  # 0.2 s left: more than a round trip + a period, no request yet
+        assert ctl._inflight is None and ctl.stats["chunks"] == 4
+        ctl.observe(frame(rng), t=2.2)
+        ctl.action(2.2)  # 0.1 s left: the next chunk is requested in the background
+        assert ctl._inflight is not None or ctl.stats["chunks"] == 5
+        ctl._wait()
+        assert ctl.stats["chunks"] == 5
+        # the refill, planned from the frame at 2.2, replaced what was left (2.3) from 2.2 on
+        np.testing.assert_allclose([t for t, _ in ctl._queue], [2.2, 2.3, 2.4, 2.5])
+        ctl.observe(frame(rng), t=2.3)
+        ctl.action(2.3)
+        assert ctl.stats["blocked"] == blocked  # never starved between chunks
+        ctl.close()
