@@ -1,0 +1,113 @@
+"""``robobert train`` as users run it: the CLI in-process, and real subprocesses killed and resumed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from robobert.cli import main
+from robobert.policy import RoboBERTPolicy
+from robobert.train import load_run_config, train
+from robobert.train.testing import micro_run_config, micro_setup
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    return micro_setup(tmp_path_factory.mktemp("train_cli_data"))
+
+
+def test_cli_two_stage_tiny_preset(setup, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["train", "--preset", "tiny", "--data", str(setup.store), "--out", str(out), "--recipe", "two-stage",
+               "--steps-stage1", "2", "--steps-stage2", "2", "--batch-size", "2", "--warmup", "1",
+               "--no-tensorboard", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    assert "policy:" in capsys.readouterr().out
+    cfg = load_run_config(out)
+    assert cfg.policy.name == "tiny" and cfg.stage1.train.steps == 2 and cfg.stage2.language == "natural"
+    policy = RoboBERTPolicy.from_pretrained(out / "policy")
+    assert policy.config.name == "tiny"
+    assert json.loads((out / "stage2" / "DONE.json").read_text())["steps"] == 2
+
+
+def test_cli_names_bad_input(setup, tmp_path, capsys):
+    assert main(["train", "--out", str(tmp_path / "r1")]) == 1
+    assert "--data" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "r2"), "--resume"]) == 1
+    assert "nothing to resume" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "r3"), "--data", str(tmp_path / "missing"), "--quiet"]) == 1
+    assert "missing" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "r4"), "--recipe", "stage2", "--data", str(setup.store)]) == 1
+    assert "init_from" in capsys.readouterr().err
+
+
+def _cli(args, **kw):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
+    return subprocess.Popen([sys.executable, "-m", "robobert.cli", "train", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def _wait_for_checkpoint(latest, proc, min_step, timeout=120.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if latest.is_file():
+            try:
+                if json.loads(latest.read_text())["step"] >= min_step:
+                    return
+            except (json.JSONDecodeError, KeyError):
+                pass
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended before a checkpoint: {proc.stdout.read()}")
+        time.sleep(0.01)
+    raise AssertionError("no checkpoint appeared")
+
+
+def test_killed_and_interrupted_run_resumes_to_exactly_the_uninterrupted_parameters(setup, tmp_path):
+    steps = 40
+    reference = micro_run_config(setup, tmp_path / "reference", recipe="stage1", steps=steps, checkpoint_every=3)
+    train(reference, progress=False)
+
+    cfg = reference.replace(out=str(tmp_path / "run"))
+    cfg.save(tmp_path / "config.json")
+    run = tmp_path / "run"
+    latest = run / "stage1" / "checkpoints" / "latest.json"
+    proc = _cli(["--config", str(tmp_path / "config.json"), "--out", str(run), "--quiet"])
+    _wait_for_checkpoint(latest, proc, 3)
+    proc.send_signal(signal.SIGKILL)                                   # no chance to clean up
+    proc.wait(timeout=60)
+    assert not (run / "stage1" / "DONE.json").exists(), "the run finished before it was killed"
+    killed_at = json.loads(latest.read_text())["step"]
+
+    proc = _cli(["--out", str(run), "--resume", "--quiet"])
+    _wait_for_checkpoint(latest, proc, killed_at + 3)
+    proc.send_signal(signal.SIGINT)                                    # Ctrl-C: checkpoint, then exit
+    output, _ = proc.communicate(timeout=120)
+    if proc.returncode == 130:
+        assert "--resume" in output
+        stopped = json.loads(latest.read_text())["step"]
+        assert killed_at < stopped < steps
+    else:
+        assert proc.returncode == 0, output                          # it had just finished
+
+    proc = _cli(["--out", str(run), "--resume", "--quiet"])
+    output, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, output
+    a = tmp_path / "reference" / "stage1" / "checkpoints" / f"step_{steps:07d}" / "state"
+    b = run / "stage1" / "checkpoints" / f"step_{steps:07d}" / "state"
+    for name in ("model.safetensors", "ema.safetensors", "optimizer.safetensors"):
+        ta, tb = load_file(str(a / name)), load_file(str(b / name))
+        assert ta.keys() == tb.keys()
+        for k in ta:
+            assert torch.equal(ta[k], tb[k]), (name, k)
+    rows = (run / "stage1" / "metrics.csv").read_text().strip().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows if r.split(",")[1]] == list(range(1, steps + 1))
