@@ -17,9 +17,12 @@ Observations follow CALVIN: ``{"rgb_obs": {"rgb_static": (200, 200, 3) uint8, "r
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
+
+from robobert.evaluate.symbolic import SymbolicModel, playtable_model
 
 Obs = dict[str, Any]
 Info = dict[str, Any]
@@ -46,6 +49,14 @@ class EvalEnv(Protocol):
     def close(self) -> None: ...
 
 
+@functools.lru_cache(maxsize=1)
+def playtable_protocol() -> SymbolicModel:
+    """The symbolic protocol of the built-in table: CALVIN's restricted to the tasks it supports."""
+    from robobert.sim.tasks import TASKS
+
+    return playtable_model(tuple(TASKS))
+
+
 class PlayTableEvalEnv:
     """The built-in PyBullet play table (``robobert.sim``) behind the :class:`EvalEnv` protocol.
 
@@ -70,9 +81,8 @@ class PlayTableEvalEnv:
         return tuple(self._tasks.TASKS)
 
     def reset_to(self, initial_state: Mapping[str, Any], seed: int) -> Obs:
-        self.env.reset()
-        self.env.set_symbolic_state(dict(initial_state), seed)
-        self._obs = self.env.get_obs() if hasattr(self.env, "get_obs") else self.env.step_observation()
+        """Build the scene of ``initial_state`` (robot neutral, blocks shuffled with ``seed``)."""
+        self._obs = self.env.set_symbolic_state(dict(initial_state), seed)
         return self._obs
 
     def get_obs(self) -> Obs:

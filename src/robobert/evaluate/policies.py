@@ -113,31 +113,50 @@ class ExpertPolicy:
     """The play table's scripted experts as a privileged "policy" (upper bound of the protocol).
 
     The sentence given to :meth:`act` is mapped back to its task through ``sentence_to_task``; the
-    expert then reads the simulator's true state to plan, which no learned policy may do.
+    expert then reads the simulator's true state to plan, which no learned policy may do. A task the
+    expert finds infeasible from the current state gets idle actions (and fails by the step limit).
 
     Args:
-        env: the :class:`robobert.evaluate.envs.PlayTableEvalEnv` being evaluated.
+        sim_env: the :class:`robobert.sim.PlayTableEnv` being evaluated.
         sentence_to_task: evaluation sentence -> task name.
     """
 
-    def __init__(self, env: Any, sentence_to_task: Mapping[str, str]) -> None:
+    def __init__(self, sim_env: Any, sentence_to_task: Mapping[str, str], seed: int = 0) -> None:
         from robobert.sim.experts import ScriptedExpert
 
-        self.env = env
+        self.sim_env = sim_env
         self.sentence_to_task = dict(sentence_to_task)
-        self._make = ScriptedExpert
-        self._expert: Any = None
+        self._expert = ScriptedExpert(sim_env, noise=0.0, seed=seed)
         self._task: str | None = None
+        self._idle = False
+        self.infeasible: list[str] = []
+
+    @classmethod
+    def for_env(cls, env: Any, seed: int = 0) -> "ExpertPolicy":
+        """Experts for a :class:`robobert.evaluate.envs.PlayTableEvalEnv`."""
+        sim_env = getattr(env, "env", None)
+        if sim_env is None or not hasattr(env, "tasks"):
+            raise TypeError("the scripted experts need the built-in play table (PlayTableEvalEnv)")
+        return cls(sim_env, {env.eval_sentence(t): t for t in env.tasks}, seed)
 
     def reset(self) -> None:
-        self._expert = None
         self._task = None
+        self._idle = False
 
     def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
+        from robobert.sim.experts import TaskNotFeasible
+
         task = self.sentence_to_task.get(instruction)
         if task is None:
             raise KeyError(f"the expert knows no task for the sentence {instruction!r}")
-        if self._expert is None or task != self._task:
-            self._expert = self._make(self.env.env, task)
+        if task != self._task:
             self._task = task
+            try:
+                self._expert.start(task)
+                self._idle = False
+            except TaskNotFeasible:
+                self.infeasible.append(task)
+                self._idle = True
+        if self._idle:  # hold still, gripper as it is
+            return np.array([0, 0, 0, 0, 0, 0, float(self.sim_env.gripper_action)], dtype=np.float32)
         return np.asarray(self._expert.act(obs), dtype=np.float32)

@@ -29,6 +29,7 @@ import numpy as np
 from robobert.config import Config, ConfigError, require
 from robobert.evaluate.envs import EvalEnv
 from robobert.evaluate.policies import EvalPolicy
+from robobert.evaluate.report import write_report
 from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
 
@@ -119,7 +120,9 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
         from robobert.evaluate.calvin import calvin_chains
 
         return calvin_chains(cfg.total_chains)[: cfg.chains]
-    return first_chains(cfg.chains, cfg.total_chains)
+    from robobert.evaluate.envs import playtable_protocol
+
+    return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
 
 def load_finished(path: Path) -> dict[int, ChainResult]:

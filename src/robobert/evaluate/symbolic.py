@@ -223,3 +223,34 @@ def calvin_model() -> SymbolicModel:
 
 
 CALVIN = calvin_model()
+
+LOCATIONS = ("table", "slider_left", "slider_right", "drawer", "grasped", "stacked_top", "stacked_bottom")
+
+
+def playtable_model(supported: tuple[str, ...] | list[str]) -> SymbolicModel:
+    """CALVIN's protocol on the built-in play table: the same states, order, categories and sampling,
+    restricted to the tasks the table supports, with the table's physics for ``place_in_slider``.
+
+    CALVIN's tables say a block placed in the slider while the door is on the right ends on the
+    *right* half, which the door covers; on the play table the block goes where it can go, on the
+    uncovered half (door right -> ``slider_left``), and that half must be free.
+    """
+    unknown = sorted(set(supported) - set(CALVIN_TASK_ORDER))
+    if unknown:
+        raise ValueError(f"not CALVIN tasks: {unknown}")
+    order = tuple(t for t in CALVIN_TASK_ORDER if t in set(supported))
+    alts = {t: a for t, a in _calvin_alternatives().items() if t in order}
+    if "place_in_slider" in alts:
+        alts["place_in_slider"] = []
+        for block in BLOCKS:
+            for door, free in (("right", "slider_left"), ("left", "slider_right")):
+                others = {o: tuple(v for v in LOCATIONS if v != free) for o in BLOCKS if o != block}
+                alts["place_in_slider"].append(
+                    ({block: "grasped", "slider": door, **others, "grasped": 1}, {block: free, "grasped": 0})
+                )
+    return SymbolicModel(
+        task_order=order,
+        categories={t: calvin_task_category(t) for t in order},
+        alternatives=alts,
+        initial_states=tuple(calvin_initial_states()),
+    )
