@@ -1,0 +1,140 @@
+"""The long-horizon evaluation on the real built-in play table (PyBullet), the CLI, the calvin guard."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from robobert._optional import MissingDependency
+from robobert.evaluate import EvalConfig, evaluate
+from robobert.evaluate.envs import PlayTableEvalEnv, playtable_protocol
+from robobert.evaluate.policies import CheckpointPolicy, env_obs_to_policy_obs
+from robobert.evaluate.runner import RESULTS_FILE
+from robobert.evaluate.sequences import first_chains
+
+torch.set_num_threads(1)
+
+
+def test_playtable_protocol_chains_are_feasible():
+    from robobert.sim.tasks import TASKS, task_precondition
+
+    model = playtable_protocol()
+    assert set(model.task_order) == set(TASKS) and "push_into_drawer" not in model.task_order
+    chains = first_chains(200, model=model)
+    for chain in chains:
+        state = dict(chain.initial_state)
+        for task in chain.tasks:
+            assert task_precondition(task, dict(state, stacked=int("stacked_top" in state.values()))), (chain, task)
+            state = model.apply(state, task)
+    # the table's physics: a block placed in the slider lands on the uncovered half
+    held = dict(led=0, lightbulb=0, slider="right", drawer="closed", red_block="grasped", blue_block="table",
+                pink_block="slider_right", grasped=1)
+    assert model.apply(held, "place_in_slider")["red_block"] == "slider_left"
+    assert model.next_states(dict(held, pink_block="slider_left"), "place_in_slider") == []
+
+
+def test_scripted_experts_reach_average_length_near_5(tmp_path):
+    cfg = EvalConfig(policy="expert", chains=3, scene="D")
+    summary = evaluate(cfg, tmp_path, progress=False)
+    assert summary["num_chains"] == 3
+    assert summary["avg_len"] >= 4.0, summary
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert [c["index"] for c in doc["chains"]] == [0, 1, 2]
+    assert doc["meta"]["protocol"]["policy_reset"] == "before every subtask"
+    # every subtask that succeeded did so within the limit, and the chain list is the fixed one
+    fixed = first_chains(3, model=playtable_protocol())
+    assert [tuple(c["tasks"]) for c in doc["chains"]] == [c.tasks for c in fixed]
+
+
+def test_do_nothing_scores_zero_through_the_cli(tmp_path):
+    out = tmp_path / "noop"
+    cmd = [sys.executable, "-m", "robobert.cli", "eval", "--policy", "noop", "--chains", "2", "--max-steps", "30",
+           "--out", str(out), "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert "| 2 | 0.0% | 0.0% | 0.0% | 0.0% | 0.0% | 0.00 |" in proc.stdout
+    lines = (out / RESULTS_FILE).read_text().splitlines()
+    assert len(lines) == 2
+    for line in lines:
+        chain = json.loads(line)
+        assert chain["successes"] == 0 and chain["subtasks"][0]["steps"] == 30 and len(chain["subtasks"]) == 1
+    assert (out / "success_by_length.png").is_file() and (out / "results.md").is_file()
+    # re-running the same command resumes: nothing left to run
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and len((out / RESULTS_FILE).read_text().splitlines()) == 2
+    assert json.loads((out / "results.json").read_text())["meta"]["chains_run_this_run"] == 0
+
+
+def test_cli_rejects_bad_input(tmp_path):
+    from robobert.cli import main
+
+    assert main(["eval", str(tmp_path / "missing")]) == 2
+    assert main(["eval", "--policy", "noop", "--scene", "Q", "--out", str(tmp_path / "q")]) == 2
+    assert main(["eval", "--policy", "noop", "--chains", "0", "--out", str(tmp_path / "z")]) == 2
+
+
+def test_calvin_guard_names_how_to_install(tmp_path):
+    try:
+        import calvin_env  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("calvin_env is installed here; the guard cannot be exercised")
+    from robobert.evaluate.calvin import CalvinEvalEnv
+
+    with pytest.raises(MissingDependency) as err:
+        CalvinEvalEnv(tmp_path)
+    msg = str(err.value)
+    assert "calvin_env" in msg and "git clone" in msg and "pip install -e" in msg and "calvin_models" in msg
+    cfg = EvalConfig(env="calvin", policy="noop", calvin_dataset=str(tmp_path), chains=1)
+    with pytest.raises(MissingDependency, match="calvin_env"):
+        evaluate(cfg, tmp_path / "out", progress=False)
+    from robobert.cli import main
+
+    assert main(["eval", "--env", "calvin", "--policy", "noop", "--calvin-dataset", str(tmp_path),
+                 "--out", str(tmp_path / "cli")]) == 1
+
+
+def test_fnv1_matches_the_reference_values():
+    from robobert.evaluate.calvin import fnv1_32
+
+    # FNV-1 32-bit test vectors (offset basis for the empty input)
+    assert fnv1_32(b"") == 0x811C9DC5
+    assert fnv1_32(b"a") == 0x050C5D7E
+    assert fnv1_32("foobar") == 0x31F0B262
+
+
+def test_checkpoint_policy_on_the_table(tmp_path):
+    """A randomly initialised micro RoboBERT checkpoint runs through the loop (scores are meaningless)."""
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import make_tiny_bert, micro_config
+
+    cfg = micro_config(cameras=("rgb_static", "rgb_gripper"), action_dim=7,
+                       text_encoder_path=str(make_tiny_bert(tmp_path / "bert")))
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats({k: np.full(7, v, np.float32) for k, v in
+                             (("min", -1), ("max", 1), ("mean", 0), ("std", 1))})
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    wrapped = CheckpointPolicy.from_pretrained(ckpt)
+    env = PlayTableEvalEnv(scene="D")
+    try:
+        obs = env.reset_to(first_chains(1)[0].initial_state, seed=0)
+        mapped = env_obs_to_policy_obs(obs, wrapped.cameras, wrapped.proprio_dim)
+        assert set(mapped["images"]) == {"rgb_static", "rgb_gripper"}
+        assert mapped["images"]["rgb_gripper"].shape == (84, 84, 3)
+        wrapped.reset()
+        action = wrapped.act(obs, env.eval_sentence("open_drawer"))
+        assert action.shape == (7,) and abs(action[-1]) == 1.0
+    finally:
+        env.close()
+    summary = evaluate(EvalConfig(policy="checkpoint", checkpoint=str(ckpt), chains=1, max_steps=12), tmp_path / "ev",
+                       progress=False)
+    assert summary["num_chains"] == 1 and 0 <= summary["avg_len"] <= 5
+    with pytest.raises(KeyError, match="rgb_gripper"):
+        env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), None)
