@@ -42,7 +42,7 @@ def _info(args: argparse.Namespace) -> int:
         policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
     else:
         # Built from configurations with random weights: nothing is downloaded.
-        policy = RoboBERTPolicy(make_preset(args.preset), pretrained=args.preset == "tiny")
+        policy = RoboBERTPolicy(make_preset(args.preset), pretrained=False)
     print(describe(policy))
     return 0
 
