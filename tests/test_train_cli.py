@@ -111,3 +111,23 @@ def test_killed_and_interrupted_run_resumes_to_exactly_the_uninterrupted_paramet
             assert torch.equal(ta[k], tb[k]), (name, k)
     rows = (run / "stage1" / "metrics.csv").read_text().strip().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows if r.split(",")[1]] == list(range(1, steps + 1))
+
+
+def test_two_process_ddp_run_on_cpu_and_resume_needs_the_same_world_size(setup, tmp_path):
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", steps=3, checkpoint_every=2)
+    cfg.save(tmp_path / "config.json")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "robobert.cli", "train", "--config", str(tmp_path / "config.json"),
+                           "--out", str(tmp_path / "run"), "--quiet"],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.stdout.count("policy:") == 1                            # only the main process reports
+    state = tmp_path / "run" / "stage1" / "checkpoints" / "step_0000003" / "state"
+    assert json.loads((state / "trainer.json").read_text())["world_size"] == 2
+    assert (state / "rng_rank0.safetensors").is_file() and (state / "rng_rank1.safetensors").is_file()
+    assert RoboBERTPolicy.from_pretrained(tmp_path / "run" / "policy").config.name == "micro"
+    # a single process cannot continue a 2-process run's data split: a clear error, not a silent mix-up
+    (tmp_path / "run" / "stage1" / "DONE.json").unlink()
+    with pytest.raises(Exception, match="2 process"):
+        train(cfg, resume=True, progress=False)

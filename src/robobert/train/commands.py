@@ -125,6 +125,8 @@ def _train(args: argparse.Namespace) -> int:
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    if not result.main_process:
+        return 0 if result.completed else 130
     for stage in result.stages:
         val = ", ".join(f"{k.split('/')[-1]} {v:.4g}" for k, v in stage.metrics.items() if k != "val/batches")
         print(f"{stage.name}: {stage.step} steps" + (f"; validation: {val}" if val else "")

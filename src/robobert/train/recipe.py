@@ -36,6 +36,7 @@ class TrainResult:
     stages: list[StageResult]
     policy_dir: Path | None
     completed: bool
+    main_process: bool = True       # False on the other ranks of a multi-process (DDP) run
 
 
 def align_data_with_policy(run_cfg: RunConfig) -> RunConfig:
@@ -60,12 +61,16 @@ def check_run_config(run_cfg: RunConfig) -> None:
 
 
 def make_accelerator(run_cfg: RunConfig, cpu: bool = False) -> Any:
-    """An ``accelerate.Accelerator`` (device placement, DDP); autocast is applied per stage."""
+    """An ``accelerate.Accelerator`` (device placement, DDP); autocast is applied per stage.
+
+    Without a GPU the CPU is asked for explicitly: that is what makes Accelerate use gloo DDP when
+    several CPU processes are launched (``torchrun --nproc_per_node N``)."""
+    import torch
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
 
     unused = any(run_cfg.stage(n).train.find_unused_parameters for n in run_cfg.stage_names())
-    return Accelerator(cpu=cpu, mixed_precision="no",
+    return Accelerator(cpu=cpu or not torch.cuda.is_available(), mixed_precision="no",
                        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=unused)])
 
 
@@ -105,12 +110,12 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
     check_run_config(run_cfg)
     out = Path(run_cfg.out)
     accelerator = accelerator or make_accelerator(run_cfg, cpu=cpu)
+    saved = out / RUN_CONFIG
+    if resume and saved.is_file() and RunConfig.load(saved).to_dict() != run_cfg.to_dict():
+        raise ConfigError(f"{saved} differs from the configuration given: resume with the saved one "
+                          f"(robobert train --out {out} --resume) or start a new run folder")
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
-        saved = out / RUN_CONFIG
-        if resume and saved.is_file() and RunConfig.load(saved).to_dict() != run_cfg.to_dict():
-            raise ConfigError(f"{saved} differs from the configuration given: resume with the saved one "
-                              f"(robobert train --out {out} --resume) or start a new run folder")
         run_cfg.save(saved)
     accelerator.wait_for_everyone()
     results: list[StageResult] = []
@@ -133,15 +138,15 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
                            stop_after=budget, progress=progress)
         results.append(result)
         if not result.completed:
-            return TrainResult(out, results, None, False)
+            return TrainResult(out, results, None, False, accelerator.is_main_process)
         if budget is not None:
             done_now = result.step - (result.resumed_from or 0)
             budget = max(0, budget - done_now)
             if budget == 0 and name != run_cfg.stage_names()[-1]:
-                return TrainResult(out, results, None, False)
+                return TrainResult(out, results, None, False, accelerator.is_main_process)
         previous = result.policy_dir
     final = out / "policy"
     if accelerator.is_main_process and previous is not None:
         _copy_policy(previous, final)
     accelerator.wait_for_everyone()
-    return TrainResult(out, results, final, True)
+    return TrainResult(out, results, final, True, accelerator.is_main_process)
