@@ -31,26 +31,46 @@ def _rand(shape: tuple[int, ...], generator: torch.Generator | None, device: tor
 
 
 def to_float_images(x: torch.Tensor) -> torch.Tensor:
-    """``uint8`` [0, 255] -> ``float32`` [0, 1]; float input is returned as float32 unchanged."""
-    if x.dtype == torch.uint8:
-        return x.to(torch.float32) / 255.0
-    if not x.is_floating_point():
+    """``(B, To, H, W, 3)`` uint8 [0, 255] or float -> float32 [0, 1], a new tensor.
+
+    The result has the same shape, stored channel-planar (it is a ``movedim`` view of a contiguous
+    ``(B, To, 3, H, W)`` tensor), so per-channel arithmetic runs on contiguous memory and a policy
+    that permutes to channels-first gets a contiguous tensor for free.
+    """
+    if x.dtype != torch.uint8 and not x.is_floating_point():
         raise TypeError(f"images must be uint8 or float, got {x.dtype}")
-    return x.to(torch.float32)
+    planar = torch.empty(x.movedim(-1, -3).shape, dtype=torch.float32, device=x.device)
+    planar.copy_(x.movedim(-1, -3))
+    if x.dtype == torch.uint8:
+        planar.div_(255.0)
+    return planar.movedim(-3, -1)
+
+
+def _planes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The R, G, B planes of channel-last ``x`` (views)."""
+    p = x.movedim(-1, -3)
+    return p[..., 0, :, :], p[..., 1, :, :], p[..., 2, :, :]
+
+
+def _new_like(x: torch.Tensor) -> torch.Tensor:
+    """An uninitialised channel-planar tensor of ``x``'s channel-last shape (see to_float_images)."""
+    return torch.empty(x.movedim(-1, -3).shape, dtype=x.dtype, device=x.device).movedim(-3, -1)
 
 
 def salt_and_pepper(x: torch.Tensor, snr: float, apply: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Impulse noise on ``x`` ``(B, To, H, W, C)`` float in [0, 1].
+    """Impulse noise on ``x`` ``(B, To, H, W, 3)`` float in [0, 1] (a new tensor).
 
     ``apply`` ``(B,)`` bool selects the corrupted samples; ``u`` ``(B, To, H, W)`` uniform draws:
     pixels with ``u < (1-snr)/2`` become 0 (pepper), ``u >= 1 - (1-snr)/2`` become 1 (salt), all
     channels alike.
     """
     half = (1.0 - snr) / 2.0
-    sel = apply.view(-1, 1, 1, 1)
-    pepper = ((u < half) & sel).unsqueeze(-1)
-    salt = ((u >= 1.0 - half) & sel).unsqueeze(-1)
-    return torch.where(pepper, torch.zeros_like(x), torch.where(salt, torch.ones_like(x), x))
+    u = torch.where(apply.view(-1, 1, 1, 1), u, torch.full_like(u, 0.5)).unsqueeze(-3)  # (B, To, 1, H, W)
+    out = _new_like(x)
+    po = out.movedim(-1, -3)
+    po.copy_(x.movedim(-1, -3))
+    po.masked_fill_(u < half, 0.0).masked_fill_(u >= 1.0 - half, 1.0)
+    return out
 
 
 def translate(x: torch.Tensor, shift: torch.Tensor, padding: str = "zeros") -> torch.Tensor:
@@ -59,54 +79,83 @@ def translate(x: torch.Tensor, shift: torch.Tensor, padding: str = "zeros") -> t
     ``x`` ``(B, To, H, W, C)``; ``shift`` ``(B, 2)`` long ``(dy, dx)``, the same for all ``To`` frames.
     Uncovered pixels are 0 (``"zeros"``) or copy the nearest edge (``"border"``).
     """
-    b, to, h, w, _ = x.shape
-    ys = torch.arange(h, device=x.device).view(1, h) - shift[:, :1]  # (B, H)
-    xs = torch.arange(w, device=x.device).view(1, w) - shift[:, 1:]  # (B, W)
-    bi = torch.arange(b, device=x.device).view(b, 1, 1, 1)
-    ti = torch.arange(to, device=x.device).view(1, to, 1, 1)
-    out = x[bi, ti, ys.clamp(0, h - 1).view(b, 1, h, 1), xs.clamp(0, w - 1).view(b, 1, 1, w)]
-    if padding == "zeros":
-        valid = ((ys >= 0) & (ys < h)).view(b, 1, h, 1) & ((xs >= 0) & (xs < w)).view(b, 1, 1, w)
-        out = out * valid.unsqueeze(-1).to(out.dtype)
-    elif padding != "border":
+    if padding not in ("zeros", "border"):
         raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
+    h, w = x.shape[2:4]
+    out = _new_like(x)
+    out.zero_()
+    for i, (dy, dx) in enumerate(shift.tolist()):
+        dy, dx = max(-h, min(h, dy)), max(-w, min(w, dx))
+        src = x[i, :, max(0, -dy):h - max(0, dy), max(0, -dx):w - max(0, dx)]
+        out[i, :, max(0, dy):h - max(0, -dy), max(0, dx):w - max(0, -dx)] = src
+        if padding == "border":
+            if dy > 0:
+                out[i, :, :dy] = out[i, :, dy:dy + 1]
+            elif dy < 0:
+                out[i, :, h + dy:] = out[i, :, h + dy - 1:h + dy]
+            if dx > 0:
+                out[i, :, :, :dx] = out[i, :, :, dx:dx + 1]
+            elif dx < 0:
+                out[i, :, :, w + dx:] = out[i, :, :, w + dx - 1:w + dx]
     return out
 
 
 def rgb_to_hsv(rgb: torch.Tensor) -> torch.Tensor:
     """``(..., 3)`` RGB in [0, 1] -> HSV in [0, 1] (hue as a fraction of the circle)."""
     r, g, b = rgb.unbind(-1)
-    maxc, _ = rgb.max(-1)
-    minc, _ = rgb.min(-1)
-    delta = maxc - minc
-    safe = torch.where(delta > 0, delta, torch.ones_like(delta))
-    h = torch.where(maxc == r, torch.remainder((g - b) / safe, 6.0),
-                    torch.where(maxc == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0)) / 6.0
-    h = torch.where(delta > 0, h, torch.zeros_like(h))
-    s = torch.where(maxc > 0, delta / torch.where(maxc > 0, maxc, torch.ones_like(maxc)), torch.zeros_like(maxc))
-    return torch.stack([h, s, maxc], -1)
+    v = torch.maximum(torch.maximum(r, g), b)
+    d = v - torch.minimum(torch.minimum(r, g), b)
+    h = _hue6(r, g, b, v, d) / 6.0
+    s = d / v.clamp_min(1e-12)
+    return torch.stack([torch.where(d > 0, h, torch.zeros_like(h)), s, v], -1)
+
+
+def _hue6(r: torch.Tensor, g: torch.Tensor, b: torch.Tensor, v: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Hue in [0, 6) of the hexcone model, from the channels, their max ``v`` and range ``d``."""
+    is_r = v == r
+    is_g = v == g
+    num = torch.where(is_r, g - b, torch.where(is_g, b - r + 2.0 * d, r - g + 4.0 * d))
+    h6 = num / d.clamp_min(1e-12)
+    return h6.sub_(6.0 * torch.floor(h6 / 6.0))
+
+
+def _hsv_channel(h6: torch.Tensor, vs: torch.Tensor, v: torch.Tensor, n: float, out: torch.Tensor) -> None:
+    """One RGB channel ``v - v s clamp(min(k, 4 - k), 0, 1)``, ``k = (n + h6) mod 6``, into ``out``."""
+    k = h6 + n
+    k.sub_(6.0 * (k >= 6.0))
+    torch.minimum(k, 4.0 - k, out=out)
+    out.clamp_(0.0, 1.0).mul_(vs).neg_().add_(v)
 
 
 def hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
     """``(..., 3)`` HSV in [0, 1] -> RGB in [0, 1]."""
     h, s, v = hsv.unbind(-1)
-    n = torch.tensor([5.0, 3.0, 1.0], device=hsv.device, dtype=hsv.dtype)
-    k = torch.remainder(n + h.unsqueeze(-1) * 6.0, 6.0)
-    return v.unsqueeze(-1) - (v * s).unsqueeze(-1) * torch.clamp(torch.minimum(k, 4.0 - k), 0.0, 1.0)
+    out = torch.empty_like(hsv)
+    h6 = h * 6.0
+    h6.sub_(6.0 * torch.floor(h6 / 6.0))
+    for i, n in enumerate((5.0, 3.0, 1.0)):
+        _hsv_channel(h6, v * s, v, n, out[..., i])
+    return out
 
 
 def hsv_jitter(x: torch.Tensor, hue: torch.Tensor, sat: torch.Tensor, val: torch.Tensor) -> torch.Tensor:
-    """Colour jitter of ``x`` ``(B, ..., 3)`` in [0, 1] with per-sample ``(B,)`` parameters.
+    """Colour jitter of ``x`` ``(B, To, H, W, 3)`` in [0, 1] with per-sample ``(B,)`` parameters.
 
     Hue is shifted by ``hue`` (fraction of the circle, wrapped), saturation and value are multiplied
-    by ``sat`` and ``val`` and clipped to [0, 1]; the result stays in [0, 1].
+    by ``sat`` and ``val`` and clipped to [0, 1]; the result stays in [0, 1] (a new tensor).
     """
     shape = (-1,) + (1,) * (x.dim() - 2)
-    hsv = rgb_to_hsv(x)
-    h = torch.remainder(hsv[..., 0] + hue.view(shape), 1.0)
-    s = (hsv[..., 1] * sat.view(shape)).clamp(0.0, 1.0)
-    v = (hsv[..., 2] * val.view(shape)).clamp(0.0, 1.0)
-    return hsv_to_rgb(torch.stack([h, s, v], -1)).clamp(0.0, 1.0)
+    r, g, b = _planes(x)
+    v = torch.maximum(torch.maximum(r, g), b)
+    d = v - torch.minimum(torch.minimum(r, g), b)
+    h6 = _hue6(r, g, b, v, d).add_(6.0 * hue.view(shape))
+    h6.sub_(6.0 * torch.floor(h6 / 6.0))
+    v_new = (v * val.view(shape)).clamp_(0.0, 1.0)
+    vs = (d / v.clamp_min(1e-12)).mul_(sat.view(shape)).clamp_(0.0, 1.0).mul_(v_new)
+    out = _new_like(x)
+    for plane, n in zip(_planes(out), (5.0, 3.0, 1.0)):
+        _hsv_channel(h6, vs, v_new, n, plane)
+    return out
 
 
 def sample_beta(alpha: float, generator: torch.Generator | None = None) -> float:
@@ -174,7 +223,7 @@ class Augmenter:
         perm = torch.randperm(bsz, generator=generator, device=gdev).to(dev)
 
         def mix(x: torch.Tensor) -> torch.Tensor:
-            return lam * x + (1.0 - lam) * x[perm]
+            return x[perm].lerp_(x, lam)  # lam * x + (1 - lam) * x[perm]
 
         out = dict(batch)
         out["images"] = {c: mix(to_float_images(x)) for c, x in batch["images"].items()}

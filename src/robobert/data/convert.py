@@ -112,11 +112,17 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         if not done:
             shutil.rmtree(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
-    arrays = {}
+    files = {}  # key -> (fd, data offset, bytes per row); rows are written with pwrite, not mmap
     for key, s in spec.items():
         path = tmp / f"{key}.npy"
-        mode = "r+" if done and path.is_file() else "w+"
-        arrays[key] = open_memmap(path, mode=mode, dtype=np.dtype(s.dtype), shape=(n, *s.shape))
+        if not (done and path.is_file()):
+            created = open_memmap(path, mode="w+", dtype=np.dtype(s.dtype), shape=(n, *s.shape))
+            del created  # header written, file sized (sparse); rows follow
+        header = np.load(path, mmap_mode="r")
+        if header.shape != (n, *s.shape):
+            raise DataError(f"{path}: unexpected shape {header.shape} while resuming; delete {tmp}")
+        files[key] = (os.open(path, os.O_RDWR), header.offset, header.itemsize * int(np.prod(s.shape)))
+        del header
     _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
 
     n_chunks = (n + chunk_frames - 1) // chunk_frames
@@ -130,11 +136,16 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
             if c in done:
                 continue
             lo, hi = c * chunk_frames, min(n, (c + 1) * chunk_frames)
-            for row, frame in zip(range(lo, hi), pool.map(source.read_frame, frame_ids[lo:hi].tolist())):
-                for key, arr in arrays.items():
-                    arr[row] = frame[key]
-            for arr in arrays.values():
-                arr.flush()
+            buf = {k: np.empty((hi - lo, *s.shape), np.dtype(s.dtype)) for k, s in spec.items()}
+            for j, frame in enumerate(pool.map(source.read_frame, frame_ids[lo:hi].tolist())):
+                for key, b in buf.items():
+                    b[j] = frame[key]
+            for key, (fd, offset, row_bytes) in files.items():
+                data = memoryview(np.ascontiguousarray(buf[key])).cast("B")
+                written = 0
+                while written < len(data):
+                    written += os.pwrite(fd, data[written:], offset + lo * row_bytes + written)
+                os.fdatasync(fd)
             done.add(c)
             _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
             bar.update(hi - lo)
@@ -143,12 +154,13 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
+        for fd, _, _ in files.values():
+            os.close(fd)
 
     try:
-        stats = action_stats(arrays["actions"])
+        stats = action_stats(np.load(tmp / "actions.npy", mmap_mode="r"))
     except ValueError as e:
         raise DataError(f"{source.path}: {e}") from e
-    del arrays
     np.save(tmp / "frame_ids.npy", frame_ids)
     manifest_arrays = {}
     for key in [*spec, "frame_ids"]:
@@ -168,7 +180,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     }
     (tmp / PROGRESS).unlink()
     _atomic_json(tmp / MANIFEST, manifest)
-    store = Store(tmp, verify=True)
+    store = Store(tmp)  # checks every array against the manifest just written
     _install(tmp, dst)
     store.path = dst
     return store

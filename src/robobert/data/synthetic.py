@@ -56,42 +56,51 @@ def _image(rng: np.random.Generator, size: int, frame: int, scene: int) -> np.nd
     return img
 
 
-def make_calvin_dataset(root: str | Path, spec: SyntheticSpec | None = None) -> Path:
+def write_frame(root: Path, f: int, spec: SyntheticSpec, scene_idx: int) -> None:
+    """Write ``episode_{f:07d}.npz``; its content depends only on ``(spec.seed, f, scene_idx)``."""
+    rng = np.random.default_rng((spec.seed, f))
+    robot_obs = rng.normal(size=15).astype(np.float32)
+    rel = np.clip(rng.normal(scale=0.5, size=7), -1, 1).astype(np.float32)
+    rel[6] = 1.0 if (f // 7) % 2 == 0 else -1.0
+    arrays = {
+        "rgb_static": _image(rng, spec.static_size, f, scene_idx),
+        "rgb_gripper": _image(rng, spec.gripper_size, f + 11, scene_idx),
+        "rel_actions": rel,
+        "robot_obs": robot_obs,
+        "scene_obs": rng.normal(size=24).astype(np.float32),
+    }
+    if spec.full_keys:
+        arrays["actions"] = np.concatenate([robot_obs[:6], rel[6:]]).astype(np.float32)
+        arrays["rgb_tactile"] = np.zeros((160, 120, 6), np.uint8)
+        arrays["depth_static"] = np.full((spec.static_size,) * 2, 1.5, np.float32)
+        arrays["depth_gripper"] = np.full((spec.gripper_size,) * 2, 0.2, np.float32)
+    np.savez_compressed(frame_path(root, f), **arrays)
+
+
+def make_calvin_dataset(root: str | Path, spec: SyntheticSpec | None = None, workers: int = 1,
+                        progress: bool = False) -> Path:
     """Write a CALVIN-format split folder at ``root`` and return it.
 
     Layout: ``episode_XXXXXXX.npz`` per frame, ``ep_start_end_ids.npy``, ``lang_annotations/
-    auto_lang_ann.npy`` and, when ``spec.scenes`` is set, ``scene_info.npy``.
+    auto_lang_ann.npy`` and, when ``spec.scenes`` is set, ``scene_info.npy``. ``workers`` threads
+    compress frames in parallel (the output does not depend on it).
     """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm.auto import tqdm
+
     spec = spec or SyntheticSpec()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(spec.seed)
     tasks = list(SYNTHETIC_TASKS)
-    episodes, windows, sentences, task_names = [], [], [], []
+    episodes, windows, sentences, task_names, jobs = [], [], [], [], []
     scene_ranges: dict[str, list[int]] = {}
     frame = spec.first_frame
     for ep in range(spec.n_episodes):
         scene_idx = ep * len(spec.scenes) // spec.n_episodes if spec.scenes else 0
         start = frame
-        for k in range(spec.frames_per_episode):
-            f = start + k
-            robot_obs = rng.normal(size=15).astype(np.float32)
-            rel = np.clip(rng.normal(scale=0.5, size=7), -1, 1).astype(np.float32)
-            rel[6] = 1.0 if (f // 7) % 2 == 0 else -1.0
-            arrays = {
-                "rgb_static": _image(rng, spec.static_size, f, scene_idx),
-                "rgb_gripper": _image(rng, spec.gripper_size, f + 11, scene_idx),
-                "rel_actions": rel,
-                "robot_obs": robot_obs,
-                "scene_obs": rng.normal(size=24).astype(np.float32),
-            }
-            if spec.full_keys:
-                arrays["actions"] = np.concatenate([robot_obs[:6], rel[6:]]).astype(np.float32)
-                arrays["rgb_tactile"] = np.zeros((160, 120, 6), np.uint8)
-                arrays["depth_static"] = np.full((spec.static_size,) * 2, 1.5, np.float32)
-                arrays["depth_gripper"] = np.full((spec.gripper_size,) * 2, 0.2, np.float32)
-            np.savez_compressed(frame_path(root, f), **arrays)
         end = start + spec.frames_per_episode - 1
+        jobs += [(f, scene_idx) for f in range(start, end + 1)]
         episodes.append((start, end))
         if spec.scenes:
             name = f"calvin_scene_{spec.scenes[scene_idx]}"
@@ -106,8 +115,13 @@ def make_calvin_dataset(root: str | Path, spec: SyntheticSpec | None = None) -> 
             task_names.append(task)
             w0 += spec.stride
         frame = end + 1
+    with ThreadPoolExecutor(max(1, workers)) as ex, \
+            tqdm(total=len(jobs), desc="synthetic CALVIN", unit="frame", disable=not progress) as bar:
+        for _ in ex.map(lambda j: write_frame(root, j[0], spec, j[1]), jobs):
+            bar.update()
     np.save(root / "ep_start_end_ids.npy", np.array(episodes, dtype=np.int64))
     (root / ANNOTATION_FILE).parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(spec.seed)
     ann = {
         "info": {"episodes": [], "indx": windows},
         "language": {"ann": sentences, "task": task_names,
