@@ -2,6 +2,7 @@
 
     expert = ScriptedExpert(env, noise=0.0, seed=0)
     expert.start("open_drawer")        # plans from the current physics state; TaskNotFeasible if it cannot
+    # (or ScriptedExpert(env, "open_drawer"), which starts the task at once)
     while not expert.done:
         obs, _, _, info = env.step(expert.act())
 
@@ -35,6 +36,7 @@ NOMINAL_YAW = float(DOWN_EULER[2])  # fingers open along x
 OPEN, CLOSE = 1.0, -1.0
 TRANSIT_Z = 0.20
 SHELF_TRANSIT_Z = 0.27
+ROTATE_TURN = np.radians(78.0)  # the oracle wants more than 60 deg
 FINGER_HALF = 0.03  # half extent of the closed fingers along their closing axis (x at the nominal yaw)
 
 
@@ -59,25 +61,21 @@ def _wrap(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
-def grasp_yaw(block_yaw: float, bias: int = 0) -> float:
+def grasp_yaw(block_yaw: float, turn: float = 0.0) -> float:
     """TCP yaw that puts the fingers across two faces of a cube of yaw ``block_yaw``.
 
-    ``bias`` 0 picks the face pair nearest the nominal yaw; +1 / -1 picks an offset in [0, 90] / [-90, 0] deg
-    (so that a following +-90 deg turn stays inside the wrist's joint range)."""
+    Of the four face pairs, the one is chosen that keeps the hand nearest the nominal yaw both at the
+    grasp and after a following turn by ``turn`` radians (the wrist's comfortable range is about +-90 deg)."""
     phi = _wrap(block_yaw) % (np.pi / 2)  # in [0, pi/2)
-    if bias > 0:
-        offset = phi
-    elif bias < 0:
-        offset = phi - np.pi / 2
-    else:
-        offset = phi if phi <= np.pi / 4 else phi - np.pi / 2
-    return NOMINAL_YAW + offset
+    offsets = [phi + k * np.pi / 2 for k in (-2, -1, 0, 1)]
+    best = min(offsets, key=lambda o: max(abs(o), abs(o + turn)))
+    return NOMINAL_YAW + best
 
 
 class ScriptedExpert:
     """Solves one task at a time in ``env`` (a :class:`~robobert.sim.env.PlayTableEnv`)."""
 
-    def __init__(self, env: "PlayTableEnv", noise: float = 0.0, seed: int = 0):
+    def __init__(self, env: "PlayTableEnv", task: str | None = None, noise: float = 0.0, seed: int = 0):
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
         self.env, self.noise = env, noise
@@ -87,6 +85,8 @@ class ScriptedExpert:
         self._i = 0
         self._held = 0
         self._waited = 0
+        if task is not None:
+            self.start(task)
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -177,11 +177,11 @@ class ScriptedExpert:
         here = self._tcp()
         return [Waypoint(np.array([here[0], here[1], max(here[2], z)]), yaw, gripper)]
 
-    def _grasp(self, info: dict, block: str, bias: int = 0, transit: float = TRANSIT_Z) -> tuple[list[Waypoint], float, np.ndarray]:
+    def _grasp(self, info: dict, block: str, turn: float = 0.0, transit: float = TRANSIT_Z) -> tuple[list[Waypoint], float, np.ndarray]:
         """Approach from above, descend, close: -> (waypoints, yaw, grasp position)."""
         b = info["blocks"][block]
         pos = np.array(b["pos"])
-        yaw = grasp_yaw(b["euler"][2], bias)
+        yaw = grasp_yaw(b["euler"][2], turn)
         grasp = pos + np.array([0, 0, 0.002])
         above = np.array([pos[0], pos[1], max(transit, pos[2] + 0.10)])
         plan = self._up_from_here(transit, self.env.target_euler[2], OPEN) + [
@@ -198,8 +198,8 @@ class ScriptedExpert:
         return plan
 
     def _rotate(self, info: dict, block: str, sign: int) -> list[Waypoint]:
-        plan, yaw, grasp = self._grasp(info, block, bias=-sign)
-        turned = yaw + sign * np.pi / 2
+        plan, yaw, grasp = self._grasp(info, block, turn=sign * ROTATE_TURN)
+        turned = yaw + sign * ROTATE_TURN
         up = grasp + np.array([0, 0, 0.025])
         plan += [
             Waypoint(up, yaw, CLOSE, speed=0.4),

@@ -69,10 +69,14 @@ class PandaArm:
     def inverse_kinematics(self, pos: np.ndarray, euler: np.ndarray) -> np.ndarray:
         """(7,) joint angles that put the TCP at ``pos`` with orientation ``euler`` (null space near rest)."""
         orn = self.p.getQuaternionFromEuler([float(v) for v in euler])
+        # The wrist's rest angle follows the wanted yaw, so that the null space does not fight a turned hand.
+        rest = REST_JOINTS.copy()
+        yaw_offset = float((euler[2] - DOWN_EULER[2] + np.pi) % (2 * np.pi) - np.pi)
+        rest[6] = np.clip(REST_JOINTS[6] - yaw_offset, LOWER[6] + 0.1, UPPER[6] - 0.1)
         sol = self.p.calculateInverseKinematics(
             self.uid, TCP_LINK, [float(v) for v in pos], orn,
             lowerLimits=list(LOWER) + [0.0, 0.0], upperLimits=list(UPPER) + [0.04, 0.04],
-            jointRanges=list(UPPER - LOWER) + [0.04, 0.04], restPoses=list(REST_JOINTS) + [0.02, 0.02],
+            jointRanges=list(UPPER - LOWER) + [0.04, 0.04], restPoses=list(rest) + [0.02, 0.02],
             maxNumIterations=40, residualThreshold=1e-5, physicsClientId=self.client)
         return np.clip(np.array(sol[:7]), LOWER, UPPER)
 

@@ -49,7 +49,7 @@ class SceneSpec:
 
 
 # Shared fixture geometry (metres).
-SLIDER_Y = 0.62  # y of the shelf centre
+SLIDER_Y = 0.68  # y of the shelf centre
 SHELF_LENGTH = 0.50
 SHELF_DEPTH = 0.16
 SHELF_TOP = 0.08
@@ -74,11 +74,11 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="wood",
         fixture_rgb=(0.85, 0.82, 0.75),
         slider_x=0.0,
-        drawer_xy=(0.37, 0.40),
+        drawer_xy=(0.40, 0.40),
         button_xy=(-0.40, 0.28),
         led_xy=(-0.40, 0.37),
         switch_xy=(-0.38, 0.50),
-        lightbulb_xy=(-0.46, 0.64),
+        lightbulb_xy=(-0.46, 0.72),
         block_size={"red_block": 0.050, "blue_block": 0.050, "pink_block": 0.050},
         table_slots=_SLOTS,
     ),
@@ -88,11 +88,11 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="checker",
         fixture_rgb=(0.35, 0.40, 0.50),
         slider_x=0.03,
-        drawer_xy=(-0.38, 0.41),
+        drawer_xy=(-0.41, 0.41),
         button_xy=(0.40, 0.29),
         led_xy=(0.40, 0.38),
         switch_xy=(0.38, 0.51),
-        lightbulb_xy=(0.47, 0.64),
+        lightbulb_xy=(0.47, 0.72),
         block_size={"red_block": 0.048, "blue_block": 0.052, "pink_block": 0.050},
         table_slots=tuple(_mirror(s) for s in _SLOTS),
     ),
@@ -102,11 +102,11 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="stripes",
         fixture_rgb=(0.90, 0.90, 0.92),
         slider_x=-0.03,
-        drawer_xy=(0.38, 0.42),
+        drawer_xy=(0.41, 0.42),
         button_xy=(-0.38, 0.50),
         led_xy=(-0.47, 0.50),
         switch_xy=(-0.40, 0.29),
-        lightbulb_xy=(-0.47, 0.64),
+        lightbulb_xy=(-0.47, 0.72),
         block_size={"red_block": 0.054, "blue_block": 0.047, "pink_block": 0.050},
         table_slots=_SLOTS,
     ),
@@ -116,11 +116,11 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="speckle",
         fixture_rgb=(0.55, 0.35, 0.25),
         slider_x=-0.02,
-        drawer_xy=(-0.37, 0.40),
+        drawer_xy=(-0.40, 0.40),
         button_xy=(0.38, 0.50),
         led_xy=(0.47, 0.50),
         switch_xy=(0.40, 0.29),
-        lightbulb_xy=(0.46, 0.64),
+        lightbulb_xy=(0.46, 0.72),
         block_size={"red_block": 0.052, "blue_block": 0.050, "pink_block": 0.046},
         table_slots=tuple(_mirror(s) for s in _SLOTS),
     ),
