@@ -147,3 +147,11 @@ def test_bad_requests():
     with pytest.raises(ValueError):
         sequences.first_chains(1001)
     assert np.random.RandomState(0).permutation(3).tolist() == np.random.RandomState(0).permutation(3).tolist()
+
+
+def test_same_chains_as_calvin_models_when_installed():
+    mod = pytest.importorskip("calvin_agent.evaluation.multistep_sequences")
+    theirs = mod.get_sequences(1000)
+    ours = generate_chains(1000)
+    for (state, seq), chain in zip(theirs, ours):
+        assert dict(state) == dict(chain.initial_state) and tuple(seq) == chain.tasks

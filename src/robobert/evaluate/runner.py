@@ -343,3 +343,6 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
                 p.terminate()
         for p in procs:
             p.join(timeout=5)
+        for q in (tasks, results):
+            q.cancel_join_thread()
+            q.close()
