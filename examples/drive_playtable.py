@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="A")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--realtime", action="store_true", help="pace at the control period, asynchronous inference")
+    ap.add_argument("--control-period", type=float, default=None,
+                    help="seconds per control tick (default: the server's); slow machines: raise it for --realtime")
     ap.add_argument("--mode", choices=["chunked", "act"], default="chunked",
                     help="chunked: timestamped chunks run by the client; act: one action per request")
     args = ap.parse_args(argv)
@@ -45,7 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     oracle = TaskOracle([args.task]) if args.task else None
     start_info = env.get_info()
     success, steps = False, 0
-    with PolicyClient(args.url, token=args.token, instruction=args.instruction) as client:
+    late = 0
+    with PolicyClient(args.url, token=args.token, instruction=args.instruction,
+                      control_period=args.control_period) as client:
         cams = client.spec["cameras"]
         period = client.control_period
         proprio_dim = int(client.spec.get("proprio_dim") or 0)
@@ -65,8 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         for steps in range(1, args.steps + 1):
             tick = t0 + (steps - 1) * period
             if args.realtime:
+                if time.monotonic() > tick + 0.5 * period:
+                    late += 1  # the loop (rendering + physics) could not keep the control rate
                 while time.monotonic() < tick:
-                    time.sleep(min(0.002, tick - time.monotonic()))
+                    time.sleep(min(0.002, max(tick - time.monotonic(), 0.0)))
             images, proprio = frame(obs)
             if controller is None:
                 action = client.act(images, proprio, timestamp=(steps - 1) * period)
@@ -90,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     env.close()
     summary = {"steps": steps, "success": success if oracle else None, "wall_s": round(wall, 3),
                "steps_per_s": round(steps / wall, 2), "mode": args.mode, "realtime": args.realtime,
+               "control_period": period, "late_ticks": late,
                "ping_ms": round(1000 * statistics.median(rtts), 2), **stats}
     print(json.dumps(summary))
     return 0

@@ -17,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8765, help="TCP port (0: any free port, printed at start)")
     p.add_argument("--token", default=None, help="shared secret robots must send in their hello (default: none)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; 1 is steadier on a busy CPU)")
     p.add_argument("--control-period", type=float, default=1 / 30, help="seconds between two robot actions")
     p.add_argument("--chunk", choices=["n_action_steps", "horizon"], default="n_action_steps",
                    help="actions per reply: the policy's Ta (default) or all T-To+1 planned ones")
@@ -46,7 +48,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
     try:
-        cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device,
+        cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device, threads=args.threads,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
                           max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
                           seed=args.seed, binarize_gripper=not args.raw_gripper)

@@ -24,6 +24,8 @@ class ServeConfig(Config):
     batch_wait_s: how long the first request of a batch waits for company (0: take what is queued).
     binarize_gripper: set the gripper dimension (the policy's ``gripper_index``) to +-1 by sign.
     device: torch device of the policy.
+    threads: torch CPU threads of the inference worker (None: torch's default). On a shared or busy CPU,
+        1 gives steadier latency: oversubscribed thread pools turned 45 ms chunks into seconds here.
     seed: seed of the diffusion sampler's noise (None: not seeded).
     """
 
@@ -39,6 +41,7 @@ class ServeConfig(Config):
     batch_wait_s: float = 0.0
     binarize_gripper: bool = True
     device: str = "cpu"
+    threads: int | None = None
     seed: int | None = 0
 
     def validate(self) -> None:
@@ -53,3 +56,4 @@ class ServeConfig(Config):
                 f"ServeConfig.chunk_actions must be 'n_action_steps' or 'horizon', got {self.chunk_actions!r}")
         require(self.max_batch >= 1, "ServeConfig.max_batch must be >= 1")
         require(0 <= self.batch_wait_s <= 1, "ServeConfig.batch_wait_s must be in [0, 1] s")
+        require(self.threads is None or self.threads >= 1, "ServeConfig.threads must be >= 1 or None")

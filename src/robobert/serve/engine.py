@@ -63,6 +63,8 @@ class InferenceEngine:
         self._torch = torch
         self.policy = policy
         self.cfg = cfg or ServeConfig()
+        if self.cfg.threads is not None:
+            torch.set_num_threads(self.cfg.threads)
         self.spec = PolicySpec.from_policy_config(policy.config)
         self.device = torch.device(self.cfg.device)
         self.policy.to(self.device)
