@@ -177,3 +177,12 @@ def test_stopped_run_resumes_to_exactly_the_uninterrupted_parameters(setup, tmp_
             assert torch.equal(ta[k], tb[k]), (name, k)
     ds, _ = build_datasets(full.data)
     assert len(ds) // 8 < 9 * 2, "the test should cross an epoch boundary"
+
+
+def test_bf16_autocast_run_trains_with_finite_loss(setup, tmp_path):
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", steps=2, precision="bf16")
+    result = train(cfg, progress=False)
+    from robobert.train.logging import read_metrics
+
+    rows = [r for r in read_metrics(tmp_path / "run" / "stage1" / "metrics.csv") if "train/loss" in r]
+    assert result.completed and len(rows) == 2 and all(torch.isfinite(torch.tensor(r["train/loss"])) for r in rows)

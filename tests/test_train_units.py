@@ -245,3 +245,20 @@ def test_metrics_csv_is_truncated_on_resume_and_plotted(tmp_path):
     assert math.isclose(rows[-1]["train/loss"], 0.2)
     png = plot_loss_curve(tmp_path / "metrics.csv", tmp_path / "loss.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_tensorboard_events_are_written_when_enabled(tmp_path):
+    pytest.importorskip("tensorboard")
+    log = MetricsLogger(tmp_path, tensorboard=True)
+    log.log(1, {"train/loss": 0.5})
+    log.close()
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_autocast_precision_choice():
+    from robobert.train.trainer import resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("auto", cpu) is None
+    assert resolve_precision("fp32", cpu) is None
+    assert resolve_precision("bf16", cpu) is torch.bfloat16
