@@ -112,3 +112,8 @@ def test_pickle_where_array_expected(calvin, tmp_path):
     np.save(d / "ep_start_end_ids.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     with pytest.raises(DataError, match="ep_start_end_ids.npy"):
         CalvinSource(d)
+
+
+def test_dataset_root_points_to_its_split(calvin):
+    with pytest.raises(DataError, match="convert one split folder.*training"):
+        detect_source(calvin.parent)

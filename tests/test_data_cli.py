@@ -35,15 +35,19 @@ def test_convert_and_preview(calvin, tmp_path):
     assert all(not np.array_equal(rows[0], rows[i]) for i in range(1, 5))  # each augmentation changes it
 
 
-def test_convert_errors_exit_nonzero_naming_the_file(calvin, tmp_path):
+def test_convert_errors_exit_nonzero_naming_the_file(calvin, tmp_path, capsys):
+    from robobert.cli import main
+
     bad = tmp_path / "bad"
     import shutil
 
     shutil.copytree(calvin, bad)
     (bad / "episode_0000005.npz").write_bytes(b"garbage")
-    r = run("convert", str(bad), str(tmp_path / "st"), "--quiet")
-    assert r.returncode == 1 and "episode_0000005.npz" in r.stderr
-    r = run("convert", str(tmp_path / "nowhere"), str(tmp_path / "st2"), "--quiet")
-    assert r.returncode == 1 and "nowhere" in r.stderr
-    r = run("augment-preview", str(tmp_path / "st"), "--out", str(tmp_path / "g.png"))
-    assert r.returncode == 1 and "interrupted" in r.stderr
+    assert main(["convert", str(bad), str(tmp_path / "st"), "--quiet"]) == 1
+    assert "episode_0000005.npz" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "st2"), "--quiet"]) == 1
+    assert "nowhere" in capsys.readouterr().err
+    assert main(["augment-preview", str(tmp_path / "st"), "--out", str(tmp_path / "g.png")]) == 1
+    assert "interrupted" in capsys.readouterr().err
+    assert main(["convert", str(calvin), str(tmp_path / "st3"), "--scenes", "Q", "--quiet"]) == 1
+    assert "scene 'Q'" in capsys.readouterr().err

@@ -195,3 +195,18 @@ def test_existing_destination_needs_overwrite(calvin, store, tmp_path):
     with pytest.raises(DataError, match="not a store"):
         convert(calvin, other, overwrite=True, progress=False)
     assert (other / "precious.txt").read_text() == "keep me"
+
+
+def test_sequential_sources_are_read_through_iter_frames(calvin, store, tmp_path):
+    calls = []
+
+    class Sequential(CalvinSource):
+        def iter_frames(self, frame_ids):
+            ids = list(frame_ids)
+            calls.append(len(ids))
+            for i in ids:
+                yield i, self.read_frame(i)
+
+    out = convert(calvin, tmp_path / "seq", chunk_frames=32, progress=False, source=Sequential(calvin))
+    assert sum(calls) == out.n_frames and len(calls) == (out.n_frames + 31) // 32
+    assert _digests(out) == _digests(store)

@@ -82,7 +82,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened and verified).
 
     ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
-    decode frames in parallel. Re-running after an interruption resumes; if ``dst`` already holds a
+    decode frames in parallel (sources overriding ``iter_frames`` are read sequentially). Re-running after an interruption resumes; if ``dst`` already holds a
     store it is replaced only with ``overwrite`` (after the new one is complete). ``source``
     overrides opening ``src``; ``on_chunk(i)`` is called after chunk ``i`` is durable.
     """
@@ -130,6 +130,8 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
 
     bar = tqdm(total=n, initial=sum(min(chunk_frames, n - c * chunk_frames) for c in done),
                desc=f"convert {Path(src).name}", unit="frame", disable=not progress)
+    # sources that decode sequentially (videos) override iter_frames; others are read by threads
+    sequential = type(source).iter_frames is not Source.iter_frames
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
         for c in range(n_chunks):
@@ -137,7 +139,12 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
                 continue
             lo, hi = c * chunk_frames, min(n, (c + 1) * chunk_frames)
             buf = {k: np.empty((hi - lo, *s.shape), np.dtype(s.dtype)) for k, s in spec.items()}
-            for j, frame in enumerate(pool.map(source.read_frame, frame_ids[lo:hi].tolist())):
+            ids = frame_ids[lo:hi].tolist()
+            if sequential:
+                frames = (f for _, f in source.iter_frames(ids))
+            else:
+                frames = pool.map(source.read_frame, ids)
+            for j, frame in enumerate(frames):
                 for key, b in buf.items():
                     b[j] = frame[key]
             for key, (fd, offset, row_bytes) in files.items():

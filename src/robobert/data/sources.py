@@ -149,6 +149,9 @@ def detect_source(path: str | Path) -> str:
         raise DataError(f"source not found: {path}")
     found = [f.name for f in source_formats().values() if f.detect(path)]
     if not found:
+        splits = [s for s in ("training", "validation") if (path / s / "ep_start_end_ids.npy").is_file()]
+        if splits:
+            raise DataError(f"{path}: a CALVIN dataset root; convert one split folder, e.g. {path / splits[0]}")
         raise DataError(f"{path}: not a recognised dataset; known formats: {sorted(_REGISTRY)} "
                         "(a CALVIN split folder holds ep_start_end_ids.npy and episode_XXXXXXX.npz files)")
     if len(found) > 1:
