@@ -186,3 +186,12 @@ def test_bf16_autocast_run_trains_with_finite_loss(setup, tmp_path):
 
     rows = [r for r in read_metrics(tmp_path / "run" / "stage1" / "metrics.csv") if "train/loss" in r]
     assert result.completed and len(rows) == 2 and all(torch.isfinite(torch.tensor(r["train/loss"])) for r in rows)
+
+
+def test_policy_action_dim_must_match_the_data(setup, tmp_path):
+    from robobert.config import ConfigError
+
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", steps=1)
+    cfg = cfg.replace(policy=cfg.policy.replace(action_dim=4))
+    with pytest.raises(ConfigError, match="actions have 7 dimensions"):
+        train(cfg, progress=False)

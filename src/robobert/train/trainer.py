@@ -30,6 +30,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from robobert.config import ConfigError
 from robobert.train.batches import TrainStep, check_batch, to_device
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from robobert.train.config import RunConfig, StageConfig
@@ -211,6 +212,10 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         policy = RoboBERTPolicy.from_pretrained(init_from)
     else:
         policy = RoboBERTPolicy(run_cfg.policy)
+    action_dim = len(train_ds.action_stats["min"])
+    if action_dim != policy.config.action_dim:
+        raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
+                          f"{policy.config.action_dim}; set policy.action_dim to {action_dim}")
     policy.set_action_stats(train_ds.action_stats)
     policy.apply_freezing(stage.freeze)
     groups = policy.parameter_groups(tc)
