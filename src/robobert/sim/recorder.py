@@ -112,25 +112,53 @@ def prerequisites(task: str, state: dict, rng: np.random.Generator) -> list[str]
     return [] if task_precondition(task, state) else None
 
 
+def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:
+    """Impose a random symbolic state that suits ``task`` -> the prerequisite tasks to run first."""
+    from robobert.sim.symbolic import random_state
+
+    for _ in range(STATE_TRIES):
+        state = random_state(rng)
+        pre = prerequisites(task, state, rng)
+        if pre is not None:
+            env.set_symbolic_state(state, seed=int(rng.integers(2**31)))
+            return pre
+    raise RuntimeError(f"no symbolic state found in which {task} can be done")
+
+
+def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_steps: int = 360,
+             on_step=None, on_start=None) -> tuple[bool, list[tuple[int, int, str]]]:
+    """From a fresh random state suiting ``task``: its prerequisites, then ``task``, with the expert.
+
+    ``on_start(obs)`` sees the first observation, ``on_step(action, obs, info)`` every step.
+    -> (success of all, annotations (first step, last step, task) of the successful subtasks)."""
+    from robobert.sim.experts import TaskNotFeasible, run_expert
+
+    pre = prepare_state(env, task, rng)
+    if on_start is not None:
+        on_start(env.get_obs())
+    anns: list[tuple[int, int, str]] = []
+    step = 0
+    for sub in pre + [task]:
+        try:
+            success, n = run_expert(env, expert, sub, max_steps, extra_steps=1, on_step=on_step)
+        except TaskNotFeasible:
+            return False, anns
+        if not success:
+            return False, anns
+        anns.append((step, step + n - 1, sub))
+        step += n
+    return True, anns
+
+
 def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
     """Run one unit in ``env`` (a PlayTableEnv of ``unit.scene``) -> arrays + annotations, or None."""
-    from robobert.sim.experts import ScriptedExpert, TaskNotFeasible, run_expert
-    from robobert.sim.symbolic import random_state
+    from robobert.sim.experts import ScriptedExpert, run_expert
 
     rng = np.random.default_rng(unit.seed(cfg.seed))
     for _attempt in range(cfg.attempts):
-        for _ in range(STATE_TRIES):
-            state = random_state(rng)
-            pre = prerequisites(unit.task, state, rng)
-            if pre is not None:
-                break
-        else:
-            raise RuntimeError(f"no symbolic state found in which {unit.task} can be done")
-        env.set_symbolic_state(state, seed=int(rng.integers(2**31)))
         expert = ScriptedExpert(env, noise=cfg.noise, seed=int(rng.integers(2**31)))
         frames: dict[str, list[np.ndarray]] = {}
-        anns: list[tuple[int, int, str]] = []
-        last_obs = [env.get_obs()]
+        last_obs: list[dict] = []
 
         def on_step(action, obs, info):
             o = last_obs[0]
@@ -147,17 +175,8 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
                 frames.setdefault(k, []).append(v)
             last_obs[0] = obs
 
-        ok = True
-        for task in pre + [unit.task]:
-            begin = len(frames.get("rel_actions", []))
-            try:
-                success, _ = run_expert(env, expert, task, cfg.max_steps, extra_steps=1, on_step=on_step)
-            except TaskNotFeasible:
-                success = False
-            if not success:
-                ok = False
-                break
-            anns.append((begin, len(frames["rel_actions"]) - 1, task))
+        ok, anns = run_demo(env, expert, unit.task, rng, cfg.max_steps, on_step,
+                            on_start=lambda obs: last_obs.append(obs))
         if not ok:
             continue
         for _ in range(cfg.chain):
@@ -256,12 +275,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> Path:
 
 
 def _init_worker() -> None:
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    """Worker processes share 2 cores with everything else: keep native libraries single-threaded."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 # -- the split folder ---------------------------------------------------------------------------------

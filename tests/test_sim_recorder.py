@@ -1,0 +1,122 @@
+"""``robobert collect``: CALVIN's on-disk layout, parallel workers, resume, read back by robobert.data."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from robobert.sim.recorder import CollectConfig, collect, load_unit, plan_units, sentence_embeddings
+from robobert.sim.tasks import train_sentences
+
+TASKS = "open_drawer,place_in_slider,turn_on_led"
+
+
+def _run_collect(out, *extra):
+    cmd = [sys.executable, "-m", "robobert.cli", "collect", str(out), "--scenes", "A,D", "--tasks", TASKS,
+           "--episodes-per-task", "1", "--static-size", "48", "--gripper-size", "24", "--workers", "2", *extra]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("playtable")
+    proc = _run_collect(out, "--chain", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+def test_calvin_layout(recording):
+    out, proc = recording
+    root = out / "training"
+    ids = np.load(root / "ep_start_end_ids.npy")
+    assert ids.ndim == 2 and ids.shape[1] == 2 and len(ids) == 6  # 2 scenes x 3 tasks
+    n_frames = int(ids[-1, 1]) + 1
+    files = sorted(root.glob("episode_*.npz"))
+    assert len(files) == n_frames and files[0].name == "episode_0000000.npz"
+    assert np.all(ids[1:, 0] == ids[:-1, 1] + 1)
+    scenes = np.load(root / "scene_info.npy", allow_pickle=True).item()
+    assert set(scenes) == {"calvin_scene_A", "calvin_scene_D"}
+    assert scenes["calvin_scene_A"][0] == 0 and scenes["calvin_scene_D"][1] == n_frames - 1
+    with np.load(files[3]) as z:
+        assert z["rgb_static"].shape == (48, 48, 3) and z["rgb_static"].dtype == np.uint8
+        assert z["rgb_gripper"].shape == (24, 24, 3)
+        assert z["actions"].shape == (7,) and z["rel_actions"].shape == (7,)
+        assert z["robot_obs"].shape == (15,) and z["scene_obs"].shape == (24,)
+        assert np.all(np.abs(z["rel_actions"]) <= 1) and z["rel_actions"][6] in (-1.0, 1.0)
+    ann = np.load(root / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    indx, sentences, tasks = ann["info"]["indx"], ann["language"]["ann"], ann["language"]["task"]
+    assert len(indx) == len(sentences) == len(tasks) >= 6 + 2 * 1  # place_in_slider needs a lift first
+    assert ann["language"]["emb"].shape == (len(indx), 1, 384)
+    for (s, e), sentence, task in zip(indx, sentences, tasks):
+        assert 0 <= s <= e < n_frames
+        assert sentence in train_sentences(task)
+    assert {"open_drawer", "place_in_slider", "turn_on_led", "lift_red_block_table"} & set(tasks) >= {
+        "open_drawer", "place_in_slider", "turn_on_led"}
+
+
+def test_recorded_actions_replay_the_demo(recording):
+    """rel_actions are exactly what was executed: replaying them from the first frame reproduces the scene."""
+    from robobert.sim import PlayTableEnv
+
+    out, _ = recording
+    root = out / "training"
+    ids = np.load(root / "ep_start_end_ids.npy")
+    s, e = (int(v) for v in ids[0])
+    frames = [np.load(root / f"episode_{i:07d}.npz") for i in range(s, e + 1)]
+    with PlayTableEnv("A", seed=0, render=False) as env:
+        env.reset(robot_obs=frames[0]["robot_obs"], scene_obs=frames[0]["scene_obs"])
+        for i, f in enumerate(frames[:-1]):
+            obs, _, _, _ = env.step(f["rel_actions"])
+            np.testing.assert_allclose(env.target_pos, f["actions"][:3], atol=1e-5)
+        np.testing.assert_allclose(obs["scene_obs"][:4], frames[-1]["scene_obs"][:4], atol=0.02)
+
+
+def test_resume_skips_finished_units(recording):
+    out, _ = recording
+    units = sorted((out / ".units" / "training").glob("*.npz"))
+    stamps = {u: u.stat().st_mtime_ns for u in units}
+    proc = _run_collect(out, "--chain", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert {u: u.stat().st_mtime_ns for u in units} == stamps  # nothing re-recorded
+
+
+def test_data_reader_reads_the_recording(recording):
+    from robobert.data.calvin import CalvinSource
+
+    out, _ = recording
+    src = CalvinSource(out / "training")
+    assert len(src.episodes()) == 6
+    anns = src.annotations()
+    assert anns and {a.task for a in anns} >= {"open_drawer", "turn_on_led"}
+    frame = src.read_frame(anns[0].start)
+    assert frame["rgb_static"].shape == (48, 48, 3) and frame["actions"].shape == (7,)
+    assert set(src.scenes()) == {"calvin_scene_A", "calvin_scene_D"}
+
+
+def test_collect_config_is_validated(tmp_path):
+    with pytest.raises(ValueError, match="unknown task"):
+        CollectConfig(out=str(tmp_path), tasks=["dance"])
+    with pytest.raises(ValueError, match="unknown scene"):
+        CollectConfig(out=str(tmp_path), scenes=["Z"])
+    proc = subprocess.run([sys.executable, "-m", "robobert.cli", "collect", str(tmp_path), "--tasks", "fly"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "unknown task 'fly'" in proc.stderr
+
+
+def test_in_process_collect_with_depth_and_minilm(tmp_path):
+    cfg = CollectConfig(out=str(tmp_path), scenes=["B"], tasks=["turn_off_lightbulb"], episodes_per_task=1,
+                        static_size=(32, 32), gripper_size=(16, 16), depth=True, lang_emb="minilm")
+    root = collect(cfg, progress=False)
+    with np.load(root / "episode_0000000.npz") as z:
+        assert z["depth_static"].shape == (32, 32) and z["depth_gripper"].shape == (16, 16)
+    ann = np.load(root / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    emb = ann["language"]["emb"]
+    assert emb.shape == (1, 1, 384) and abs(float(np.linalg.norm(emb[0, 0])) - 1) < 1e-4
+    unit = load_unit(tmp_path / ".units" / "training" / f"{plan_units(cfg)[0].name}.npz")
+    assert unit["annotations"][-1][2] == "turn_off_lightbulb"
+    # similar sentences get similar real embeddings
+    e = sentence_embeddings(["open the drawer", "pull the drawer open", "turn on the led"], "minilm")[:, 0]
+    assert e[0] @ e[1] > e[0] @ e[2]
