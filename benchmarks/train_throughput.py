@@ -9,8 +9,9 @@ encoding, mixup, diffusion loss, AdamW, EMA) on a synthetic store with CALVIN's 
     python benchmarks/train_throughput.py --preset paper       # paper preset (bf16 autocast on CUDA)
 
 With CUDA present and no --preset, both the tiny preset and the paper preset (bf16) are measured.
-The paper preset is built with random weights (a BERT-base-sized random BERT saved locally, a
-random ViT-B/32), since no weights are downloaded; the speed does not depend on the values.
+The paper preset is built with random weights (a BERT-base-sized random BERT and a random ViT-B/32,
+saved locally and loaded through ``from_pretrained``), since no weights are downloaded; the speed
+does not depend on the values.
 """
 
 from __future__ import annotations
@@ -50,9 +51,12 @@ def policy_config(preset: str, folder: Path):
     if preset == "paper":
         from robobert.policy.testing import make_tiny_bert
 
+        from transformers import CLIPVisionConfig, CLIPVisionModel
+
         bert = make_tiny_bert(folder / "bert-base-random", hidden_size=768, layers=12, heads=12)
-        cfg = cfg.replace(text=cfg.text.replace(encoder=str(bert)),
-                          vision=cfg.vision.replace(pretrained=False))
+        vit = folder / "vit-b32-random"
+        CLIPVisionModel(CLIPVisionConfig()).save_pretrained(vit)     # ViT-B/32 at 224, random weights
+        cfg = cfg.replace(text=cfg.text.replace(encoder=str(bert)), vision=cfg.vision.replace(model=str(vit)))
     return cfg
 
 
