@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -52,23 +54,36 @@ def test_scripted_experts_reach_average_length_near_5(tmp_path):
     assert [tuple(c["tasks"]) for c in doc["chains"]] == [c.tasks for c in fixed]
 
 
-def test_do_nothing_scores_zero_through_the_cli(tmp_path):
+def test_do_nothing_scores_zero_and_an_interrupted_cli_run_resumes(tmp_path):
     out = tmp_path / "noop"
-    cmd = [sys.executable, "-m", "robobert.cli", "eval", "--policy", "noop", "--chains", "2", "--max-steps", "30",
+    cmd = [sys.executable, "-m", "robobert.cli", "eval", "--policy", "noop", "--chains", "3", "--max-steps", "30",
            "--out", str(out), "--no-progress"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    store = out / RESULTS_FILE
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if store.is_file() and store.read_text().count("\n") >= 1:
+            proc.send_signal(signal.SIGINT)  # Ctrl-C after the first finished chain
+            break
+        time.sleep(0.05)
+    _, err = proc.communicate(timeout=120)
+    first = store.read_text().splitlines()
+    assert 1 <= len(first) <= 3, first
+    if len(first) < 3:
+        assert proc.returncode == 130 and "resume" in err
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr
-    assert "| 2 | 0.0% | 0.0% | 0.0% | 0.0% | 0.0% | 0.00 |" in proc.stdout
-    lines = (out / RESULTS_FILE).read_text().splitlines()
-    assert len(lines) == 2
+    assert "| 3 | 0.0% | 0.0% | 0.0% | 0.0% | 0.0% | 0.00 |" in proc.stdout
+    lines = store.read_text().splitlines()
+    assert lines[: len(first)] == first and len(lines) == 3  # finished chains kept, the rest run once
+    assert sorted(json.loads(line)["index"] for line in lines) == [0, 1, 2]
     for line in lines:
         chain = json.loads(line)
         assert chain["successes"] == 0 and chain["subtasks"][0]["steps"] == 30 and len(chain["subtasks"]) == 1
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["meta"]["chains_run_this_run"] == 3 - len(first)
     assert (out / "success_by_length.png").is_file() and (out / "results.md").is_file()
-    # re-running the same command resumes: nothing left to run
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0 and len((out / RESULTS_FILE).read_text().splitlines()) == 2
-    assert json.loads((out / "results.json").read_text())["meta"]["chains_run_this_run"] == 0
 
 
 def test_cli_rejects_bad_input(tmp_path):
