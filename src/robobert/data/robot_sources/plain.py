@@ -14,6 +14,7 @@ Pickled npz members are refused.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -139,8 +140,13 @@ class PlainEpisodesSource(RobotSource):
                                 str(path), self.opts)
 
 
+_CALVIN_FRAME = re.compile(r"episode_\d{7}\.npz")
+
+
 def is_plain_folder(path: Path) -> bool:
+    """A folder of episode files that is neither a LeRobot dataset nor CALVIN's one-npz-per-frame layout."""
     path = Path(path)
-    return (path.is_dir() and not (path / "meta" / "info.json").is_file()
-            and not (path / "ep_start_end_ids.npy").is_file()
-            and any(p.suffix.lower() in PLAIN_SUFFIXES for p in path.iterdir()))
+    if not path.is_dir() or (path / "meta" / "info.json").is_file() or (path / "ep_start_end_ids.npy").is_file():
+        return False
+    files = [p.name for p in path.iterdir() if p.suffix.lower() in PLAIN_SUFFIXES]
+    return bool(files) and not all(_CALVIN_FRAME.fullmatch(f) for f in files)
