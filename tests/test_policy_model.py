@@ -226,3 +226,17 @@ def test_normalizer_limits_round_trip_and_constant_dims():
         norm.set_stats({"min": np.array([0, np.nan, 0]), "max": np.ones(3)})
     none = Normalizer(3, 0, "none")
     torch.testing.assert_close(none.unnormalize(none.normalize(x * 7)), x * 7)
+
+
+def test_cache_filled_under_inference_mode_still_trains(bert):
+    """A sentence first seen under torch.inference_mode (serving, validation) can later be trained on."""
+    cfg = micro_config(text_encoder_path=bert)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(7))
+    images = _images(cfg.cameras, 1, 2, {"rgb_static": 32, "rgb_gripper": 32})
+    with torch.inference_mode():
+        policy.predict_chunk(images, "open the drawer")
+    batch = {"images": images, "actions": torch.rand(1, cfg.horizon, 7), "instruction": ["open the drawer"]}
+    loss, _ = policy.loss(batch)
+    loss.backward()
+    assert policy.head.final[1].weight.grad is not None

@@ -165,7 +165,8 @@ class RoboBERTPolicy(nn.Module):
     # ------------------------------------------------------------------ inference
     def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
-        chunk = self.diffusion.sample(lambda x, t: self.head(x, t, cond), shape, cond.device, generator)
+        terms = self.head.cond_terms(cond)  # the condition's FiLM share, computed once per plan
+        chunk = self.diffusion.sample(lambda x, t: self.head(x, t, cond_terms=terms), shape, cond.device, generator)
         return self.normalizer.unnormalize(chunk)
 
     def predict_chunk(self, images: Mapping[str, Any], instruction: str | list[str], proprio: Any = None,

@@ -83,10 +83,11 @@ class InstructionEncoder(nn.Module):
         if self._tokenizer is None:
             from transformers import AutoTokenizer
 
+            ref = self.cfg.tokenizer or self.cfg.encoder
             try:
-                self._tokenizer = AutoTokenizer.from_pretrained(resolve_text_encoder(self.cfg.encoder))
+                self._tokenizer = AutoTokenizer.from_pretrained(resolve_text_encoder(ref))
             except (OSError, ValueError) as e:
-                raise OSError(f"could not load the tokenizer of text encoder {self.cfg.encoder!r}: {e}") from e
+                raise OSError(f"could not load the tokenizer {ref!r} of the text encoder: {e}") from e
         return self._tokenizer
 
     @property
@@ -130,6 +131,10 @@ class InstructionEncoder(nn.Module):
             with torch.no_grad():
                 emb, _ = self._encode([s])
             self._cache[s] = emb[0].clone()
+        if not torch.is_inference_mode_enabled():  # entries made under inference_mode cannot enter autograd
+            for s in set(sentences):
+                if self._cache[s].is_inference():
+                    self._cache[s] = self._cache[s].clone()
         feats = [self._cache[s] for s in sentences]
         length = max(f.shape[0] for f in feats)
         emb = feats[0].new_zeros(len(feats), length, self.hidden_size)

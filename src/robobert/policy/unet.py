@@ -1,8 +1,8 @@
 """ConditionalUnet1D: the CNN diffusion action head, conditioned by FiLM.
 
 A 1-D U-Net over the action chunk's time axis. Every residual block modulates its features with a
-per-channel scale and bias computed from the global condition (diffusion-step embedding ++ fused
-observation). ``forward(sample (B, T, A), timestep (B,), cond (B, C)) -> epsilon (B, T, A)``.
+per-channel scale and bias computed from the diffusion-step embedding and the global condition (the
+fused observation). ``forward(sample (B, T, A), timestep (B,), cond (B, C)) -> epsilon (B, T, A)``.
 T must be divisible by ``2 ** (len(down_dims) - 1)``.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
@@ -43,18 +44,31 @@ class ConvBlock(nn.Module):
 
 
 class FiLMResidualBlock(nn.Module):
-    """Two conv blocks; between them ``h = scale(cond) * h + bias(cond)``; 1x1 residual when widths differ."""
+    """Two conv blocks; between them ``h = scale * h + bias`` (FiLM), ``(scale, bias)`` a linear map of
+    ``Mish(step_embedding ++ global_cond)``; 1x1 residual when widths differ.
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int):
+    The linear map is kept as two parts, ``film_step`` (step embedding) and ``film_cond`` (global
+    condition): the same function, but the condition part can be computed once per plan instead of once
+    per denoising step (it holds most of the FiLM weights).
+    """
+
+    def __init__(self, c_in: int, c_out: int, step_dim: int, cond_dim: int, kernel: int, groups: int):
         super().__init__()
         self.block1 = ConvBlock(c_in, c_out, kernel, groups)
         self.block2 = ConvBlock(c_out, c_out, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.film_step = nn.Linear(step_dim, 2 * c_out, bias=False)
+        self.film_cond = nn.Linear(cond_dim, 2 * c_out)
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def cond_term(self, cond: torch.Tensor) -> torch.Tensor:
+        """``(B, cond_dim)`` global condition -> its ``(B, 2 * c_out)`` share of the FiLM parameters."""
+        return self.film_cond(F.mish(cond))
+
+    def forward(self, x: torch.Tensor, step: torch.Tensor, cond_term: torch.Tensor) -> torch.Tensor:
+        """x (B, c_in, T), step (B, step_dim) embedding, cond_term (B, 2 c_out) -> (B, c_out, T)."""
         h = self.block1(x)
-        scale, bias = rearrange(self.film(cond), "b (two c) -> two b c 1", two=2)
+        film = self.film_step(F.mish(step)) + cond_term
+        scale, bias = rearrange(film, "b (two c) -> two b c 1", two=2)
         h = self.block2(scale * h + bias)
         return h + self.residual(x)
 
@@ -66,42 +80,64 @@ class ConditionalUnet1D(nn.Module):
                  kernel_size: int = 5, n_groups: int = 8, step_embed_dim: int = 256):
         super().__init__()
         self.step_embed = StepEmbedding(step_embed_dim)
-        cond_dim = step_embed_dim + global_cond_dim
+        film = (step_embed_dim, global_cond_dim, kernel_size, n_groups)
         dims = [action_dim, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([
-                FiLMResidualBlock(c_in, c_out, cond_dim, kernel_size, n_groups),
-                FiLMResidualBlock(c_out, c_out, cond_dim, kernel_size, n_groups),
+                FiLMResidualBlock(c_in, c_out, *film),
+                FiLMResidualBlock(c_out, c_out, *film),
                 nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
             ]))
         mid = down_dims[-1]
-        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, cond_dim, kernel_size, n_groups) for _ in range(2)])
+        self.mid = nn.ModuleList([FiLMResidualBlock(mid, mid, *film) for _ in range(2)])
         self.up = nn.ModuleList()
         for c_in, c_out in reversed(pairs[1:]):  # each up level undoes one down-sampling
             self.up.append(nn.ModuleList([
-                FiLMResidualBlock(c_out * 2, c_in, cond_dim, kernel_size, n_groups),
-                FiLMResidualBlock(c_in, c_in, cond_dim, kernel_size, n_groups),
+                FiLMResidualBlock(c_out * 2, c_in, *film),
+                FiLMResidualBlock(c_in, c_in, *film),
                 nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
             ]))
         self.final = nn.Sequential(ConvBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def blocks(self) -> list[FiLMResidualBlock]:
+        """Every FiLM block, in the order :meth:`forward` runs them."""
+        out = []
+        for res1, res2, _ in self.down:
+            out += [res1, res2]
+        out += list(self.mid)
+        for res1, res2, _ in self.up:
+            out += [res1, res2]
+        return out
+
+    def cond_terms(self, cond: torch.Tensor) -> list[torch.Tensor]:
+        """Per-block FiLM share of the global condition ``(B, C)``; reuse across the denoising steps."""
+        return [block.cond_term(cond) for block in self.blocks()]
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor | None = None,
+                cond_terms: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """sample (B, T, A), timestep (B,) or scalar, cond (B, C) (or its precomputed ``cond_terms``)
+        -> predicted noise (B, T, A)."""
+        if cond_terms is None:
+            cond_terms = self.cond_terms(cond)
         if timestep.ndim == 0:
             timestep = timestep.expand(sample.shape[0])
-        c = torch.cat([self.step_embed(timestep.to(sample.device)), cond], dim=-1)
+        step = self.step_embed(timestep.to(sample.device))
+        terms = iter(cond_terms)
         x = rearrange(sample, "b t a -> b a t")
         skips = []
         for res1, res2, downsample in self.down:
-            x = res2(res1(x, c), c)
+            x = res1(x, step, next(terms))
+            x = res2(x, step, next(terms))
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
-            x = block(x, c)
+            x = block(x, step, next(terms))
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = upsample(res2(res1(x, c), c))
+            x = res1(x, step, next(terms))
+            x = upsample(res2(x, step, next(terms)))
         return rearrange(self.final(x), "b a t -> b t a")
