@@ -62,9 +62,10 @@ def png_bytes(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def make_lerobot_v3(root: Path, lengths=(6, 8, 5), wrist_as_image: bool = True) -> Path:
-    """A LeRobot v3 dataset: all episodes in one data file and one mp4 per camera (back to back);
-    the wrist camera stored as PNG images inside the parquet file when ``wrist_as_image``."""
+def make_lerobot_v3(root: Path, lengths=(6, 8, 5), wrist_as_image: bool = True, per_file: int = 100) -> Path:
+    """A LeRobot v3 dataset: ``per_file`` episodes per data file and per mp4 (back to back, in files
+    file-000, file-001, ...); the wrist camera stored as PNG images inside the parquet files when
+    ``wrist_as_image``."""
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (root / "data" / "chunk-000").mkdir(parents=True)
     features = {
@@ -88,13 +89,19 @@ def make_lerobot_v3(root: Path, lengths=(6, 8, 5), wrist_as_image: bool = True) 
     (root / "meta" / "info.json").write_text(json.dumps(info))
     pq.write_table(pa.table({"task_index": list(range(len(TASKS))), "__index_level_0__": TASKS}),
                    root / "meta" / "tasks.parquet")
-    rows = {k: [] for k in ["observation.state", "action", "timestamp", "frame_index", "episode_index", "index",
-                            "task_index", "observation.images.wrist"]}
-    top_frames, wrist_frames, ep_rows, start, t0 = [], [], [], 0, 0.0
+    cols = ["observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"]
+    if wrist_as_image:
+        cols.append("observation.images.wrist")
+    video_keys = ["observation.images.top"] + ([] if wrist_as_image else ["observation.images.wrist"])
+    files: dict[int, dict] = {}
+    ep_rows, start = [], 0
     for ep, n in enumerate(lengths):
+        fi = ep // per_file
+        f = files.setdefault(fi, {"rows": {k: [] for k in cols}, "top": [], "wrist": [], "t0": 0.0})
         top, wrist, actions, state = episode_arrays(ep, n)
-        top_frames.append(top)
-        wrist_frames.append(wrist)
+        f["top"].append(top)
+        f["wrist"].append(wrist)
+        rows = f["rows"]
         for i in range(n):
             rows["observation.state"].append(state[i].tolist())
             rows["action"].append(actions[i].tolist())
@@ -103,24 +110,46 @@ def make_lerobot_v3(root: Path, lengths=(6, 8, 5), wrist_as_image: bool = True) 
             rows["episode_index"].append(ep)
             rows["index"].append(start + i)
             rows["task_index"].append(ep % len(TASKS))
-            rows["observation.images.wrist"].append({"bytes": png_bytes(wrist[i]), "path": None})
+            if wrist_as_image:
+                rows["observation.images.wrist"].append({"bytes": png_bytes(wrist[i]), "path": None})
         row = {"episode_index": ep, "tasks": [TASKS[ep % len(TASKS)]], "length": n,
-               "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": start,
+               "data/chunk_index": 0, "data/file_index": fi, "dataset_from_index": start,
                "dataset_to_index": start + n}
-        keys = ["observation.images.top"] + ([] if wrist_as_image else ["observation.images.wrist"])
-        for key in keys:
-            row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
-                        f"videos/{key}/from_timestamp": t0, f"videos/{key}/to_timestamp": t0 + n / FPS})
+        for key in video_keys:
+            row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": fi,
+                        f"videos/{key}/from_timestamp": f["t0"], f"videos/{key}/to_timestamp": f["t0"] + n / FPS})
         ep_rows.append(row)
         start += n
-        t0 += n / FPS
-    if not wrist_as_image:
-        del rows["observation.images.wrist"]
-        write_mp4(root / "videos" / "observation.images.wrist" / "chunk-000" / "file-000.mp4",
-                  np.concatenate(wrist_frames))
-    pq.write_table(pa.table(rows), root / "data" / "chunk-000" / "file-000.parquet")
+        f["t0"] += n / FPS
+    for fi, f in files.items():
+        pq.write_table(pa.table(f["rows"]), root / "data" / "chunk-000" / f"file-{fi:03d}.parquet")
+        for key, frames in (("observation.images.top", f["top"]), ("observation.images.wrist", f["wrist"])):
+            if key in video_keys:
+                write_mp4(root / "videos" / key / "chunk-000" / f"file-{fi:03d}.mp4", np.concatenate(frames))
     pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
-    write_mp4(root / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4", np.concatenate(top_frames))
+    return root
+
+
+def make_lerobot_v21(root: Path, lengths=(4, 5)) -> Path:
+    """A LeRobot v2.1 dataset: one parquet and one mp4 per episode, tasks.jsonl."""
+    (root / "meta").mkdir(parents=True)
+    info = {"codebase_version": "v2.1", "fps": FPS, "chunks_size": 1000, "total_episodes": len(lengths),
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+            "features": {"observation.images.top": {"dtype": "video", "shape": [32, 48, 3]},
+                         "action": {"dtype": "float32", "shape": [7]},
+                         "task_index": {"dtype": "int64", "shape": [1]}}}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
+                                                       for i, t in enumerate(TASKS)))
+    for ep, n in enumerate(lengths):
+        top, _, actions, _ = episode_arrays(ep, n)
+        (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table({"action": actions.tolist(), "timestamp": [i / FPS for i in range(n)],
+                                 "frame_index": list(range(n)), "episode_index": [ep] * n,
+                                 "task_index": [(ep + 1) % len(TASKS)] * n}),
+                       root / "data" / "chunk-000" / f"episode_{ep:06d}.parquet")
+        write_mp4(root / "videos" / "chunk-000" / "observation.images.top" / f"episode_{ep:06d}.mp4", top)
     return root
 
 
@@ -196,6 +225,26 @@ def test_lerobot_video_only_cameras_auto_named_and_resized(tmp_path):
     assert spec["top"].shape == (24, 24, 3) and "robot_obs" not in spec
     frame = source.read_frame(4 + 2)
     np.testing.assert_allclose(frame["wrist"].reshape(-1, 3).mean(0), frame_colour(1, 2, 1), atol=4)
+
+
+def test_lerobot_v3_episodes_spread_over_several_files(tmp_path):
+    src = make_lerobot_v3(tmp_path / "lr", lengths=(3, 4, 5, 2), wrist_as_image=False, per_file=2)
+    assert sorted(p.name for p in (src / "data" / "chunk-000").iterdir()) == ["file-000.parquet", "file-001.parquet"]
+    source = LeRobotSource(src)
+    assert source.episodes() == [(0, 2), (3, 6), (7, 11), (12, 13)]
+    # episode 3 is the second one of file-001: its video segment starts 0.5 s into that mp4
+    frame = source.read_frame(12 + 1)
+    np.testing.assert_allclose(frame["top"].reshape(-1, 3).mean(0), frame_colour(3, 1, 0), atol=4)
+    np.testing.assert_allclose(frame["actions"], 3 + 0.01, atol=1e-6)
+
+
+def test_lerobot_v21_per_episode_files(tmp_path):
+    src = make_lerobot_v21(tmp_path / "v21")
+    source = open_source(src, "auto", options=RobotSourceOptions(cameras={"observation.images.top": "rgb_static"}))
+    assert [a.sentence for a in source.annotations()] == [TASKS[1], TASKS[0]]
+    assert "robot_obs" not in source.frame_spec()
+    frame = source.read_frame(4 + 3)
+    np.testing.assert_allclose(frame["rgb_static"].reshape(-1, 3).mean(0), frame_colour(1, 3, 0), atol=4)
 
 
 def test_plain_npz_and_hdf5_convert(tmp_path):
