@@ -1,0 +1,309 @@
+"""``robobert quickstart``: the whole pipeline on the built-in play table, end to end on a CPU.
+
+Five phases, each resumable, each recorded in ``OUT/phases.json`` once finished:
+
+1. ``collect``   scripted-expert demonstrations in scenes A, B, C (CALVIN's on-disk format);
+2. ``convert``   into the fast store;
+3. ``train``     the ``tiny`` preset through both stages (standard language with the vision encoder
+                 frozen but for its last block, then natural language with everything unfrozen),
+                 with the paper's augmentations;
+4. ``evaluate``  CALVIN's long-horizon protocol in the unseen scene D with the held-out evaluation
+                 sentences, plus a rollout video of the first chain;
+5. ``report``    the results table in the terminal and ``OUT/results.md``.
+
+Re-running the same command skips finished phases and resumes an interrupted one (each phase's own
+resume: finished demonstrations, store chunks, training checkpoints and evaluated chains are kept).
+``--budget`` (minutes) scales demonstrations, training steps and chains through :func:`plan`, whose
+rates were measured on a 2-core CPU (see the README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from robobert.config import Config, ConfigError, require
+
+PHASES = ("collect", "convert", "train", "evaluate", "report")
+QUICKSTART_CONFIG = "quickstart_config.json"
+PHASES_FILE = "phases.json"
+
+# Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running), used
+# only to turn a time budget into work sizes and to estimate the time left.
+SECONDS_PER_DEMO = 3.0          # one scripted demonstration (target task + chained tasks), per worker
+SECONDS_PER_TRAIN_STEP = 0.45   # one optimizer step of the tiny preset at batch 32, augmentations on
+SECONDS_PER_CHAIN = 60.0        # one evaluation chain of a learned policy, per worker
+
+
+@dataclasses.dataclass
+class QuickstartConfig(Config):
+    """What the quickstart runs; written to ``OUT/quickstart_config.json`` and checked on resume.
+
+    Derived from a time budget by :func:`plan`; every field can be overridden from the command line.
+    """
+
+    out: str = "runs/quickstart"
+    budget_minutes: float = 40.0
+    train_scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
+    eval_scene: str = "D"
+    tasks: str = "all"
+    episodes_per_task: int = 3
+    chain: int = 1
+    steps_stage1: int = 2000
+    steps_stage2: int = 1000
+    batch_size: int = 32
+    augment: bool = True
+    chains: int = 20
+    max_steps: int = 360
+    workers: int = 2
+    video_chains: int = 1
+    seed: int = 0
+
+    def validate(self) -> None:
+        require(self.budget_minutes > 0, f"budget must be positive, got {self.budget_minutes}")
+        require(len(self.train_scenes) >= 1, "at least one training scene")
+        require(self.eval_scene not in self.train_scenes or len(self.train_scenes) == 4,
+                "the evaluation scene should be unseen in training (ABC -> D); pass all four scenes for ABCD -> D")
+        require(self.episodes_per_task >= 1, "episodes_per_task must be >= 1")
+        require(self.chain >= 0, "chain must be >= 0")
+        require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
+        require(self.batch_size >= 1, "batch_size must be >= 1")
+        require(self.chains >= 1, "chains must be >= 1")
+        require(self.max_steps >= 1, "max_steps must be >= 1")
+        require(self.workers >= 1, "workers must be >= 1")
+        require(self.video_chains >= 0, "video_chains must be >= 0")
+
+
+def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
+    """Turn a time budget into work sizes: about 20% collecting, 55% training, 25% evaluating.
+
+    The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
+    """
+    from robobert.sim.tasks import TASKS
+
+    require(budget_minutes > 0, f"budget must be positive, got {budget_minutes}")
+    seconds = budget_minutes * 60.0
+    n_tasks = n_tasks or len(TASKS)
+    n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
+    demos = seconds * 0.20 * workers / SECONDS_PER_DEMO
+    episodes = max(1, int(demos / (n_tasks * n_scenes)))
+    steps = max(20, int(seconds * 0.55 / SECONDS_PER_TRAIN_STEP))
+    chains = max(1, int(seconds * 0.25 * workers / SECONDS_PER_CHAIN))
+    fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
+                  steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
+                  chains=chains, workers=workers)
+    fields.update(overrides)
+    return QuickstartConfig(**fields)
+
+
+def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
+    """Expected wall time of each phase under the measured rates."""
+    from robobert.sim.tasks import TASKS, parse_tasks
+
+    n_tasks = len(TASKS) if cfg.tasks == "all" else len(parse_tasks(cfg.tasks))
+    demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
+    return {
+        "collect": demos * SECONDS_PER_DEMO * (1 + cfg.chain) / 2 / cfg.workers,
+        "convert": max(5.0, demos * 0.15),
+        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32,
+        "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
+        "report": 1.0,
+    }
+
+
+class Phases:
+    """The record of finished phases (``OUT/phases.json``): name -> {"seconds": wall time, ...}."""
+
+    def __init__(self, out: Path):
+        self.path = out / PHASES_FILE
+        self.done: dict[str, dict[str, Any]] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    def finish(self, name: str, seconds: float, **extra: Any) -> None:
+        self.done[name] = {"seconds": round(seconds, 1), **extra}
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.done, indent=2) + "\n")
+        tmp.replace(self.path)
+
+
+def _fmt(seconds: float) -> str:
+    seconds = int(max(0, seconds))
+    return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def _paths(out: Path) -> dict[str, Path]:
+    return {"data": out / "data", "store": out / "store", "run": out / "train", "eval": out / "eval",
+            "policy": out / "policy"}
+
+
+def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) every phase into ``cfg.out``; returns ``OUT/results.json`` (summary, meta, quickstart)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / QUICKSTART_CONFIG
+    if saved.is_file():
+        previous = QuickstartConfig.load(saved)
+        if previous.to_dict() != cfg.to_dict():
+            diff = {k: (v, cfg.to_dict()[k]) for k, v in previous.to_dict().items() if cfg.to_dict()[k] != v}
+            raise ConfigError(f"{out} holds a quickstart with other settings {diff} (saved, given); "
+                              f"re-run with the same options to resume, or pass another --out")
+    cfg.save(saved)
+    phases = Phases(out)
+    paths = _paths(out)
+    estimates = estimate_seconds(cfg)
+    steps: dict[str, Callable[[], dict[str, Any]]] = {
+        "collect": lambda: _collect(cfg, paths, progress),
+        "convert": lambda: _convert(paths, progress),
+        "train": lambda: _train(cfg, paths, progress),
+        "evaluate": lambda: _evaluate(cfg, paths, progress),
+        "report": lambda: _report(cfg, out, paths, phases, log),
+    }
+    for i, name in enumerate(PHASES, 1):
+        left = sum(estimates[p] for p in PHASES[i - 1:] if p not in phases.done)
+        if name in phases.done and name != "report":
+            log(f"[{i}/{len(PHASES)}] {name}: done earlier ({_fmt(phases.done[name]['seconds'])}), skipped")
+            continue
+        log(f"[{i}/{len(PHASES)}] {name}: about {_fmt(estimates[name])} (all phases left: about {_fmt(left)})")
+        t0 = time.perf_counter()
+        extra = steps[name]()
+        phases.finish(name, time.perf_counter() - t0, **(extra or {}))
+    return json.loads((out / "results.json").read_text())
+
+
+def _collect(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+    from robobert.sim.recorder import CollectConfig, collect
+    from robobert.sim.tasks import parse_tasks
+
+    ccfg = CollectConfig(out=str(paths["data"]), split="training", scenes=list(cfg.train_scenes),
+                         tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
+                         workers=cfg.workers, seed=cfg.seed)
+    split = collect(ccfg, progress=progress)
+    return {"frames": len(list(split.glob("episode_*.npz")))}
+
+
+def _convert(paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+    from robobert.data import Store, convert, is_store
+
+    if is_store(paths["store"]):  # converted earlier, the phase record was not written: reuse it
+        store = Store(paths["store"], verify=True)
+    else:  # a fresh conversion, or the resume of an interrupted one
+        store = convert(paths["data"] / "training", paths["store"], progress=progress)
+    return {"frames": store.n_frames, "annotations": len(store.annotations)}
+
+
+def _train(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+    from robobert.data import AugmentConfig, DataConfig
+    from robobert.policy import make_preset
+    from robobert.train import RunConfig, align_data_with_policy, train
+
+    NO_AUGMENT = AugmentConfig(salt_pepper=False, translate=False, color_jitter=False, mixup=False)
+    run = paths["run"]
+    if (run / "run_config.json").is_file():
+        from robobert.train import load_run_config
+
+        result = train(load_run_config(run), resume=True, progress=progress)
+    else:
+        run_cfg = RunConfig(out=str(run), recipe="two-stage", policy=make_preset("tiny"),
+                            data=DataConfig(path=str(paths["store"]),
+                                            augment=AugmentConfig() if cfg.augment else NO_AUGMENT))
+        run_cfg.stage1.train = run_cfg.stage1.train.replace(steps=cfg.steps_stage1, batch_size=cfg.batch_size,
+                                                            seed=cfg.seed, warmup_steps=min(200, cfg.steps_stage1 // 10),
+                                                            checkpoint_every=max(50, cfg.steps_stage1 // 10))
+        run_cfg.stage2.train = run_cfg.stage2.train.replace(steps=cfg.steps_stage2, batch_size=cfg.batch_size,
+                                                            seed=cfg.seed + 1, warmup_steps=min(100, cfg.steps_stage2 // 10),
+                                                            checkpoint_every=max(50, cfg.steps_stage2 // 10))
+        result = train(align_data_with_policy(run_cfg), progress=progress)
+    if paths["policy"].exists():
+        shutil.rmtree(paths["policy"])
+    shutil.copytree(result.policy_dir, paths["policy"])
+    return {"policy": str(paths["policy"].relative_to(paths["policy"].parent))}
+
+
+def _evaluate(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+    from robobert.evaluate.runner import EvalConfig, evaluate
+
+    ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
+                      max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
+                      checkpoint=str(paths["policy"]), seed=cfg.seed)
+    summary = evaluate(ecfg, paths["eval"], progress=progress)
+    return {"avg_len": summary["avg_len"]}
+
+
+def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Phases,
+            log: Callable[[str], None]) -> dict[str, Any]:
+    from robobert.evaluate.report import markdown_table
+
+    eval_dir = paths["eval"]
+    results = json.loads((eval_dir / "results.json").read_text())
+    summary = results["summary"]
+    results["quickstart"] = {"config": cfg.to_dict(),
+                             "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()}}
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    for name in ("success_by_length.png",):
+        if (eval_dir / name).is_file():
+            shutil.copy2(eval_dir / name, out / name)
+    for stage in ("stage1", "stage2"):
+        curve = paths["run"] / stage / "loss_curve.png"
+        if curve.is_file():
+            shutil.copy2(curve, out / f"loss_curve_{stage}.png")
+    videos = sorted((eval_dir / "videos").glob("*")) if (eval_dir / "videos").is_dir() else []
+    for v in videos[:1]:
+        shutil.copy2(v, out / f"rollout{v.suffix}")
+    table = markdown_table(summary, title=f"RoboBERT tiny, trained on {','.join(cfg.train_scenes)}, "
+                                          f"evaluated on unseen {cfg.eval_scene} (held-out sentences)")
+    timing = "\n".join(f"| {k} | {_fmt(v['seconds'])} |" for k, v in phases.done.items())
+    text = f"{table}\n\n| phase | wall time |\n|---|---|\n{timing}\n"
+    (out / "results.md").write_text(text)
+    log("\n" + text)
+    log(f"outputs in {out}: policy/, results.json, results.md, success_by_length.png, loss curves, rollout video")
+    return {}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "quickstart",
+        help="record demos, train the tiny preset through both stages, evaluate in the unseen scene D",
+        description=__doc__.split("\n\n")[0] + " Re-running the same command resumes.",
+    )
+    p.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
+    p.add_argument("--budget", type=float, default=40.0, metavar="MINUTES",
+                   help="time budget in minutes on 2 CPU cores; scales demos, steps and chains (default 40)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
+    for name, typ in (("episodes-per-task", int), ("steps-stage1", int), ("steps-stage2", int), ("chains", int),
+                      ("max-steps", int), ("batch-size", int), ("chain", int), ("video-chains", int),
+                      ("seed", int)):
+        p.add_argument(f"--{name}", type=typ, default=None, help="override the budget's plan")
+    p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
+    p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cli)
+
+
+def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
+    overrides = {k: v for k, v in vars(args).items()
+                 if k in {f.name for f in dataclasses.fields(QuickstartConfig)} and v is not None
+                 and k not in ("budget_minutes", "workers", "out")}
+    if args.no_augment:
+        overrides["augment"] = False
+    n_tasks = None
+    if args.tasks and args.tasks != "all":
+        from robobert.sim.tasks import parse_tasks
+
+        n_tasks = len(parse_tasks(args.tasks))
+    return plan(args.budget, workers=args.workers, n_tasks=n_tasks, out=args.out, **overrides)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    try:
+        cfg = config_from_args(args)
+        summary = run_quickstart(cfg, progress=not args.quiet)
+    except (ConfigError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"average length in scene {cfg.eval_scene}: {summary['summary']['avg_len']:.2f} of 5")
+    return 0
