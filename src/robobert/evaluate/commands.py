@@ -85,6 +85,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"robobert eval: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out(args)
+    import torch
+
+    torch.set_num_threads(cfg.torch_threads)  # workers set their own
     try:
         summary = evaluate(cfg, out, progress=not args.no_progress)
     except (ConfigError, FileNotFoundError, ImportError) as e:

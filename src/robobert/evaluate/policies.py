@@ -137,7 +137,10 @@ class ExpertPolicy:
         sim_env = getattr(env, "env", None)
         if sim_env is None or not hasattr(env, "tasks"):
             raise TypeError("the scripted experts need the built-in play table (PlayTableEvalEnv)")
-        return cls(sim_env, {env.eval_sentence(t): t for t in env.tasks}, seed)
+        table = {env.eval_sentence(t): t for t in env.tasks}
+        if len(table) != len(env.tasks):
+            raise ValueError("two tasks share an evaluation sentence: the expert could not tell them apart")
+        return cls(sim_env, table, seed)
 
     def reset(self) -> None:
         self._task = None
