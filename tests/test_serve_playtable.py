@@ -77,3 +77,16 @@ def test_subprocess_server_survives_hostile_clients(server):
                         timestamps=1.0)
         np.testing.assert_allclose(chunk.timestamps, 1.0 + 0.05 * np.arange(4))
     assert proc.poll() is None
+
+
+def pickled_checkpoint(folder: Path) -> Path:
+    (folder / "pickled").mkdir()
+    (folder / "pickled" / "model.pt").write_bytes(b"\x80\x04K\x01.")  # a pickle of the number 1
+    return folder / "pickled"
+
+
+@pytest.mark.parametrize("make, message", [(lambda p: p / "missing", "not found"), (pickled_checkpoint, "pickle")])
+def test_serve_refuses_bad_checkpoints_with_a_clear_error(tmp_path, make, message):
+    r = subprocess.run([sys.executable, "-m", "robobert.cli", "serve", str(make(tmp_path)), "--port", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and message in r.stderr

@@ -222,3 +222,14 @@ def test_controller_drops_passed_actions_and_requests_ahead(policy):
         ctl.action(2.3)
         assert ctl.stats["blocked"] == blocked  # never starved between chunks
         ctl.close()
+
+
+def test_sessions_beyond_the_limit_are_refused_busy(policy):
+    with BackgroundServer(policy, ServeConfig(port=0, max_sessions=1)) as srv:
+        with PolicyClient(srv.url, instruction="open the drawer") as first:
+            with pytest.raises(ServerError) as e:
+                PolicyClient(srv.url).connect()
+            assert e.value.code == P.BUSY
+            assert first.ping() > 0
+        with PolicyClient(srv.url) as again:  # the slot is free once the first robot left
+            assert again.info["session"] > 0
