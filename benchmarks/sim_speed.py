@@ -84,7 +84,9 @@ def main() -> None:
           f"python {platform.python_version()} | {platform.system()} {platform.release()}")
     import pybullet
 
-    print(f"pybullet API {pybullet.getAPIVersion()}, TinyRenderer (CPU), DIRECT mode")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"PyBullet API {pybullet.getAPIVersion()}, TinyRenderer (CPU), DIRECT mode; "
+          f"1-min load average at start {load:.1f} (timings scale with other load on the machine)")
     print()
     print(f"env.step, median of {args.runs} runs x {args.steps} steps (30 Hz control, 8 physics steps each):")
     for scene in scenes[:1] + scenes[-1:] if len(scenes) > 1 else scenes:
