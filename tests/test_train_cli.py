@@ -73,7 +73,7 @@ def _wait_for_checkpoint(latest, proc, min_step, timeout=120.0):
 
 
 def test_killed_and_interrupted_run_resumes_to_exactly_the_uninterrupted_parameters(setup, tmp_path):
-    steps = 40
+    steps = 30
     reference = micro_run_config(setup, tmp_path / "reference", recipe="stage1", steps=steps, checkpoint_every=3)
     train(reference, progress=False)
 

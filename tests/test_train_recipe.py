@@ -112,6 +112,8 @@ def test_ema_differs_from_raw_and_is_what_is_exported(setup, tmp_path):
     assert moved, "the EMA weights equal the raw weights"
     for k, v in exported.items():
         assert torch.equal(v, ema[k]), k
+    import json
+    assert json.loads((ckpt / "state" / "trainer.json").read_text())["ema_updates"] == 8   # one per step
     # action statistics of the training set went into the policy before training
     train_ds, _ = build_datasets(cfg.data)
     stats = RoboBERTPolicy.from_pretrained(result.policy_dir).action_stats()
