@@ -28,7 +28,7 @@ class StepEmbedding(nn.Module):
         half = self.dim // 2
         freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / max(half - 1, 1))
         ang = t.float()[:, None] * freqs[None]
-        return self.mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))
+        return self.mlp(torch.cat([ang.sin(), ang.cos()], dim=-1).to(self.mlp[0].weight.dtype))
 
 
 class ConvBlock(nn.Module):
