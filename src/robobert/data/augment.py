@@ -65,11 +65,13 @@ def salt_and_pepper(x: torch.Tensor, snr: float, apply: torch.Tensor, u: torch.T
     channels alike.
     """
     half = (1.0 - snr) / 2.0
-    u = torch.where(apply.view(-1, 1, 1, 1), u, torch.full_like(u, 0.5)).unsqueeze(-3)  # (B, To, 1, H, W)
+    u = u.unsqueeze(-3)  # (B, To, 1, H, W): one draw per pixel, shared by its channels
+    sel = apply.view(-1, 1, 1, 1, 1)
+    salt = ((u >= 1.0 - half) & sel).to(x.dtype)
+    keep = 1.0 - salt - ((u < half) & sel).to(x.dtype)
     out = _new_like(x)
-    po = out.movedim(-1, -3)
-    po.copy_(x.movedim(-1, -3))
-    po.masked_fill_(u < half, 0.0).masked_fill_(u >= 1.0 - half, 1.0)
+    # x * keep + salt: exact (x*1+0, x*0+1, x*0+0); torch.where / masked_fill are slow on CPU here
+    torch.addcmul(salt, x.movedim(-1, -3), keep, out=out.movedim(-1, -3))
     return out
 
 
@@ -111,20 +113,30 @@ def rgb_to_hsv(rgb: torch.Tensor) -> torch.Tensor:
 
 
 def _hue6(r: torch.Tensor, g: torch.Tensor, b: torch.Tensor, v: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """Hue in [0, 6) of the hexcone model, from the channels, their max ``v`` and range ``d``."""
-    is_r = v == r
-    is_g = v == g
-    num = torch.where(is_r, g - b, torch.where(is_g, b - r + 2.0 * d, r - g + 4.0 * d))
-    h6 = num / d.clamp_min(1e-12)
+    """Hue in [0, 6) of the hexcone model, from the channels, their max ``v`` and range ``d``.
+
+    The branch (which channel is the max, red first) is chosen with 0/1 weights and ``lerp``:
+    ``torch.where`` is several times slower than arithmetic on CPU.
+    """
+    is_r = (v == r).to(r.dtype)
+    is_g = (v == g).to(r.dtype)
+    num = torch.lerp(torch.lerp(r - g + 4.0 * d, b - r + 2.0 * d, is_g), g - b, is_r)
+    h6 = num.div_(d.clamp_min(1e-12))
     return h6.sub_(6.0 * torch.floor(h6 / 6.0))
 
 
-def _hsv_channel(h6: torch.Tensor, vs: torch.Tensor, v: torch.Tensor, n: float, out: torch.Tensor) -> None:
-    """One RGB channel ``v - v s clamp(min(k, 4 - k), 0, 1)``, ``k = (n + h6) mod 6``, into ``out``."""
-    k = h6 + n
-    k.sub_(6.0 * (k >= 6.0))
-    torch.minimum(k, 4.0 - k, out=out)
-    out.clamp_(0.0, 1.0).mul_(vs).neg_().add_(v)
+def _hsv_to_rgb_planes(h6: torch.Tensor, s: torch.Tensor, v: torch.Tensor,
+                       out: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+    """RGB planes ``v (1 - s) + v s pure(h)`` into ``out``; ``h6`` in [0, 6), ``s``, ``v`` in [0, 1].
+
+    ``pure`` is the fully saturated colour of the hue: red ``clamp(|h6-3|-1)``, green
+    ``clamp(2-|h6-2|)``, blue ``clamp(2-|h6-4|)`` (each clamped to [0, 1]).
+    """
+    vs = v * s
+    base = v - vs
+    torch.addcmul(base, vs, (h6 - 3.0).abs_().sub_(1.0).clamp_(0.0, 1.0), out=out[0])
+    torch.addcmul(base, vs, (h6 - 2.0).abs_().neg_().add_(2.0).clamp_(0.0, 1.0), out=out[1])
+    torch.addcmul(base, vs, (h6 - 4.0).abs_().neg_().add_(2.0).clamp_(0.0, 1.0), out=out[2])
 
 
 def hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
@@ -133,8 +145,7 @@ def hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
     out = torch.empty_like(hsv)
     h6 = h * 6.0
     h6.sub_(6.0 * torch.floor(h6 / 6.0))
-    for i, n in enumerate((5.0, 3.0, 1.0)):
-        _hsv_channel(h6, v * s, v, n, out[..., i])
+    _hsv_to_rgb_planes(h6, s, v, out.unbind(-1))
     return out
 
 
@@ -150,11 +161,10 @@ def hsv_jitter(x: torch.Tensor, hue: torch.Tensor, sat: torch.Tensor, val: torch
     d = v - torch.minimum(torch.minimum(r, g), b)
     h6 = _hue6(r, g, b, v, d).add_(6.0 * hue.view(shape))
     h6.sub_(6.0 * torch.floor(h6 / 6.0))
-    v_new = (v * val.view(shape)).clamp_(0.0, 1.0)
-    vs = (d / v.clamp_min(1e-12)).mul_(sat.view(shape)).clamp_(0.0, 1.0).mul_(v_new)
+    s_new = d.div_(v.clamp_min(1e-12)).mul_(sat.view(shape)).clamp_(0.0, 1.0)
+    v_new = v.mul_(val.view(shape)).clamp_(0.0, 1.0)
     out = _new_like(x)
-    for plane, n in zip(_planes(out), (5.0, 3.0, 1.0)):
-        _hsv_channel(h6, vs, v_new, n, plane)
+    _hsv_to_rgb_planes(h6, s_new, v_new, _planes(out))
     return out
 
 
