@@ -113,8 +113,10 @@ class ExpertPolicy:
     """The play table's scripted experts as a privileged "policy" (upper bound of the protocol).
 
     The sentence given to :meth:`act` is mapped back to its task through ``sentence_to_task``; the
-    expert then reads the simulator's true state to plan, which no learned policy may do. A task the
-    expert finds infeasible from the current state gets idle actions (and fails by the step limit).
+    expert then reads the simulator's true state to plan, which no learned policy may do. When a task
+    needs a free hand but the previous subtask ended with a block held, the expert first opens the
+    gripper and backs off upwards; a task that stays infeasible gets idle actions (and fails by the
+    step limit).
 
     Args:
         sim_env: the :class:`robobert.sim.PlayTableEnv` being evaluated.
@@ -129,6 +131,7 @@ class ExpertPolicy:
         self._expert = ScriptedExpert(sim_env, noise=0.0, seed=seed)
         self._task: str | None = None
         self._idle = False
+        self._release = 0
         self.infeasible: list[str] = []
 
     @classmethod
@@ -142,24 +145,43 @@ class ExpertPolicy:
             raise ValueError("two tasks share an evaluation sentence: the expert could not tell them apart")
         return cls(sim_env, table, seed)
 
+    RELEASE_STEPS = 16  # open the gripper and back off upwards before re-planning
+
     def reset(self) -> None:
         self._task = None
         self._idle = False
+        self._release = 0
 
-    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
+    def _try_start(self, task: str) -> bool:
         from robobert.sim.experts import TaskNotFeasible
 
+        try:
+            self._expert.start(task)
+            return True
+        except TaskNotFeasible:
+            return False
+
+    def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
         task = self.sentence_to_task.get(instruction)
         if task is None:
             raise KeyError(f"the expert knows no task for the sentence {instruction!r}")
         if task != self._task:
-            self._task = task
-            try:
-                self._expert.start(task)
-                self._idle = False
-            except TaskNotFeasible:
+            self._task, self._idle, self._release = task, False, 0
+            if not self._try_start(task):
+                # a subtask ends the moment the oracle reports it, possibly with a block still held
+                # (a rotation, a lift); a task that needs a free hand then starts by letting go
+                held = int(self.sim_env.get_symbolic_state().get("grasped", 0))
+                self._release = self.RELEASE_STEPS if held else 0
+                self._idle = not held
+                if not held:
+                    self.infeasible.append(task)
+        if self._release:
+            self._release -= 1
+            up = 0.0 if self._release >= self.RELEASE_STEPS // 2 else 1.0
+            if self._release == 0 and not self._try_start(task):
                 self.infeasible.append(task)
                 self._idle = True
+            return np.array([0, 0, up, 0, 0, 0, 1.0], dtype=np.float32)
         if self._idle:  # hold still, gripper as it is
             return np.array([0, 0, 0, 0, 0, 0, float(self.sim_env.gripper_action)], dtype=np.float32)
         return np.asarray(self._expert.act(obs), dtype=np.float32)
