@@ -210,3 +210,14 @@ def test_sequential_sources_are_read_through_iter_frames(calvin, store, tmp_path
     out = convert(calvin, tmp_path / "seq", chunk_frames=32, progress=False, source=Sequential(calvin))
     assert sum(calls) == out.n_frames and len(calls) == (out.n_frames + 31) // 32
     assert _digests(out) == _digests(store)
+
+
+def test_annotation_outside_its_episode_is_an_error(calvin, tmp_path):
+    d = shutil.copytree(calvin, tmp_path / "t")
+    path = d / "lang_annotations" / "auto_lang_ann.npy"
+    ann = np.load(path, allow_pickle=True).item()
+    ann["info"]["indx"][1] = (520, 535)  # crosses the end of episode 500..529
+    np.save(path, ann, allow_pickle=True)
+    with pytest.raises(DataError, match=r"annotation 1 \(520..535.*not inside one episode"):
+        convert(d, tmp_path / "s", progress=False)
+    assert not (tmp_path / "s").exists()
