@@ -120,3 +120,13 @@ def test_corrupt_or_incomplete_folders(folders, tmp_path):
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises((CheckpointError, RuntimeError)):
         RoboBERTPolicy.from_pretrained(folder)
+
+
+def test_old_style_pickle_is_refused(folders, tmp_path):
+    import pickle
+
+    bert, _ = folders
+    folder = RoboBERTPolicy(micro_config(text_encoder_path=bert)).save_pretrained(tmp_path / "p")
+    (folder / "model.safetensors").write_bytes(pickle.dumps({"weights": [1, 2, 3]}, protocol=4))
+    with pytest.raises(CheckpointError, match="pickle"):
+        RoboBERTPolicy.from_pretrained(folder)

@@ -124,3 +124,11 @@ def test_missing_stats_is_reported(tmp_path):
     p = RoboBERTPolicy(micro_config(text_encoder_path=bert, proprio_dim=3))
     with pytest.raises(RuntimeError, match="set_action_stats"):
         p.loss(_batch())
+
+
+@pytest.mark.parametrize("name", ["paper", "tiny"])
+def test_presets_round_trip_through_json(name, tmp_path):
+    cfg = make_preset(name)
+    cfg.save(tmp_path / "config.json")
+    assert PolicyConfig.load(tmp_path / "config.json") == cfg
+    assert cfg.name == name

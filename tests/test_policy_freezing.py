@@ -118,3 +118,17 @@ def test_parameter_groups(folders):
         lr, encoder_lr, weight_decay = 3e-4, None, 0.0
 
     assert {g["lr"] for g in policy.parameter_groups(Cfg())} == {3e-4}
+
+
+def test_scratch_cnn_trains_in_stage1(folders):
+    """The from-scratch CNN has nothing pretrained to protect: stage 1 trains it unless freeze_blocks says so."""
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=folders[0], vision="conv"))
+    policy.apply_freezing("stage1")
+    counts = policy.parameter_counts()["vision"]
+    assert counts["trainable"] == counts["total"] > 0
+    cfg = micro_config(text_encoder_path=folders[0],
+                       vision=VisionConfig(backbone="conv", conv_channels=(8, 16), conv_dim=16, freeze_blocks=1))
+    policy = RoboBERTPolicy(cfg)
+    policy.apply_freezing("stage1")
+    assert not any(p.requires_grad for p in policy.vision.blocks[0].parameters())
+    assert all(p.requires_grad for p in policy.vision.blocks[1].parameters())

@@ -58,8 +58,11 @@ def _read_weights(path: Path) -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
     with open(path, "rb") as f:
-        head = f.read(2)
-    if head[:1] == b"\x80" or head == b"PK":
+        head = f.read(9)
+    # safetensors: 8-byte little-endian header length, then the JSON header ("{"). torch.save writes a
+    # zip archive ("PK"), older pickles start with the PROTO opcode 0x80 and a protocol number.
+    is_safetensors = len(head) == 9 and head[8:9] == b"{"
+    if not is_safetensors and (head[:2] == b"PK" or (head[:1] == b"\x80" and head[1:2] in b"\x02\x03\x04\x05")):
         _refuse_pickle(path)
     try:
         return load_file(str(path))

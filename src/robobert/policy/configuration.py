@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import field
-from typing import Literal
+from typing import Any, Literal
 
 from robobert.config import Config, ConfigError, require
 
@@ -58,7 +58,7 @@ class VisionConfig(Config):
     backbone: Literal["clip", "conv"] = "clip"
     model: str = "openai/clip-vit-base-patch32"
     pretrained: bool = True
-    vit: dict[str, int] = field(default_factory=dict)  # CLIPVisionConfig overrides for random init
+    vit: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig overrides for random init
     image_size: int | None = 224  # every camera resized to this square size; None: native resolution
     camera_sizes: dict[str, int] = field(default_factory=dict)  # per-camera override of image_size
     mean: tuple[float, float, float] | None = None  # None: CLIP's statistics (clip) / 0.5 (conv)
