@@ -153,3 +153,20 @@ def test_data_config_round_trips_json(tmp_path):
     cfg = DataConfig(path="x", scenes=("A", "B"), exclude_sentences=("a b",))
     cfg.save(tmp_path / "d.json")
     assert DataConfig.load(tmp_path / "d.json") == cfg
+
+
+def test_store_pickles_without_its_arrays(store):
+    import pickle
+
+    store.array("rgb_static")  # opened in this process
+    blob = pickle.dumps(store)
+    assert len(blob) < 100_000 < store.array("rgb_static").nbytes
+    again = pickle.loads(blob)
+    np.testing.assert_array_equal(again.get("rgb_static", 3, 5), store.array("rgb_static")[3:5])
+
+
+def test_dataloader_with_spawned_workers(store):
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0))
+    loader = DataLoader(train, batch_size=3, num_workers=1, multiprocessing_context="spawn")
+    batch = next(iter(loader))
+    np.testing.assert_array_equal(batch["actions"][0].numpy(), train[0]["actions"].numpy())
