@@ -221,3 +221,31 @@ def test_annotation_outside_its_episode_is_an_error(calvin, tmp_path):
     with pytest.raises(DataError, match=r"annotation 1 \(520..535.*not inside one episode"):
         convert(d, tmp_path / "s", progress=False)
     assert not (tmp_path / "s").exists()
+
+
+def test_resume_restarts_when_an_array_file_is_missing(calvin, store, tmp_path):
+    dst = tmp_path / "s"
+
+    def stop(c):
+        if c == 1:
+            raise Boom
+
+    with pytest.raises(Boom):
+        convert(calvin, dst, chunk_frames=16, progress=False, on_chunk=stop)
+    (Path(str(dst) + ".partial") / "rgb_gripper.npy").unlink()
+    assert _digests(convert(calvin, dst, chunk_frames=16, progress=False)) == _digests(store)
+
+
+def test_killed_after_the_manifest_finishes_on_rerun(calvin, store, tmp_path, monkeypatch):
+    conv = sys.modules["robobert.data.convert"]  # the package exports the function under the same name
+    dst = tmp_path / "s"
+    monkeypatch.setattr(conv, "_install", lambda tmp, dst: (_ for _ in ()).throw(Boom()))
+    with pytest.raises(Boom):
+        convert(calvin, dst, chunk_frames=16, progress=False)
+    monkeypatch.undo()
+    reads = []
+    orig = CalvinSource.read_frame
+    monkeypatch.setattr(CalvinSource, "read_frame", lambda self, i: reads.append(i) or orig(self, i))
+    out = convert(calvin, dst, chunk_frames=16, progress=False)
+    assert _digests(out) == _digests(store)
+    assert reads == []  # every chunk was reused

@@ -76,20 +76,41 @@ def _atomic_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+def _resumable_chunks(tmp: Path, plan_id: str, n_chunks: int, keys: list[str]) -> set[int]:
+    """Chunks already durable in ``tmp`` for this plan (empty: start over)."""
+    if not all((tmp / f"{k}.npy").is_file() for k in keys):
+        return set()
+    for name in (PROGRESS, MANIFEST):
+        try:
+            data = json.loads((tmp / name).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if data.get("plan_id") != plan_id:
+            continue
+        if name == MANIFEST and data.get("complete"):
+            return set(range(n_chunks))
+        if name == PROGRESS and isinstance(data.get("done"), list):
+            return {int(c) for c in data["done"] if 0 <= int(c) < n_chunks}
+    return set()
+
+
 def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tuple[str, ...] = (),
             chunk_frames: int = 256, workers: int = 4, overwrite: bool = False, progress: bool = True,
             source: Source | None = None, on_chunk: Callable[[int], None] | None = None) -> Store:
-    """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened and verified).
+    """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened).
 
     ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
-    decode frames in parallel (sources overriding ``iter_frames`` are read sequentially). Re-running after an interruption resumes; if ``dst`` already holds a
-    store it is replaced only with ``overwrite`` (after the new one is complete). ``source``
-    overrides opening ``src``; ``on_chunk(i)`` is called after chunk ``i`` is durable.
+    decode frames in parallel (sources overriding ``iter_frames`` are read sequentially).
+    Re-running after an interruption resumes; if ``dst`` already holds a store it is replaced only
+    with ``overwrite`` (after the new one is complete). ``source`` overrides opening ``src``;
+    ``on_chunk(i)`` is called after chunk ``i`` is durable.
     """
     dst = Path(dst)
-    source = source or open_source(src, format)
     if dst.exists() and not overwrite:
         raise DataError(f"{dst} already exists; pass overwrite=True (--overwrite) to replace it")
+    if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
+        raise DataError(f"{dst} exists and is not a store; refusing to replace it")
+    source = source or open_source(src, format)
     spec = source.frame_spec()
     missing = [c for c in source.cameras if c not in spec] + [k for k in ("actions",) if k not in spec]
     if missing:
@@ -102,13 +123,9 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()
     tmp = dst.parent / (dst.name + ".partial")
     done: set[int] = set()
+    n_chunks = (n + chunk_frames - 1) // chunk_frames
     if tmp.exists():
-        try:
-            prog = json.loads((tmp / PROGRESS).read_text())
-            if prog.get("plan_id") == plan_id:
-                done = set(prog["done"])
-        except (OSError, json.JSONDecodeError, KeyError):
-            pass
+        done = _resumable_chunks(tmp, plan_id, n_chunks, list(spec))
         if not done:
             shutil.rmtree(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
@@ -125,7 +142,6 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         del header
     _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
 
-    n_chunks = (n + chunk_frames - 1) // chunk_frames
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n, initial=sum(min(chunk_frames, n - c * chunk_frames) for c in done),
@@ -178,15 +194,15 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
             raise DataError(f"{path}: shape {arr.shape}, expected {expected}")
         manifest_arrays[key] = {"shape": list(arr.shape), "dtype": arr.dtype.str, "sha256": file_sha256(path)}
     manifest = {
-        "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True,
+        "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True, "plan_id": plan_id,
         "source": {"format": source.format_name, "path": Path(src).name, "scenes": list(scenes)},
         "cameras": list(source.cameras), "n_frames": n, "arrays": manifest_arrays,
         "action_stats": stats_to_json(stats), "episodes": [list(e) for e in source.episodes()],
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
         "annotations": records,
     }
-    (tmp / PROGRESS).unlink()
     _atomic_json(tmp / MANIFEST, manifest)
+    (tmp / PROGRESS).unlink()  # a complete manifest of the same plan also lets a re-run finish
     store = Store(tmp)  # checks every array against the manifest just written
     _install(tmp, dst)
     store.path = dst
