@@ -13,7 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "Resumable: re-run the same command after an interruption.")
     p.add_argument("src", help="dataset folder, e.g. task_ABC_D/training")
     p.add_argument("dst", help="store folder to create")
-    p.add_argument("--format", default="auto", help="source format (default: detect); see --list-formats")
+    p.add_argument("--format", default="auto", help="source format: auto (detect; default), calvin, or a registered robot format (lerobot, plain)")
     p.add_argument("--scenes", default="", help="comma-separated scenes to keep, e.g. A,B,C (needs scene_info.npy)")
     p.add_argument("--chunk-frames", type=int, default=256, help="frames per durable chunk (resume granularity)")
     p.add_argument("--workers", type=int, default=4, help="threads decoding frames")
