@@ -59,34 +59,39 @@ def observation(rng: np.random.Generator, cameras) -> dict[str, np.ndarray]:
     return {c: rng.integers(0, 255, (*sizes.get(c, (200, 200)), 3), dtype=np.uint8) for c in cameras}
 
 
-def in_process(policy, runs: int) -> list[float]:
+def window(policy, rng: np.random.Generator, batch: int = 1):
     import torch
 
-    rng = np.random.default_rng(0)
     to = policy.config.n_obs_steps
-    times = []
+    frames = [observation(rng, policy.config.cameras) for _ in range(batch)]
+    return {c: torch.from_numpy(np.stack([np.stack([f[c]] * to) for f in frames])) for c in policy.config.cameras}
+
+
+def in_process_once(policy, rng: np.random.Generator, batch: int = 1) -> float:
+    w = window(policy, rng, batch)
+    t0 = time.perf_counter()
+    policy.predict_chunk(w, "open the drawer")
+    return time.perf_counter() - t0
+
+
+def latency(policy, client, runs: int) -> tuple[list[float], list[float], list[float]]:
+    """In-process and through-the-server chunks, interleaved so that a change of machine load hits both."""
+    rng = np.random.default_rng(0)
+    local, rtt, inf = [], [], []
     for i in range(runs + 1):
-        f = observation(rng, policy.config.cameras)
-        window = {c: torch.from_numpy(np.stack([v] * to))[None] for c, v in f.items()}
-        t0 = time.perf_counter()
-        policy.predict_chunk(window, "open the drawer")
-        if i:  # the first run warms caches (instruction embedding, allocator)
-            times.append(time.perf_counter() - t0)
-    return times
+        t_local = in_process_once(policy, rng)
+        chunk = client.infer(observation(rng, policy.config.cameras), timestamps=float(i))
+        if i:  # the first round warms caches (instruction embedding, allocator)
+            local.append(t_local)
+            rtt.append(chunk.round_trip_s)
+            inf.append(chunk.inference_s)
+    return local, rtt, inf
 
 
-def through_server(url: str, cameras, runs: int) -> tuple[list[float], list[float]]:
-    from robobert.client import PolicyClient
-
-    rng = np.random.default_rng(1)
-    rtt, inf = [], []
-    with PolicyClient(url, instruction="open the drawer") as c:
-        for i in range(runs + 1):
-            chunk = c.infer(observation(rng, cameras), timestamps=float(i))
-            if i:
-                rtt.append(chunk.round_trip_s)
-                inf.append(chunk.inference_s)
-    return rtt, inf
+def batch_throughput(policy, batches: list[int], runs: int) -> dict[int, float]:
+    """Chunks per second of one forward pass over ``b`` robots' windows (what the server's batching gives)."""
+    rng = np.random.default_rng(2)
+    return {b: b / statistics.median([in_process_once(policy, rng, b) for _ in range(runs)]) for b in batches}
 
 
 def concurrent(url: str, cameras, n: int, period_s: float, requests: int) -> dict:
@@ -144,6 +149,7 @@ def main() -> None:
 
     import torch
 
+    from robobert.client import PolicyClient
     from robobert.serve.config import ServeConfig
     from robobert.serve.server import BackgroundServer
 
@@ -160,14 +166,20 @@ def main() -> None:
         print(f"== {preset}: To={cfg.n_obs_steps} T={cfg.horizon} Ta={cfg.n_action_steps}, "
               f"{sum(p.numel() for p in policy.parameters()) / 1e6:.1f}M parameters (built in {time.perf_counter() - t0:.0f} s); "
               f"one chunk lasts {1000 * chunk_s:.0f} ms on the robot")
-        local = in_process(policy, args.runs)
         scfg = ServeConfig(port=0, max_batch=args.max_batch, control_period=args.control_period, threads=args.threads)
         with BackgroundServer(policy, scfg) as srv:
-            rtt, inf = through_server(srv.url, cfg.cameras, args.runs)
+            with PolicyClient(srv.url, instruction="open the drawer") as client:
+                local, rtt, inf = latency(policy, client, args.runs)
             med_local, med_rtt, med_inf = (statistics.median(x) * 1000 for x in (local, rtt, inf))
+            overhead = statistics.median([(r - i) * 1000 for r, i in zip(rtt, inf)])
             print(f"{'in-process predict_chunk':<34}{med_local:>10.1f} ms")
             print(f"{'server round trip (client side)':<34}{med_rtt:>10.1f} ms   (inference inside the server {med_inf:.1f} ms)")
-            print(f"{'serving overhead':<34}{med_rtt - med_local:>10.1f} ms   (round trip - in-process)")
+            print(f"{'serving overhead':<34}{overhead:>10.1f} ms   (round trip - server inference: msgpack, "
+                  "validation, websocket)")
+            batches = [b for b in (1, 2, 4, 8) if b <= args.max_batch]
+            tput = batch_throughput(policy, batches, max(2, args.runs // 2))
+            print("batched passes: " + ", ".join(f"B={b} {v:.1f} chunks/s" for b, v in tput.items())
+                  + f" -> full batches would serve at most {max(tput.values()) * chunk_s:.1f} robots")
             print(f"\n{'robots':>7}{'target/s':>10}{'achieved/s':>12}{'p50 ms':>9}{'p95 ms':>9}  held")
             held = 0
             for n in [int(x) for x in args.robots.split(",") if x.strip()]:
