@@ -77,10 +77,14 @@ def test_recorded_actions_replay_the_demo(recording):
 def test_resume_skips_finished_units(recording):
     out, _ = recording
     units = sorted((out / ".units" / "training").glob("*.npz"))
-    stamps = {u: u.stat().st_mtime_ns for u in units}
+    frames = sorted((out / "training").glob("episode_*.npz"))
+    stamps = {u: u.stat().st_mtime_ns for u in units + frames}
     proc = _run_collect(out, "--chain", "1")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert {u: u.stat().st_mtime_ns for u in units} == stamps  # nothing re-recorded
+    assert {u: u.stat().st_mtime_ns for u in units + frames} == stamps  # nothing re-recorded or rewritten
+    # resuming with settings that change what a unit records is refused
+    proc = _run_collect(out, "--chain", "1", "--noise", "0.2")
+    assert proc.returncode != 0 and "noise=0.05" in proc.stderr
 
 
 def test_data_reader_reads_the_recording(recording):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -54,6 +55,14 @@ def _collect(args) -> int:
     from robobert.sim.scenes import parse_scenes
     from robobert.sim.tasks import parse_tasks
 
+    try:
+        return _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks)
+    except (ValueError, RuntimeError) as e:
+        print(f"robobert collect: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int:
     cfg = CollectConfig(out=args.out, split=args.split, scenes=parse_scenes(args.scenes), tasks=parse_tasks(args.tasks),
                         episodes_per_task=args.episodes_per_task, chain=args.chain, workers=args.workers,
                         seed=args.seed, noise=args.noise, static_size=args.static_size,

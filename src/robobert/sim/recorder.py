@@ -242,13 +242,34 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
     return unit.name, result is not None, 0 if result is None else len(result["arrays"]["rel_actions"])
 
 
+# Fields that change what a unit records: a resumed collection must keep them.
+RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth", "chain")
+
+
+def _check_resume(cfg: CollectConfig, path: Path) -> None:
+    if not path.is_file():
+        return
+    old = CollectConfig.load(path)
+    for name in RECORDING_FIELDS:
+        before, now = getattr(old, name), getattr(cfg, name)
+        same = tuple(before) == tuple(now) if isinstance(now, (tuple, list)) else before == now
+        if not same:
+            raise ValueError(f"{cfg.out} holds a {cfg.split} collection recorded with {name}={before!r}, "
+                             f"now {name}={now!r}: use another output folder, or delete {cfg.out} to start over")
+
+
 def collect(cfg: CollectConfig, progress: bool = True) -> Path:
-    """Record every pending unit (in ``cfg.workers`` processes), then write the split folder -> its path."""
+    """Record every pending unit (in ``cfg.workers`` processes), then write the split folder -> its path.
+
+    Re-running with the same settings resumes (finished units are kept); more scenes, tasks or
+    episodes per task add units."""
     from tqdm import tqdm
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg.save(out / f"collect_config_{cfg.split}.json")
+    config_path = out / f"collect_config_{cfg.split}.json"
+    _check_resume(cfg, config_path)
+    cfg.save(config_path)
     units = plan_units(cfg)
     pending = [u for u in units if not _unit_path(cfg, u).is_file()]
     bar = tqdm(total=len(units), initial=len(units) - len(pending), desc=f"collect {cfg.split}", unit="demo",
@@ -263,15 +284,14 @@ def collect(cfg: CollectConfig, progress: bool = True) -> Path:
     else:
         import multiprocessing as mp
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(cfg.workers, len(jobs)), initializer=_init_worker) as pool:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=_init_worker) as pool:
             for _, ok, _ in pool.imap_unordered(_work, jobs):
                 failed += not ok
                 bar.update(1)
     bar.close()
     if failed:
         print(f"{failed} unit(s) found no successful demonstration in {cfg.attempts} attempts and were skipped")
-    return write_split(cfg, units)
+    return write_split(cfg, units, progress=progress)
 
 
 def _init_worker() -> None:
@@ -280,35 +300,75 @@ def _init_worker() -> None:
 
 
 # -- the split folder ---------------------------------------------------------------------------------
-def write_split(cfg: CollectConfig, units: list[Unit]) -> Path:
-    """Write ``OUT/<split>/`` from the saved units (idempotent; frames numbered in unit order)."""
+def _unit_meta(path: Path) -> dict | None:
+    """A saved unit's annotations, sentences and frame count (images not loaded), or None if it failed."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "failed" in z.files:
+                return None
+            meta = json.loads(str(z["meta"]))
+            meta["frames"] = int(z["rel_actions"].shape[0])
+    except Exception as e:
+        raise RuntimeError(f"corrupt unit file {path} ({type(e).__name__}: {e}); delete it and re-run "
+                           "the same command to record it again") from e
+    return meta
+
+
+def _write_frames(args: tuple[str, str, int]) -> str:
+    """Write one unit's frames as ``episode_XXXXXXX.npz`` from global index ``offset``."""
+    unit_file, root, offset = args
+    result = load_unit(Path(unit_file))
+    arrays = result["arrays"]
+    for i in range(len(arrays["rel_actions"])):
+        np.savez_compressed(Path(root) / f"episode_{offset + i:07d}.npz", **{k: v[i] for k, v in arrays.items()})
+    return unit_file
+
+
+def write_split(cfg: CollectConfig, units: list[Unit], progress: bool = True) -> Path:
+    """Write ``OUT/<split>/`` from the saved units (frames numbered in unit order).
+
+    Units already written at the same frame offset (listed in ``.written.json``) are not rewritten."""
     from tqdm import tqdm
 
     root = Path(cfg.out) / cfg.split
     root.mkdir(parents=True, exist_ok=True)
-    ranges, scene_ranges = [], {}
-    indx, anns, tasks = [], [], []
+    manifest_path = root / ".written.json"
+    written = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    ranges, scene_ranges, indx, anns, tasks, todo, layout = [], {}, [], [], [], [], {}
     frame = 0
-    for unit in tqdm(units, desc=f"write {cfg.split}", unit="demo", leave=False):
-        result = load_unit(_unit_path(cfg, unit))
-        if result is None:
+    for unit in units:
+        meta = _unit_meta(_unit_path(cfg, unit))
+        if meta is None:
             continue
-        arrays = result["arrays"]
-        n = len(arrays["rel_actions"])
-        for i in range(n):
-            path = root / f"episode_{frame + i:07d}.npz"
-            np.savez_compressed(path, **{k: v[i] for k, v in arrays.items()})
+        n = meta["frames"]
+        layout[unit.name] = [frame, n]
+        if written.get(unit.name) != [frame, n]:
+            todo.append((str(_unit_path(cfg, unit)), str(root), frame))
         ranges.append((frame, frame + n - 1))
         key = f"calvin_scene_{unit.scene}"
-        first = scene_ranges.get(key, (frame, frame))[0]
-        scene_ranges[key] = (first, frame + n - 1)
-        for (s, e, task), sentence in zip(result["annotations"], result["sentences"]):
+        scene_ranges[key] = (scene_ranges.get(key, (frame, frame))[0], frame + n - 1)
+        for (s, e, task), sentence in zip(meta["annotations"], meta["sentences"]):
             indx.append((frame + s, frame + e))
             anns.append(sentence)
             tasks.append(task)
         frame += n
     if not ranges:
         raise RuntimeError("no successful demonstration was recorded")
+    # The manifest only lists units whose frames are all on disk: forget the ones about to be rewritten.
+    keep = {k: v for k, v in layout.items() if written.get(k) == v}
+    manifest_path.write_text(json.dumps(keep))
+    bar = tqdm(total=len(todo), desc=f"write {cfg.split}", unit="demo", disable=not progress or not todo)
+    if cfg.workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(todo)), initializer=_init_worker) as pool:
+            for _ in pool.imap_unordered(_write_frames, todo):
+                bar.update(1)
+    else:
+        for job in todo:
+            _write_frames(job)
+            bar.update(1)
+    bar.close()
     # Frames left over from an earlier, larger write would not belong to any range: remove them.
     for stale in root.glob("episode_*.npz"):
         if int(stale.stem.split("_")[1]) >= frame:
@@ -320,6 +380,7 @@ def write_split(cfg: CollectConfig, units: list[Unit]) -> Path:
             "language": {"ann": anns, "task": tasks, "emb": emb}}
     (root / "lang_annotations").mkdir(exist_ok=True)
     np.save(root / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
+    manifest_path.write_text(json.dumps(layout))
     return root
 
 
