@@ -65,7 +65,10 @@ def render_grid(rows: list[tuple[str, dict[str, torch.Tensor]]], cell: int = 160
                 arr = (frames[t].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
                 grid.paste(Image.fromarray(arr).resize((cell, cell), Image.NEAREST), (col * cell, y + label_h))
                 if r == 0:
-                    draw.text((col * cell + 4, y + label_h + 2), f"{cam} t{t}", fill="white")
+                    text = f"{cam} t{t}"
+                    box = draw.textbbox((col * cell + 4, y + label_h + 2), text)
+                    draw.rectangle(box, fill="black")
+                    draw.text((col * cell + 4, y + label_h + 2), text, fill="white")
                 col += 1
     return grid
 
