@@ -316,3 +316,28 @@ def test_convert_cli_maps_cameras_and_task(tmp_path):
     assert manifest["arrays"]["rgb_static"]["shape"] == [7, 16, 16, 3]
     bad = subprocess.run(cmd[:-6] + ["--camera", "nonsense", "--quiet"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "KEY=NAME" in bad.stderr
+    from robobert.data import SyntheticSpec, make_calvin_dataset
+
+    calvin = make_calvin_dataset(tmp_path / "calvin", SyntheticSpec(n_episodes=1, frames_per_episode=8, static_size=16,
+                                                                    gripper_size=16, full_keys=False))
+    wrong = subprocess.run([sys.executable, "-m", "robobert.cli", "convert", str(calvin), str(tmp_path / "s2"),
+                            "--task", "x y", "--quiet"], capture_output=True, text=True, timeout=120)
+    assert wrong.returncode == 2 and "not 'calvin'" in wrong.stderr
+
+
+def test_parquet_images_stored_as_files_next_to_the_dataset(tmp_path):
+    src = make_lerobot_v3(tmp_path / "lr", lengths=(3,))
+    data = src / "data" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(data)
+    cells = table.column("observation.images.wrist").to_pylist()
+    (src / "images").mkdir()
+    for i, cell in enumerate(cells):
+        (src / "images" / f"{i}.png").write_bytes(cell["bytes"])
+    moved = [{"bytes": None, "path": f"images/{i}.png"} for i in range(len(cells))]
+    idx = table.column_names.index("observation.images.wrist")
+    pq.write_table(table.set_column(idx, "observation.images.wrist", pa.array(moved, type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))), data)
+    frame = LeRobotSource(src).read_frame(2)
+    np.testing.assert_array_equal(frame["wrist"][0, 0], frame_colour(0, 2, 1))
+    (src / "images" / "1.png").unlink()
+    with pytest.raises(RobotDataError, match="1.png not found"):
+        LeRobotSource(src).read_frame(1)

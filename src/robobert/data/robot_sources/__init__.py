@@ -26,7 +26,7 @@ from robobert.data.robot_sources.base import (EpisodeRef, RobotDataError, RobotE
                                               RobotSourceOptions, make_episode, task_name)
 from robobert.data.robot_sources.lerobot import LeRobotSource, is_lerobot_folder, read_video_frames
 from robobert.data.robot_sources.plain import PlainEpisodesSource, is_plain_folder
-from robobert.data.sources import register_source, source_formats
+from robobert.data.sources import DataError, detect_source, register_source, source_formats
 
 ROBOT_FORMATS = {
     "lerobot": (is_lerobot_folder, LeRobotSource,
@@ -87,6 +87,15 @@ def extend_convert_verb(subparsers: argparse._SubParsersAction) -> None:
         except ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+        if opts != RobotSourceOptions():
+            try:
+                fmt = args.format if args.format != "auto" else detect_source(args.src)
+            except DataError:
+                fmt = None  # the verb's own handler reports it
+            if fmt is not None and fmt not in ROBOT_FORMATS:
+                print(f"error: --camera/--action-key/--proprio-key/--task/--image-size apply to the "
+                      f"{' and '.join(ROBOT_FORMATS)} formats, not {fmt!r}", file=sys.stderr)
+                return 2
         saved = source_formats()
         try:
             for name, (detect, cls, desc) in ROBOT_FORMATS.items():

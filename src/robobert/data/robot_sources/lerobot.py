@@ -66,13 +66,20 @@ def read_video_frames(path: Path, times: np.ndarray, tolerance: float) -> np.nda
     return np.stack(out)  # type: ignore[arg-type]
 
 
-def decode_image_cell(value: Any, where: str) -> np.ndarray:
-    """One parquet image cell -> ``(H, W, 3)`` uint8: ``{"bytes": PNG/JPEG, "path": ...}``, raw
-    encoded bytes, or nested lists (``(H, W, 3)`` or ``(3, H, W)``, uint8 or float in [0, 1])."""
+def decode_image_cell(value: Any, where: str, root: Path | None = None) -> np.ndarray:
+    """One parquet image cell -> ``(H, W, 3)`` uint8: ``{"bytes": PNG/JPEG, "path": ...}`` (a path
+    relative to the dataset ``root`` when the bytes are absent), raw encoded bytes, or nested lists
+    (``(H, W, 3)`` or ``(3, H, W)``, uint8 or float in [0, 1])."""
     from PIL import Image
 
     if isinstance(value, dict):
+        path = value.get("path")
         value = value.get("bytes")
+        if value is None and path and root is not None:
+            file = root / path
+            if not file.is_file():
+                raise RobotDataError(f"{where}: image file {file} not found")
+            value = file.read_bytes()
     if isinstance(value, (bytes, bytearray)):
         try:
             return np.asarray(Image.open(io.BytesIO(value)).convert("RGB"))
@@ -257,7 +264,7 @@ class LeRobotSource(RobotSource):
             else:
                 if key not in rows.column_names:
                     raise RobotDataError(f"{where}: image column {key!r} missing from the parquet file")
-                images[cam] = np.stack([decode_image_cell(v, f"{where} {key}[{i}]")
+                images[cam] = np.stack([decode_image_cell(v, f"{where} {key}[{i}]", self.path)
                                         for i, v in enumerate(rows.column(key).to_pylist())])
         return make_episode(images, actions, proprio, ref.sentence, where, self.opts)
 
