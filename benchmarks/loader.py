@@ -83,7 +83,8 @@ def main() -> None:
     store = Store(dst)
     store_bytes = sum(p.stat().st_size for p in dst.glob("*.npy"))
     print(f"dataset: {store.n_frames} annotated frames (200x200 + 84x84 RGB), {len(store.annotations)} windows; "
-          f"npz {npz_bytes / 1e9:.2f} GB, store {store_bytes / 1e9:.2f} GB; conversion {conv_s:.1f} s")
+          f"npz {npz_bytes / 1e9:.2f} GB, store {store_bytes / 1e9:.2f} GB; "
+          + (f"conversion {conv_s:.1f} s" if conv_s == conv_s else "store reused from --cache"))
 
     npz_ds, store_ds = dataset(SourceFrames(CalvinSource(src))), dataset(store)
     assert len(npz_ds) == len(store_ds)
