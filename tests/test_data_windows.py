@@ -170,3 +170,15 @@ def test_dataloader_with_spawned_workers(store):
     loader = DataLoader(train, batch_size=3, num_workers=1, multiprocessing_context="spawn")
     batch = next(iter(loader))
     np.testing.assert_array_equal(batch["actions"][0].numpy(), train[0]["actions"].numpy())
+
+
+def test_separate_validation_store(store, tmp_path):
+    val_src = make_calvin_dataset(tmp_path / "validation", SyntheticSpec(n_episodes=1, frames_per_episode=30,
+                                                                         window=12, stride=10, static_size=20,
+                                                                         gripper_size=10, seed=5))
+    val_store = convert(val_src, tmp_path / "val_store", progress=False)  # one scene, no scene_info
+    cfg = DataConfig(path=str(store.path), val_path=str(val_store.path), scenes=("A", "B"), val_fraction=0.5)
+    train, val = build_datasets(cfg)
+    assert len(train.annotations) == sum(a.scene in ("calvin_scene_A", "calvin_scene_B") for a in store.annotations)
+    assert val.frames is not train.frames and len(val.annotations) == len(val_store.annotations)
+    np.testing.assert_array_equal(val[0]["actions"][0].numpy(), val_store.array("actions")[0])

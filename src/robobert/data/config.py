@@ -89,7 +89,8 @@ class DataConfig(Config):
     use_proprio: bool = True
     """Include ``proprio`` (the store's ``robot_obs``) in each sample."""
     scenes: tuple[str, ...] = ()
-    """Keep only annotations recorded in these scenes (``"A"`` matches ``calvin_scene_A``); empty: all."""
+    """Keep only training annotations recorded in these scenes (``"A"`` matches ``calvin_scene_A``);
+    empty: all. A separate ``val_path`` store is used whole."""
     val_fraction: float = 0.1
     """Fraction of recording episodes held out for validation (0 disables the split)."""
     seed: int = 0

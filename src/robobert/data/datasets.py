@@ -92,9 +92,10 @@ def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude
     excluded = tuple(cfg.exclude_sentences) + tuple(exclude)
     anns = _select_scenes(store, store.annotations, tuple(cfg.scenes))
     if cfg.val_path:
+        # a separate validation store (e.g. CALVIN's validation/ split of scene D) is used whole:
+        # ``scenes`` selects the training scenes only
         train_anns, val_store = anns, Store(cfg.val_path)
-        val_anns = _select_scenes(val_store, val_store.annotations, tuple(cfg.scenes)) if cfg.scenes else \
-            val_store.annotations
+        val_anns = val_store.annotations
     else:
         tr, va = split_by_episode(anns, cfg.val_fraction, cfg.seed)
         train_anns, val_anns, val_store = [anns[i] for i in tr], [anns[i] for i in va], store
