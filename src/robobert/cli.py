@@ -20,7 +20,8 @@ AREAS = [
     "robobert.train.commands",      # train
     "robobert.evaluate.commands",   # eval
     "robobert.serve.commands",      # serve
-    "robobert.quickstart",          # quickstart, ablate
+    "robobert.quickstart",          # quickstart
+    "robobert.ablation",            # ablate
 ]
 
 

@@ -85,11 +85,12 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
 
     The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
     """
-    from robobert.sim.tasks import TASKS
-
     require(budget_minutes > 0, f"budget must be positive, got {budget_minutes}")
     seconds = budget_minutes * 60.0
-    n_tasks = n_tasks or len(TASKS)
+    if n_tasks is None:
+        from robobert.sim.tasks import parse_tasks
+
+        n_tasks = len(parse_tasks(overrides.get("tasks") or "all"))
     n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
     demos = seconds * 0.20 * workers / SECONDS_PER_DEMO
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
@@ -157,10 +158,11 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
     paths = _paths(out)
     estimates = estimate_seconds(cfg)
     steps: dict[str, Callable[[], dict[str, Any]]] = {
-        "collect": lambda: _collect(cfg, paths, progress),
-        "convert": lambda: _convert(paths, progress),
-        "train": lambda: _train(cfg, paths, progress),
-        "evaluate": lambda: _evaluate(cfg, paths, progress),
+        "collect": lambda: _collect(cfg, paths["data"], progress),
+        "convert": lambda: _convert(paths["data"], paths["store"], progress),
+        "train": lambda: {"policy": train_policy(cfg, paths["store"], paths["run"], paths["policy"],
+                                                 progress=progress).name},
+        "evaluate": lambda: {"avg_len": evaluate_policy(cfg, paths["policy"], paths["eval"], progress)["avg_len"]},
         "report": lambda: _report(cfg, out, paths, phases, log),
     }
     for i, name in enumerate(PHASES, 1):
@@ -175,63 +177,82 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
     return json.loads((out / "results.json").read_text())
 
 
-def _collect(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any]:
     from robobert.sim.recorder import CollectConfig, collect
     from robobert.sim.tasks import parse_tasks
 
-    ccfg = CollectConfig(out=str(paths["data"]), split="training", scenes=list(cfg.train_scenes),
+    ccfg = CollectConfig(out=str(data), split="training", scenes=list(cfg.train_scenes),
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
                          workers=cfg.workers, seed=cfg.seed)
     split = collect(ccfg, progress=progress)
     return {"frames": len(list(split.glob("episode_*.npz")))}
 
 
-def _convert(paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+def _convert(data: Path, store_dir: Path, progress: bool) -> dict[str, Any]:
     from robobert.data import Store, convert, is_store
 
-    if is_store(paths["store"]):  # converted earlier, the phase record was not written: reuse it
-        store = Store(paths["store"], verify=True)
+    if is_store(store_dir):  # converted earlier, the phase record was not written: reuse it
+        store = Store(store_dir, verify=True)
     else:  # a fresh conversion, or the resume of an interrupted one
-        store = convert(paths["data"] / "training", paths["store"], progress=progress)
+        store = convert(data / "training", store_dir, progress=progress)
     return {"frames": store.n_frames, "annotations": len(store.annotations)}
 
 
-def _train(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+def prepare_store(cfg: QuickstartConfig, progress: bool = True) -> Path:
+    """Collect (resumable) and convert the demonstrations ``cfg`` asks for into ``OUT/store``."""
+    from robobert.data import is_store
+
+    out = Path(cfg.out)
+    if not is_store(out / "store"):
+        _collect(cfg, out / "data", progress)
+        _convert(out / "data", out / "store", progress)
+    return out / "store"
+
+
+def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path, recipe: str = "two-stage",
+                 augment: Any = None, progress: bool = True) -> Path:
+    """Train the ``tiny`` preset on ``store`` into ``run`` (resuming it if it exists); export to ``policy_dir``.
+
+    ``recipe`` "two-stage" runs ``steps_stage1`` + ``steps_stage2``; "direct" one stage of their sum.
+    ``augment``: an AugmentConfig (default: the paper's, translation off).
+    """
     from robobert.data import AugmentConfig, DataConfig
     from robobert.policy import make_preset
-    from robobert.train import RunConfig, align_data_with_policy, train
+    from robobert.train import RunConfig, align_data_with_policy, load_run_config, train
 
-    NO_AUGMENT = AugmentConfig(salt_pepper=False, translate=False, color_jitter=False, mixup=False)
-    run = paths["run"]
     if (run / "run_config.json").is_file():
-        from robobert.train import load_run_config
-
         result = train(load_run_config(run), resume=True, progress=progress)
     else:
-        run_cfg = RunConfig(out=str(run), recipe="two-stage", policy=make_preset("tiny"),
-                            data=DataConfig(path=str(paths["store"]),
-                                            augment=AugmentConfig() if cfg.augment else NO_AUGMENT))
-        run_cfg.stage1.train = run_cfg.stage1.train.replace(steps=cfg.steps_stage1, batch_size=cfg.batch_size,
-                                                            seed=cfg.seed, warmup_steps=min(200, cfg.steps_stage1 // 10),
-                                                            checkpoint_every=max(50, cfg.steps_stage1 // 10))
-        run_cfg.stage2.train = run_cfg.stage2.train.replace(steps=cfg.steps_stage2, batch_size=cfg.batch_size,
-                                                            seed=cfg.seed + 1, warmup_steps=min(100, cfg.steps_stage2 // 10),
-                                                            checkpoint_every=max(50, cfg.steps_stage2 // 10))
+        if augment is None:
+            augment = AugmentConfig() if cfg.augment else AugmentConfig(
+                salt_pepper=False, translate=False, color_jitter=False, mixup=False)
+        run_cfg = RunConfig(out=str(run), recipe=recipe, policy=make_preset("tiny"),
+                            data=DataConfig(path=str(store), augment=augment))
+
+        def stage_train(stage, steps: int, seed: int):
+            return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed,
+                                       warmup_steps=min(200, steps // 10), checkpoint_every=max(50, steps // 10))
+
+        run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
+        run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
+        run_cfg.direct.train = stage_train(run_cfg.direct, cfg.steps_stage1 + cfg.steps_stage2, cfg.seed)
         result = train(align_data_with_policy(run_cfg), progress=progress)
-    if paths["policy"].exists():
-        shutil.rmtree(paths["policy"])
-    shutil.copytree(result.policy_dir, paths["policy"])
-    return {"policy": str(paths["policy"].relative_to(paths["policy"].parent))}
+    if not result.completed or result.policy_dir is None:
+        raise RuntimeError(f"training in {run} did not complete; re-run to resume")
+    if policy_dir.exists():
+        shutil.rmtree(policy_dir)
+    shutil.copytree(result.policy_dir, policy_dir)
+    return policy_dir
 
 
-def _evaluate(cfg: QuickstartConfig, paths: dict[str, Path], progress: bool) -> dict[str, Any]:
+def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, progress: bool = True) -> dict[str, Any]:
+    """CALVIN's long-horizon protocol on ``cfg.chains`` chains of the play table's ``cfg.eval_scene``."""
     from robobert.evaluate.runner import EvalConfig, evaluate
 
     ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
                       max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
-                      checkpoint=str(paths["policy"]), seed=cfg.seed)
-    summary = evaluate(ecfg, paths["eval"], progress=progress)
-    return {"avg_len": summary["avg_len"]}
+                      checkpoint=str(policy_dir), seed=cfg.seed)
+    return evaluate(ecfg, eval_dir, progress=progress)
 
 
 def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Phases,
@@ -290,12 +311,7 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
                  and k not in ("budget_minutes", "workers", "out")}
     if args.no_augment:
         overrides["augment"] = False
-    n_tasks = None
-    if args.tasks and args.tasks != "all":
-        from robobert.sim.tasks import parse_tasks
-
-        n_tasks = len(parse_tasks(args.tasks))
-    return plan(args.budget, workers=args.workers, n_tasks=n_tasks, out=args.out, **overrides)
+    return plan(args.budget, workers=args.workers, out=args.out, **overrides)
 
 
 def _cli(args: argparse.Namespace) -> int:

@@ -1,0 +1,127 @@
+"""``robobert ablate``: the paper's Table 3 on the built-in play table.
+
+Every variant trains the ``tiny`` preset on the same demonstrations (a quickstart folder's store, or
+one collected here by the quickstart's first phases) with the same steps and seeds, and is evaluated on
+the same chains of the unseen scene D. Variants:
+
+- training method: ``two-stage`` (the paper's recipe) versus ``nl-directly`` (one stage on natural
+  language with everything unfrozen, the same total number of steps);
+- augmentation (two-stage): none, each augmentation alone, all four, all but affine translation.
+
+Each (variant, seed) lives in ``OUT/<variant>/seed<k>/`` and resumes like the quickstart; the table
+(``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length, its spread over seeds and the
+paper's ABC->D figures beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+from robobert.config import ConfigError
+
+# name -> (recipe, enabled augmentations, paper ABC->D average length +- spread, paper table row)
+AUGMENTATIONS = ("salt_pepper", "translate", "color_jitter", "mixup")
+VARIANTS: dict[str, tuple[str, tuple[str, ...], str, str]] = {
+    "two-stage": ("two-stage", ("salt_pepper", "color_jitter", "mixup"), "3.79 +- 0.03", "Two-stage"),
+    "nl-directly": ("direct", ("salt_pepper", "color_jitter", "mixup"), "1.25 +- 0.04", "NL. directly"),
+    "no-augmentation": ("two-stage", (), "3.00 +- 0.02", "No Augmentation"),
+    "salt-pepper": ("two-stage", ("salt_pepper",), "3.22 +- 0.03", "Salt-and-Pepper"),
+    "affine": ("two-stage", ("translate",), "2.75 +- 0.03", "Affine Transformation"),
+    "color-jitter": ("two-stage", ("color_jitter",), "3.65 +- 0.02", "Color Jitter"),
+    "mixup": ("two-stage", ("mixup",), "3.23 +- 0.04", "Robotic Mixup"),
+    "all": ("two-stage", AUGMENTATIONS, "3.52 +- 0.02", "Combining All"),
+    # "Combining All w/o Aff." is the two-stage row: the same configuration, trained once.
+}
+
+
+def augment_config(enabled: tuple[str, ...]):
+    """An AugmentConfig (paper parameters) with exactly the ``enabled`` augmentations switched on."""
+    from robobert.data import AugmentConfig
+
+    return AugmentConfig(**{name: name in enabled for name in AUGMENTATIONS})
+
+
+def run_variant(base, name: str, seed: int, out: Path, store: Path, progress: bool = True) -> dict[str, Any]:
+    """Train and evaluate one (variant, seed) under ``base``'s budget; returns its evaluation summary."""
+    from robobert.quickstart import evaluate_policy, train_policy
+
+    recipe, enabled, _, _ = VARIANTS[name]
+    folder = out / name / f"seed{seed}"
+    cfg = base.replace(out=str(folder), seed=seed)
+    policy = train_policy(cfg, store, folder / "train", folder / "policy", recipe=recipe,
+                          augment=augment_config(enabled), progress=progress)
+    return evaluate_policy(cfg, policy, folder / "eval", progress=progress)
+
+
+def summarize(out: Path, rows: dict[str, list[float]]) -> str:
+    """Write ``ablation.json`` / ``ablation.md`` from per-variant lists of average lengths."""
+    lines = ["| variant | ours: avg. len. (mean +- std over seeds) | seeds | paper (ABC->D) |", "|---|---:|---:|---:|"]
+    for name, values in rows.items():
+        mean = statistics.fmean(values)
+        std = statistics.pstdev(values) if len(values) > 1 else 0.0
+        label = VARIANTS[name][3] + (" = Combining All w/o Aff." if name == "two-stage" else "")
+        lines.append(f"| {label} | {mean:.2f} +- {std:.2f} | {len(values)} | {VARIANTS[name][2]} |")
+    text = "\n".join(lines) + "\n"
+    (out / "ablation.md").write_text(text)
+    (out / "ablation.json").write_text(json.dumps(rows, indent=2) + "\n")
+    return text
+
+
+def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progress: bool = True) -> str:
+    """Collect and convert once (the quickstart's first phases), then every variant and seed."""
+    from robobert.quickstart import prepare_store
+
+    out.mkdir(parents=True, exist_ok=True)
+    store = prepare_store(base.replace(out=str(out / "data")), progress=progress)
+    rows: dict[str, list[float]] = {}
+    for name in variants:
+        for seed in seeds:
+            print(f"== {name}, seed {seed}")
+            summary = run_variant(base, name, seed, out, store, progress=progress)
+            rows.setdefault(name, []).append(summary["avg_len"])
+            summarize(out, rows)
+    return summarize(out, rows)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("ablate", help="the paper's ablations (training method, augmentations) on the play table",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="runs/ablation")
+    p.add_argument("--budget", type=float, default=40.0, metavar="MINUTES",
+                   help="budget of ONE variant and seed, as for quickstart (default 40)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, from {', '.join(VARIANTS)}")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
+    p.add_argument("--workers", type=int, default=2)
+    for name in ("episodes-per-task", "steps-stage1", "steps-stage2", "chains", "max-steps", "batch-size"):
+        p.add_argument(f"--{name}", type=int, default=None, help="override the budget's plan")
+    p.add_argument("--tasks", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    from robobert.quickstart import plan
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        print(f"error: unknown variant(s) {unknown}; known: {', '.join(VARIANTS)}", file=sys.stderr)
+        return 2
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+        overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(plan(1.0)) if
+                     f.name in vars(args) and getattr(args, f.name) is not None
+                     and f.name not in ("out", "workers")}
+        overrides.pop("budget_minutes", None)
+        base = plan(args.budget, workers=args.workers, **overrides)
+        print(run_ablation(base, variants, seeds, Path(args.out), progress=not args.quiet))
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,72 @@
+"""End to end: ``robobert quickstart`` from nothing to results.json on a very small budget, then a
+second run that resumes without redoing finished phases; and the ablation driver on the same data."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from robobert.ablation import VARIANTS, augment_config, summarize
+from robobert.config import ConfigError
+from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart
+
+
+def _tiny(out) -> QuickstartConfig:
+    return plan(2.0, workers=1, out=str(out), tasks="open_drawer,turn_on_led", episodes_per_task=1, chain=0,
+                steps_stage1=6, steps_stage2=4, batch_size=4, chains=2, max_steps=12, video_chains=1)
+
+
+def test_plan_scales_with_budget():
+    small, large = plan(10), plan(60)
+    assert large.episodes_per_task >= small.episodes_per_task
+    assert large.steps_stage1 > small.steps_stage1 and large.steps_stage2 > small.steps_stage2
+    assert large.chains > small.chains
+    with pytest.raises(ConfigError):
+        plan(0)
+    with pytest.raises(ConfigError, match="unseen"):
+        QuickstartConfig(train_scenes=["A", "D"], eval_scene="D")
+
+
+@pytest.mark.slow
+def test_quickstart_end_to_end_then_resume(tmp_path):
+    cfg = _tiny(tmp_path / "qs")
+    logs: list[str] = []
+    results = run_quickstart(cfg, progress=False, log=logs.append)
+    out = tmp_path / "qs"
+    summary = results["summary"]
+    assert summary["num_chains"] == 2
+    assert 0.0 <= summary["avg_len"] <= 5.0
+    assert len(summary["success_rates"]) == 5
+    assert summary["per_task"], "per-task success counts are reported"
+    assert set(PHASES[:-1]) <= set(results["quickstart"]["phase_seconds"])
+    for name in ("results.md", "success_by_length.png", "loss_curve_stage1.png", "loss_curve_stage2.png",
+                 "policy/config.json", "policy/model.safetensors"):
+        assert (out / name).is_file(), name
+    assert list(out.glob("rollout.*")), "a rollout video of the first chain"
+    phases_before = json.loads((out / "phases.json").read_text())
+    manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
+
+    logs.clear()
+    again = run_quickstart(cfg, progress=False, log=logs.append)
+    assert again["summary"] == summary
+    skipped = [line for line in logs if "skipped" in line]
+    assert len(skipped) == len(PHASES) - 1, logs
+    phases_after = json.loads((out / "phases.json").read_text())
+    assert {k: phases_after[k] for k in PHASES[:-1]} == {k: phases_before[k] for k in PHASES[:-1]}
+    assert (out / "store" / "manifest.json").stat().st_mtime_ns == manifest_mtime
+
+    # other settings in the same folder are refused, not silently mixed
+    with pytest.raises(ConfigError, match="other settings"):
+        run_quickstart(cfg.replace(chains=3), progress=False, log=logs.append)
+
+
+def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
+    for name, (recipe, enabled, _, _) in VARIANTS.items():
+        aug = augment_config(enabled)
+        assert recipe in ("two-stage", "direct")
+        for flag in ("salt_pepper", "translate", "color_jitter", "mixup"):
+            assert getattr(aug, flag) == (flag in enabled), (name, flag)
+    text = summarize(tmp_path, {"two-stage": [2.0, 3.0], "nl-directly": [1.0]})
+    assert "2.50 +- 0.50" in text and "3.79" in text and "1.25" in text
+    assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"] == [2.0, 3.0]
