@@ -1,6 +1,5 @@
 """Training windows, the episode split, language pools and build_datasets on a converted store."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
