@@ -1,6 +1,5 @@
 """Training windows, the episode split, language pools and build_datasets on a converted store."""
 
-
 import numpy as np
 import pytest
 import torch
