@@ -122,13 +122,19 @@ def test_act_serves_the_server_side_queue_and_replans_on_new_instruction(policy)
     rng = np.random.default_rng(3)
     with BackgroundServer(policy, ServeConfig(port=0)) as srv, PolicyClient(srv.url, instruction="open the drawer") as c:
         replans = []
+        dt = c.control_period
         for i in range(6):
-            r = c.request({"type": "act", "observation": c.observation(frame(rng), timestamps=float(i))})
+            r = c.request({"type": "act", "observation": c.observation(frame(rng), timestamps=i * dt)})
             replans.append(r["replanned"])
-            assert r["action"].shape == (7,) and r["action"][-1] in (-1.0, 1.0)
+            assert r["action"].shape == (7,) and r["action"][-1] in (-1.0, 1.0) and r["dropped"] == 0
+            assert abs(r["timestamp"] - i * dt) < 1e-9
         assert replans == [True, False, False, False, True, False]  # Ta = 4
+        # the robot skipped two ticks: the queued actions due at 6 and 7 dt are stale at 8 dt, so the
+        # server drops them and plans anew from the frame at 8 dt
+        r = c.request({"type": "act", "observation": c.observation(frame(rng), timestamps=8 * dt)})
+        assert r["dropped"] == 2 and r["replanned"] and abs(r["timestamp"] - 8 * dt) < 1e-9
         r = c.request({"type": "act", "instruction": "turn on the led",
-                       "observation": c.observation(frame(rng), timestamps=6.0)})
+                       "observation": c.observation(frame(rng), timestamps=9 * dt)})
         assert r["replanned"] and r["instruction"] == "turn on the led"
         c.reset()
         assert srv.server.sessions[c.info["session"]].history.maxlen == 2

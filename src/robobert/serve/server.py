@@ -152,15 +152,17 @@ class PolicyServer:
                 "control_period": session.control_period, "chunk_index": session.chunks_served,
                 "inference_s": time.perf_counter() - t0, "instruction": instruction,
             }
-        # act: one action from the server-side queue, re-planned when it runs dry
+        # act: one action from the server-side queue, re-planned when it runs dry; actions due more than
+        # half a control period before this observation are stale and dropped first
+        dropped = session.drop_stale(obs_t)
         replanned = False
         if not session.queue:
             actions = await self._plan(session, instruction)
             session.enqueue(actions, session.timestamps_for(obs_t, len(actions)))
             replanned = True
         stamp, action = session.pop_action()
-        return {"type": "action", "id": req.id, "action": action, "timestamp": stamp,
-                "replanned": replanned, "queued": len(session.queue), "instruction": instruction}
+        return {"type": "action", "id": req.id, "action": action, "timestamp": stamp, "replanned": replanned,
+                "dropped": dropped, "queued": len(session.queue), "instruction": instruction}
 
     async def _plan(self, session: RobotSession, instruction: str) -> np.ndarray:
         images, proprio, _ = session.window()

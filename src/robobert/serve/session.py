@@ -179,3 +179,11 @@ class RobotSession:
 
     def pop_action(self) -> tuple[float, np.ndarray]:
         return self.queue.popleft()
+
+    def drop_stale(self, now: float) -> int:
+        """Drop queued actions due more than half a control period before ``now``; return how many."""
+        n = 0
+        while self.queue and self.queue[0][0] < now - 0.5 * self.control_period:
+            self.queue.popleft()
+            n += 1
+        return n
