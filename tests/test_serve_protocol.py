@@ -35,6 +35,9 @@ def test_object_arrays_are_never_sent():
 
 @pytest.mark.parametrize("payload, match", [
     (b"\xc1\xc1\xc1", "not a valid msgpack"),
+    (b"\x91" * 200000 + b"\xc0", "StackError"),            # nesting bomb
+    (b"\xdd\xff\xff\xff\xff", "max_array_len"),           # claims 4 billion items
+    (b"\xc6\xff\xff\xff\xff", "incomplete"),              # claims a 4 GiB binary
     (msgpack.packb([1, 2, 3]), "must be a map"),
     (msgpack.packb({"x": {"__ndarray__": {"dtype": "object", "shape": [1], "data": b"\0"}}}), "not allowed"),
     (msgpack.packb({"x": {"__ndarray__": {"dtype": "uint8", "shape": [10], "data": b"\0"}}}), "needs 10 bytes"),
