@@ -178,8 +178,8 @@ def main() -> None:
                   "validation, websocket)")
             batches = [b for b in (1, 2, 4, 8) if b <= args.max_batch]
             tput = batch_throughput(policy, batches, max(2, args.runs // 2))
-            print("batched passes: " + ", ".join(f"B={b} {v:.1f} chunks/s" for b, v in tput.items())
-                  + f" -> full batches would serve at most {max(tput.values()) * chunk_s:.1f} robots")
+            print("batched passes: " + ", ".join(f"B={b} {v:.1f} chunks/s ({1000 * b / v:.0f} ms)" for b, v in tput.items())
+                  + f"; a pass must end within one chunk ({1000 * chunk_s:.0f} ms) to hold its robots")
             print(f"\n{'robots':>7}{'target/s':>10}{'achieved/s':>12}{'p50 ms':>9}{'p95 ms':>9}  held")
             held = 0
             for n in [int(x) for x in args.robots.split(",") if x.strip()]:
