@@ -24,7 +24,7 @@ def calvin(tmp_path_factory):
 def test_convert_and_preview(calvin, tmp_path):
     r = run("convert", str(calvin), str(tmp_path / "st"), "--scenes", "B", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "4 annotated windows" not in r.stdout and "2 annotated windows" in r.stdout
+    assert "2 annotated windows" in r.stdout
     store = Store(tmp_path / "st", verify=True)
     assert {a.scene for a in store.annotations} == {"calvin_scene_B"}
     r = run("augment-preview", str(tmp_path / "st"), "--out", str(tmp_path / "grid.png"))

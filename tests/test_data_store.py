@@ -185,8 +185,9 @@ def test_bad_source_names_the_file_and_leaves_the_store_untouched(calvin, store,
 
 def test_existing_destination_needs_overwrite(calvin, store, tmp_path):
     dst = shutil.copytree(store.path, tmp_path / "s")
+    assert _digests(convert(calvin, dst, chunk_frames=16, progress=False)) == _digests(store)  # idempotent
     with pytest.raises(DataError, match="already exists"):
-        convert(calvin, dst, progress=False)
+        convert(calvin, dst, scenes=("A",), progress=False)
     new = convert(calvin, dst, scenes=("A",), overwrite=True, progress=False)
     assert new.manifest["source"]["scenes"] == ["A"] and Store(dst).n_frames < store.n_frames
     other = tmp_path / "not_a_store"

@@ -40,7 +40,7 @@ def _convert(args: argparse.Namespace) -> int:
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {store.path}: {store.n_frames} frames, {len(store.annotations)} annotated windows, "
+    print(f"store {store.path}: {store.n_frames} frames, {len(store.annotations)} annotated windows, "
           f"cameras {', '.join(store.cameras)}")
     return 0
 

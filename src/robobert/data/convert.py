@@ -101,13 +101,12 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
 
     ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
     decode frames in parallel (sources overriding ``iter_frames`` are read sequentially).
-    Re-running after an interruption resumes; if ``dst`` already holds a store it is replaced only
-    with ``overwrite`` (after the new one is complete). ``source`` overrides opening ``src``;
+    Re-running after an interruption resumes; re-running after completion returns the existing store
+    (same source and options); a different store at ``dst`` is replaced only with ``overwrite``
+    (after the new one is complete). ``source`` overrides opening ``src``;
     ``on_chunk(i)`` is called after chunk ``i`` is durable.
     """
     dst = Path(dst)
-    if dst.exists() and not overwrite:
-        raise DataError(f"{dst} already exists; pass overwrite=True (--overwrite) to replace it")
     if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
         raise DataError(f"{dst} exists and is not a store; refusing to replace it")
     source = source or open_source(src, format)
@@ -121,6 +120,12 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
             "frames_sha256": hashlib.sha256(frame_ids.tobytes()).hexdigest(),
             "spec": {k: [list(s.shape), s.dtype] for k, s in spec.items()}}
     plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()
+    if dst.exists():
+        if is_store(dst) and json.loads((dst / MANIFEST).read_text()).get("plan_id") == plan_id and not overwrite:
+            return Store(dst)  # already converted from the same source with the same options
+        if not overwrite:
+            raise DataError(f"{dst} already exists (converted from another source or with other options); "
+                            "pass overwrite=True (--overwrite) to replace it")
     tmp = dst.parent / (dst.name + ".partial")
     done: set[int] = set()
     n_chunks = (n + chunk_frames - 1) // chunk_frames
