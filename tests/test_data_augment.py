@@ -195,3 +195,19 @@ def test_bad_images_and_config():
         AugmentConfig(salt_pepper_snr=1.5)
     with pytest.raises(ConfigError, match="mixup_alpha"):
         AugmentConfig(mixup_alpha=0)
+
+
+def test_hsv_jitter_matches_a_colorsys_reference():
+    g = torch.Generator().manual_seed(13)
+    x = torch.rand(3, 1, 5, 6, 3, generator=g)
+    x[0, 0, 0, 0] = torch.tensor([0.3, 0.3, 0.3])  # grey: hue undefined, stays grey
+    hue, sat, val = torch.tensor([0.1, -0.3, 0.45]), torch.tensor([1.3, 0.6, 1.0]), torch.tensor([0.8, 1.2, 1.0])
+    out = hsv_jitter(x, hue, sat, val)
+    ref = torch.empty_like(x)
+    for b in range(3):
+        for idx in np.ndindex(1, 5, 6):
+            h, s, v = colorsys.rgb_to_hsv(*map(float, x[b][idx]))
+            h = (h + float(hue[b])) % 1.0
+            s, v = min(1.0, s * float(sat[b])), min(1.0, v * float(val[b]))
+            ref[b][idx] = torch.tensor(colorsys.hsv_to_rgb(h, s, v))
+    torch.testing.assert_close(out, ref, atol=2e-5, rtol=0)
