@@ -2,8 +2,9 @@
 
 A sample ending at observation row ``t`` of an annotation window ``[s, e]`` holds observations
 ``t-To+1 .. t`` and actions ``t-To+1 .. t-To+T`` (docs/contracts.md), with ``s <= t-To+1`` and
-``t <= e``. Past ``e`` the policy config decides: ``"pad"`` repeats the action of row ``e`` and sets
-``action_is_pad``; ``"drop"`` keeps only samples whose ``T`` actions lie inside the window.
+``t <= e``. Past ``e``, ``DataConfig.window_end`` decides: ``"pad"`` repeats the action of row
+``e`` and sets ``action_is_pad``; ``"drop"`` keeps only samples whose ``T`` actions lie inside the
+window.
 The validation split holds out whole recording episodes, chosen deterministically from a seed.
 """
 
