@@ -250,3 +250,12 @@ def test_killed_after_the_manifest_finishes_on_rerun(calvin, store, tmp_path, mo
     out = convert(calvin, dst, chunk_frames=16, progress=False)
     assert _digests(out) == _digests(store)
     assert reads == []  # every chunk was reused
+
+
+def test_manifest_with_out_of_range_annotation_is_rejected(store, tmp_path):
+    d = shutil.copytree(store.path, tmp_path / "s")
+    m = json.loads((d / "manifest.json").read_text())
+    m["annotations"][0]["length"] = store.n_frames + 5
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DataError, match="annotation 0 .* outside the store"):
+        Store(d)

@@ -105,7 +105,14 @@ class Store:
         self.n_frames = int(manifest["n_frames"])
         self.cameras: tuple[str, ...] = tuple(manifest["cameras"])
         self.episodes: list[tuple[int, int]] = [tuple(e) for e in manifest["episodes"]]
-        self.annotations = [StoredAnnotation(**a) for a in manifest["annotations"]]
+        try:
+            self.annotations = [StoredAnnotation(**a) for a in manifest["annotations"]]
+        except TypeError as e:
+            raise DataError(f"{mpath}: malformed annotation record ({e})") from e
+        for i, a in enumerate(self.annotations):
+            if not (0 <= a.start and a.length >= 1 and a.end < self.n_frames and 0 <= a.episode < len(self.episodes)):
+                raise DataError(f"{mpath}: annotation {i} (rows {a.start}..{a.end}, episode {a.episode}) lies "
+                                f"outside the store's {self.n_frames} frames / {len(self.episodes)} episodes")
         self.action_stats = stats_from_json(manifest["action_stats"])
         self._arrays: dict[str, np.ndarray] = {}
         for key, info in manifest["arrays"].items():
