@@ -5,7 +5,10 @@ For each preset (``tiny``, ``paper``) this prints the median over ``--runs`` rep
 - each component on its own: BERT on one instruction (uncached) and a cache look-up, the vision encoder
   on one observation frame (all cameras), connector + fusion, and the diffusion head's sampling loop;
 - ``recompute``: a re-plan that recomputes everything (BERT, every camera of all To frames, fusion,
-  head), which is what the official code does at every re-plan;
+  head), with this package's kernels (bf16 ViT copies on CPU where configured, FiLM condition share
+  computed once per plan);
+- ``recompute, official style``: the same in fp32 with the FiLM map applied to the whole condition
+  at every denoising step, which is what the official code does at every re-plan;
 - ``replan (cached)``: the act() call that re-plans inside a rollout: the instruction's BERT
   features come from the cache and only the newest frame is encoded (the older one was encoded when it
   arrived), then fusion and head;
@@ -87,6 +90,17 @@ def bench_preset(name: str, runs: int) -> dict[str, float]:
 
         out["recompute (everything)"] = _median_time(recompute, runs)
 
+        def official():  # fp32 everywhere, FiLM map of the whole condition at every denoising step
+            enc.clear_cache()
+            e, m = policy.encode_instructions([SENTENCE])
+            pix = {c: policy.preprocess(w.reshape(-1, *w.shape[2:]), cfg.vision.size_for(c)) for c, w in window.items()}
+            toks = {c: policy.vision(p).reshape(1, to, -1, policy.vision.dim) for c, p in pix.items()}
+            cnd = policy.condition(toks, e, m)
+            shape = (1, cfg.horizon, cfg.action_dim)
+            policy.diffusion.sample(lambda x, t: policy.head(x, t, cnd), shape, cnd.device, None)
+
+        out["recompute, official style (fp32, no reuse)"] = _median_time(official, runs)
+
     session = policy.new_session(seed=0)
     plan_times, step_times, all_times = [], [], []
     steps = (runs + 1) * cfg.n_action_steps
@@ -123,8 +137,10 @@ def main() -> None:
         print(f"\npreset {name} (median of {args.runs} runs, batch 1, fp32)")
         for k, v in res.items():
             print(f"  {k:<40} {v * 1000:9.1f} ms")
-        speedup = res["recompute (everything)"] / res["replan (cached), act() that plans"]
-        print(f"  re-plan speed-up from caching: {speedup:.2f}x")
+        replan = res["replan (cached), act() that plans"]
+        print(f"  re-plan speed-up vs recompute with the same kernels: {res['recompute (everything)'] / replan:.2f}x")
+        print(f"  re-plan speed-up vs the official-style recompute:    "
+              f"{res['recompute, official style (fp32, no reuse)'] / replan:.2f}x")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"\nload average after {load[0]:.2f}")
 

@@ -240,3 +240,25 @@ def test_cache_filled_under_inference_mode_still_trains(bert):
     loss, _ = policy.loss(batch)
     loss.backward()
     assert policy.head.final[1].weight.grad is not None
+
+
+def test_bf16_cpu_inference_of_the_vit_tracks_the_fp32_weights(bert, clip):
+    cfg = micro_config(text_encoder_path=bert, vision="clip", vision_path=clip)
+    cfg = cfg.replace(vision=cfg.vision.replace(cpu_inference_bf16=True))
+    policy = RoboBERTPolicy(cfg)
+    images = _images(cfg.cameras, 2, 2, {"rgb_static": 32, "rgb_gripper": 32})
+    with torch.enable_grad():
+        ref = policy.encode_images(images)["rgb_static"].detach()  # with gradients: the fp32 encoder
+    with torch.no_grad():
+        fast = policy.encode_images(images)["rgb_static"]
+    assert policy._vision_bf16 is not None and fast.dtype == torch.float32
+    assert not torch.equal(fast, ref)  # really another precision ...
+    assert ((fast - ref).norm() / ref.norm()) < 0.03  # ... close to the fp32 result
+    with torch.no_grad():  # an in-place weight update is picked up (no stale copies)
+        for p in policy.vision.parameters():
+            p.mul_(1.5)
+        moved = policy.encode_images(images)["rgb_static"]
+    with torch.enable_grad():
+        ref2 = policy.encode_images(images)["rgb_static"].detach()
+    assert ((moved - ref2).norm() / ref2.norm()) < 0.03
+    assert not torch.allclose(moved, fast, atol=1e-3)

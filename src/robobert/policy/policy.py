@@ -27,8 +27,8 @@ from robobert.policy.normalize import Normalizer
 from robobert.policy.session import Frame, Session
 from robobert.policy.text import InstructionEncoder, LanguageConnector
 from robobert.policy.unet import ConditionalUnet1D
-from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
-                                    default_normalization)
+from robobert.policy.vision import (Bfloat16Shadow, ImagePreprocessor, build_vision_encoder,
+                                    default_freeze_blocks, default_normalization)
 
 STAGES = ("stage1", "stage2", "direct")
 COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
@@ -60,6 +60,7 @@ class RoboBERTPolicy(nn.Module):
         self.diffusion = ActionDiffusion(cfg.diffusion)
         self._frozen: list[nn.Module] = []
         self._session: Session | None = None
+        self._vision_bf16: Bfloat16Shadow | None = None
         self.stage = "direct"
         self.apply_freezing("direct")
 
@@ -92,6 +93,14 @@ class RoboBERTPolicy(nn.Module):
         Cached per distinct sentence while the text encoder is frozen; differentiable when trainable."""
         return self.text_encoder(sentences)
 
+    def _run_vision(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The vision encoder; on CPU without gradients optionally with bfloat16 weight copies."""
+        if self.config.vision.cpu_inference_bf16 and pixels.device.type == "cpu" and not torch.is_grad_enabled():
+            if self._vision_bf16 is None:
+                self._vision_bf16 = Bfloat16Shadow(self.vision)
+            return self._vision_bf16(pixels)
+        return self.vision(pixels)
+
     def encode_images(self, images: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``{cam: (B, To, H, W, 3)}`` validated frames -> ``{cam: (B, To, N_cam, D_vis)}`` tokens.
 
@@ -108,7 +117,7 @@ class RoboBERTPolicy(nn.Module):
             groups.setdefault(tuple(p.shape[-2:]), []).append(cam)
         out: dict[str, torch.Tensor] = {}
         for cams in groups.values():
-            tokens = self.vision(torch.cat([pixels[c] for c in cams], dim=0))
+            tokens = self._run_vision(torch.cat([pixels[c] for c in cams], dim=0))
             for cam, t in zip(cams, tokens.split([pixels[c].shape[0] for c in cams], dim=0)):
                 out[cam] = t.reshape(*lead[cam], *t.shape[1:])
         return out
