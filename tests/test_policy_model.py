@@ -262,3 +262,27 @@ def test_bf16_cpu_inference_of_the_vit_tracks_the_fp32_weights(bert, clip):
         ref2 = policy.encode_images(images)["rgb_static"].detach()
     assert ((moved - ref2).norm() / ref2.norm()) < 0.03
     assert not torch.allclose(moved, fast, atol=1e-3)
+
+
+def test_conv_as_matmul_matches_conv1d():
+    from robobert.policy.unet import conv1d_as_matmul
+
+    x, w, b = torch.randn(3, 6, 16), torch.randn(5, 6, 5), torch.randn(5)
+    torch.testing.assert_close(conv1d_as_matmul(x, w, b), torch.nn.functional.conv1d(x, w, b, padding=2),
+                               atol=1e-5, rtol=1e-5)
+
+
+def test_bf16_cpu_sampling_of_the_unet_stays_close_to_fp32(bert):
+    cfg = micro_config(text_encoder_path=bert, unet=UnetConfig(down_dims=(16, 32), kernel_size=3, n_groups=4,
+                                                               step_embed_dim=16, cpu_inference_bf16=True))
+    fast = RoboBERTPolicy(cfg)
+    exact = RoboBERTPolicy(cfg.replace(unet=cfg.unet.replace(cpu_inference_bf16=False)))
+    exact.load_state_dict(fast.state_dict())
+    for p in (fast, exact):
+        p.set_action_stats(_stats(7))
+    images = _images(cfg.cameras, 2, 2, {"rgb_static": 32, "rgb_gripper": 32})
+    a = fast.predict_chunk(images, "open the drawer", generator=torch.Generator().manual_seed(0))
+    b = exact.predict_chunk(images, "open the drawer", generator=torch.Generator().manual_seed(0))
+    assert fast._head_bf16 is not None and exact._head_bf16 is None
+    assert not torch.equal(a, b)
+    assert (a - b).abs().max() < 0.05  # actions in [-1, 1]

@@ -66,7 +66,7 @@ class VisionConfig(Config):
     freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last block
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each
     conv_dim: int = 128  # token width of the conv backbone
-    cpu_inference_bf16: bool = False  # without gradients on CPU, run the encoder with bfloat16 weight copies
+    cpu_inference_bf16: bool = False  # inference on CPU runs the encoder with bfloat16 weight copies
 
     def validate(self) -> None:
         require(self.image_size is None or self.image_size >= 8, f"vision.image_size too small: {self.image_size}")
@@ -109,6 +109,7 @@ class UnetConfig(Config):
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 256
+    cpu_inference_bf16: bool = False  # sampling on CPU runs the UNet with bfloat16 weight copies
 
     def validate(self) -> None:
         require(len(self.down_dims) >= 1, "unet.down_dims needs at least one level")
@@ -188,7 +189,8 @@ def _paper() -> PolicyConfig:
         vision=VisionConfig(backbone="clip", model="openai/clip-vit-base-patch32", image_size=224,
                             cpu_inference_bf16=True),
         fusion=FusionConfig(d_model=768, layers=2, heads=8, ff_dim=2048, dropout=0.1),
-        unet=UnetConfig(down_dims=(256, 512, 1024), kernel_size=5, n_groups=8, step_embed_dim=256),
+        unet=UnetConfig(down_dims=(256, 512, 1024), kernel_size=5, n_groups=8, step_embed_dim=256,
+                        cpu_inference_bf16=True),
         diffusion=DiffusionConfig(scheduler="ddpm", train_timesteps=100, inference_steps=10),
     )
 

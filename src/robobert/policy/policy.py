@@ -27,8 +27,9 @@ from robobert.policy.normalize import Normalizer
 from robobert.policy.session import Frame, Session
 from robobert.policy.text import InstructionEncoder, LanguageConnector
 from robobert.policy.unet import ConditionalUnet1D
-from robobert.policy.vision import (Bfloat16Shadow, ImagePreprocessor, build_vision_encoder,
-                                    default_freeze_blocks, default_normalization)
+from robobert.policy.precision import Bfloat16Shadow, use_cpu_bf16
+from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
+                                    default_normalization)
 
 STAGES = ("stage1", "stage2", "direct")
 COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
@@ -61,6 +62,7 @@ class RoboBERTPolicy(nn.Module):
         self._frozen: list[nn.Module] = []
         self._session: Session | None = None
         self._vision_bf16: Bfloat16Shadow | None = None
+        self._head_bf16: Bfloat16Shadow | None = None
         self.stage = "direct"
         self.apply_freezing("direct")
 
@@ -95,10 +97,10 @@ class RoboBERTPolicy(nn.Module):
 
     def _run_vision(self, pixels: torch.Tensor) -> torch.Tensor:
         """The vision encoder; on CPU without gradients optionally with bfloat16 weight copies."""
-        if self.config.vision.cpu_inference_bf16 and pixels.device.type == "cpu" and not torch.is_grad_enabled():
+        if use_cpu_bf16(self.config.vision.cpu_inference_bf16, pixels.device):
             if self._vision_bf16 is None:
                 self._vision_bf16 = Bfloat16Shadow(self.vision)
-            return self._vision_bf16(pixels)
+            return self._vision_bf16(pixels.to(torch.bfloat16)).float()
         return self.vision(pixels)
 
     def encode_images(self, images: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -175,7 +177,17 @@ class RoboBERTPolicy(nn.Module):
     def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
         terms = self.head.cond_terms(cond)  # the condition's FiLM share, computed once per plan
-        chunk = self.diffusion.sample(lambda x, t: self.head(x, t, cond_terms=terms), shape, cond.device, generator)
+        if use_cpu_bf16(self.config.unet.cpu_inference_bf16, cond.device):
+            if self._head_bf16 is None:
+                self._head_bf16 = Bfloat16Shadow(self.head)
+            terms16 = [t.to(torch.bfloat16) for t in terms]
+
+            def denoise(x, t):
+                return self._head_bf16(x.to(torch.bfloat16), t, cond_terms=terms16).float()
+        else:
+            def denoise(x, t):
+                return self.head(x, t, cond_terms=terms)
+        chunk = self.diffusion.sample(denoise, shape, cond.device, generator)
         return self.normalizer.unnormalize(chunk)
 
     def predict_chunk(self, images: Mapping[str, Any], instruction: str | list[str], proprio: Any = None,

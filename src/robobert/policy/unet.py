@@ -31,8 +31,20 @@ class StepEmbedding(nn.Module):
         return self.mlp(torch.cat([ang.sin(), ang.cos()], dim=-1).to(self.mlp[0].weight.dtype))
 
 
+def conv1d_as_matmul(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Stride-1 'same' Conv1d as one matmul: ``(B, C_in, T)`` -> ``(B, C_out, T)``. Used for bfloat16
+    on CPU, where the batch-1 convolution kernels are slow but bf16 matmuls are fast."""
+    k = weight.shape[-1]
+    b, c, t = x.shape
+    cols = F.pad(x, (k // 2, k // 2)).unfold(2, k, 1)  # (B, C_in, T, k)
+    cols = rearrange(cols, "b c t k -> (b t) (c k)")
+    y = F.linear(cols, weight.reshape(weight.shape[0], -1), bias)
+    return rearrange(y, "(b t) o -> b o t", b=b, t=t)
+
+
 class ConvBlock(nn.Module):
-    """Conv1d -> GroupNorm -> Mish, length preserved."""
+    """Conv1d -> GroupNorm -> Mish, length preserved. In bfloat16 the convolution runs as a matmul and
+    the normalisation in float32."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
         super().__init__()
@@ -40,7 +52,12 @@ class ConvBlock(nn.Module):
                                  nn.Mish())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        if x.dtype != torch.bfloat16:
+            return self.net(x)
+        conv, norm, _ = self.net
+        h = conv1d_as_matmul(x, conv.weight, conv.bias).float()
+        h = F.group_norm(h, norm.num_groups, norm.weight.float(), norm.bias.float(), norm.eps)
+        return F.mish(h).to(torch.bfloat16)
 
 
 class FiLMResidualBlock(nn.Module):

@@ -160,33 +160,6 @@ class ConvPatchEncoder(nn.Module):
         return rearrange(x, "n c h w -> n (h w) c") + sincos_2d(h, w, self.dim, x.device)
 
 
-class Bfloat16Shadow:
-    """bfloat16 copies of a module's parameters and buffers, for fast CPU inference of the ViT.
-
-    ``shadow(pixels)`` runs the module with the copies (``torch.func.functional_call``) and returns
-    float32. The copies are rebuilt whenever a parameter changes (new storage or an in-place update,
-    e.g. an optimizer step), so they never go stale.
-    """
-
-    def __init__(self, module: nn.Module):
-        self.module = module
-        self._key: tuple | None = None
-        self._tensors: dict[str, torch.Tensor] | None = None
-
-    def _state_key(self) -> tuple:
-        return tuple((t.data_ptr(), t._version) for t in self.module.state_dict().values())
-
-    def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
-        from torch.func import functional_call
-
-        key = self._state_key()
-        if key != self._key:
-            self._tensors = {k: v.to(torch.bfloat16) if v.is_floating_point() else v
-                             for k, v in self.module.state_dict().items()}
-            self._key = key
-        return functional_call(self.module, self._tensors, (pixels.to(torch.bfloat16),)).float()
-
-
 def build_vision_encoder(cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None) -> nn.Module:
     """The configured backbone; ``arch`` (a saved ``CLIPVisionConfig`` dict) builds a ViT with no download."""
     if cfg.backbone == "clip":
