@@ -75,6 +75,61 @@ def run_once(store: Path, policy_cfg, out: Path, args, precision: str) -> tuple[
     return stage.samples_per_s, stage.data_wait_share
 
 
+def breakdown(store: Path, policy_cfg, args, repeats: int = 3) -> str:
+    """Median seconds per phase of one training step on one batch: where the step time goes."""
+    import time
+
+    from torch.utils.data import DataLoader
+
+    from robobert.data import DataConfig, build_datasets
+    from robobert.policy import RoboBERTPolicy
+    from robobert.train import EMA, EMAConfig, TrainConfig
+    from robobert.train.batches import to_device
+    from robobert.train.optim import build_optimizer
+    from robobert.train.trainer import make_augmenter
+
+    dev = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    data = DataConfig(path=str(store), val_fraction=0.0, cameras=policy_cfg.cameras,
+                      n_obs_steps=policy_cfg.n_obs_steps, horizon=policy_cfg.horizon,
+                      use_proprio=policy_cfg.proprio_dim > 0)
+    ds, _ = build_datasets(data)
+    policy = RoboBERTPolicy(policy_cfg)
+    policy.set_action_stats(ds.action_stats)
+    policy.apply_freezing("stage1")
+    policy.to(dev).train()
+    tc = TrainConfig(batch_size=args.batch_size)
+    opt = build_optimizer(policy.parameter_groups(tc), tc)
+    ema = EMA(policy, EMAConfig())
+    augmenter, gen = make_augmenter(data.augment, dev, 0)
+    loader = iter(DataLoader(ds, batch_size=args.batch_size, shuffle=True))
+    phases: dict[str, list[float]] = {k: [] for k in ("load", "augment", "language+mixup", "loss fwd+bwd",
+                                                      "optimizer+ema")}
+
+    def tick(name, t0):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        phases[name].append(time.perf_counter() - t0)
+        return time.perf_counter()
+
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        batch = to_device(next(loader), dev)
+        t = tick("load", t)
+        batch = augmenter.images(batch, gen)
+        t = tick("augment", t)
+        batch["lang_emb"], batch["lang_mask"] = policy.encode_instructions(list(batch["instruction"]))
+        batch = augmenter.mixup(batch, gen)
+        t = tick("language+mixup", t)
+        loss, _ = policy.loss(batch)
+        loss.backward()
+        t = tick("loss fwd+bwd", t)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        ema.update(policy)
+        tick("optimizer+ema", t)
+    return ", ".join(f"{k} {statistics.median(v[1:]) * 1000:.0f} ms" for k, v in phases.items())
+
+
 def measure(preset: str, precision: str, store: Path, work: Path, args) -> None:
     cfg = policy_config(preset, work)
     rates, waits = [], []
@@ -87,6 +142,9 @@ def measure(preset: str, precision: str, store: Path, work: Path, args) -> None:
     print(f"{preset} preset, {dev}, precision {precision}, batch {args.batch_size}, {args.steps} steps x "
           f"{args.repeats} runs, num_workers {args.num_workers}: median {statistics.median(rates):.1f} samples/s "
           f"(min {min(rates):.1f}, max {max(rates):.1f}); median data-wait share {statistics.median(waits):.1%}")
+    if not args.no_breakdown:
+        print(f"  {preset} step breakdown (fp32, batch {args.batch_size}, median of 3): "
+              f"{breakdown(store, cfg, args)}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cpu", action="store_true", help="ignore a GPU")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--frames", type=int, default=160)
+    p.add_argument("--no-breakdown", action="store_true", help="skip the per-phase timing of one step")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -59,7 +59,7 @@ def test_ema_power_schedule_starts_at_zero_and_rises_to_max():
     assert [ema_decay(fixed, k) for k in (1, 4, 5, 50)] == [0.0, 0.0, 0.9, 0.9]
 
 
-def test_ema_update_averages_trainable_and_copies_frozen_and_buffers():
+def test_ema_update_averages_trainable_keeps_frozen_and_copies_buffers():
     torch.manual_seed(0)
     net = _Net()
     net.b.weight.requires_grad_(False)
@@ -67,16 +67,19 @@ def test_ema_update_averages_trainable_and_copies_frozen_and_buffers():
     start = {k: v.clone() for k, v in net.state_dict().items()}
     with torch.no_grad():
         for p in net.parameters():
-            p.add_(1.0)
+            if p.requires_grad:
+                p.add_(1.0)
         net.count.fill_(7)
     ema.update(net)  # first update: decay 0 -> plain copy
     assert torch.equal(ema.model.a.weight, net.a.weight)
     with torch.no_grad():
         for p in net.parameters():
-            p.add_(2.0)
+            if p.requires_grad:
+                p.add_(2.0)
     assert ema.update(net) == 0.5
     assert torch.allclose(ema.model.a.weight, start["a.weight"] + 2.0)   # 0.5 * (w+1) + 0.5 * (w+3)
-    assert torch.equal(ema.model.b.weight, net.b.weight)                 # frozen: copied
+    assert torch.allclose(ema.model.b.bias, start["b.bias"] + 2.0)
+    assert torch.equal(ema.model.b.weight, start["b.weight"])           # frozen: as created (= raw)
     assert float(ema.model.count) == 7.0
     assert not any(p.requires_grad for p in ema.model.parameters())
 

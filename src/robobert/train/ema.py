@@ -8,8 +8,8 @@ decay schedules are offered:
   0 (the EMA follows the raw weights) and approaches ``max_decay``.
 - ``"fixed"``: a constant ``decay`` after ``update_after_step`` updates (0 before).
 
-Parameters that do not require gradients (frozen) and buffers are copied, not averaged, so the EMA
-model always agrees with the raw one on them.
+Parameters that do not require gradients (frozen for the stage) keep the value they had when the EMA
+was created, which is the raw one; buffers are copied at every update.
 """
 
 from __future__ import annotations
@@ -74,17 +74,22 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> float:
-        """Fold the current weights of ``model`` (same architecture) into the average; returns the decay."""
+        """Fold the current weights of ``model`` (same architecture) into the average; returns the decay.
+
+        Parameters that do not require gradients are frozen for the whole stage and were copied when
+        the EMA was created, so they are skipped; buffers are copied.
+        """
         self.num_updates += 1
         decay = ema_decay(self.cfg, self.num_updates) if self.cfg.enabled else 0.0
         self.last_decay = decay
         shadow = dict(self.model.named_parameters())
-        for name, p in model.named_parameters():
-            s = shadow[name]
-            if not p.requires_grad or decay == 0.0 or not p.is_floating_point():
-                s.copy_(p.detach())
+        pairs = [(shadow[name], p.detach()) for name, p in model.named_parameters() if p.requires_grad]
+        if pairs:
+            targets, sources = [s for s, _ in pairs], [p for _, p in pairs]
+            if decay == 0.0:
+                torch._foreach_copy_(targets, sources)
             else:
-                s.lerp_(p.detach().to(s.dtype), 1.0 - decay)
+                torch._foreach_lerp_(targets, sources, 1.0 - decay)
         shadow_buffers = dict(self.model.named_buffers())
         for name, b in model.named_buffers():
             if name in shadow_buffers:
