@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--url", default="ws://127.0.0.1:8765")
     ap.add_argument("--token", default=None)
+    ap.add_argument("--ca-file", default=None, help="PEM file that signs the server's certificate (wss://)")
     ap.add_argument("--instruction", default="open the drawer")
     ap.add_argument("--task", default=None, help="play-table task checked by the oracle, e.g. open_drawer")
     ap.add_argument("--steps", type=int, default=120, help="control ticks to run (stops early on success)")
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     success, steps = False, 0
     late = 0
     with PolicyClient(args.url, token=args.token, instruction=args.instruction,
-                      control_period=args.control_period) as client:
+                      control_period=args.control_period, ca_file=args.ca_file) as client:
         cams = client.spec["cameras"]
         period = client.control_period
         proprio_dim = int(client.spec.get("proprio_dim") or 0)

@@ -239,3 +239,26 @@ def test_sessions_beyond_the_limit_are_refused_busy(policy):
             assert first.ping() > 0
         with PolicyClient(srv.url) as again:  # the slot is free once the first robot left
             assert again.info["session"] > 0
+
+
+@pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="needs the openssl command")
+def test_tls_serves_wss_and_refuses_unverified_or_plain_clients(policy, tmp_path):
+    import subprocess
+
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"],
+                   check=True, capture_output=True, timeout=60)
+    cfg = ServeConfig(port=0, token="t", tls_cert=str(cert), tls_key=str(key))
+    with BackgroundServer(policy, cfg) as srv:
+        assert srv.url.startswith("wss://127.0.0.1:")
+        with PolicyClient(srv.url, token="t", instruction="open the drawer", ca_file=str(cert)) as c:
+            assert c.infer(frame(np.random.default_rng(6))).actions.shape == (4, 7)
+        with pytest.raises(Exception, match="CERTIFICATE_VERIFY_FAILED|certificate verify failed"):
+            PolicyClient(srv.url, token="t").connect()  # the self-signed certificate is not trusted
+        with pytest.raises(Exception):
+            PolicyClient(srv.url.replace("wss://", "ws://"), token="t", timeout=5).connect()
+        with PolicyClient(srv.url, token="t", ca_file=str(cert)) as c:  # still serving
+            assert c.ping() > 0
+    with pytest.raises(Exception, match="tls_cert and tls_key"):
+        ServeConfig(tls_cert=str(cert))

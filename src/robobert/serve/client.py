@@ -56,13 +56,17 @@ def _as_frames(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 class PolicyClient:
     """A connection to ``robobert serve``; ``with PolicyClient(url, token=...) as c: c.infer(...)``.
 
+    ``url`` is ``ws://host:port`` or ``wss://host:port`` (TLS; ``ca_file`` names the PEM file that signs
+    a private or self-signed server certificate).
+
     One request at a time per connection (calls from several threads are serialised).
     """
 
     def __init__(self, url: str, token: str | None = None, instruction: str | None = None,
                  control_period: float | None = None, timeout: float = 60.0,
-                 max_message_bytes: int = 64 * 1024 * 1024):
+                 max_message_bytes: int = 64 * 1024 * 1024, ca_file: str | None = None):
         self.url = url
+        self.ca_file = ca_file
         self.token = token
         self.timeout = timeout
         self._instruction = instruction
@@ -78,8 +82,13 @@ class PolicyClient:
         from websockets.sync.client import connect
 
         # entered as a context manager (closed by close()), as websockets >= 17.1 asks of connect()
+        kwargs: dict[str, Any] = {}
+        if self.url.startswith("wss://") and self.ca_file:  # a private CA or a self-signed server certificate
+            import ssl
+
+            kwargs["ssl"] = ssl.create_default_context(cafile=self.ca_file)
         self._ws = connect(self.url, max_size=self._max, compression=None, open_timeout=self.timeout,
-                           close_timeout=5).__enter__()
+                           close_timeout=5, **kwargs).__enter__()
         msg: dict[str, Any] = {"type": "hello", "protocol": P.PROTOCOL_VERSION}
         if self.token is not None:
             msg["token"] = self.token

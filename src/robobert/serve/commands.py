@@ -16,6 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8765, help="TCP port (0: any free port, printed at start)")
     p.add_argument("--token", default=None, help="shared secret robots must send in their hello (default: none)")
+    p.add_argument("--tls-cert", default=None, help="PEM certificate chain: serve wss:// (with --tls-key)")
+    p.add_argument("--tls-key", default=None, help="PEM private key of --tls-cert")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is steadier on a busy CPU)")
@@ -49,6 +51,7 @@ def _serve(args: argparse.Namespace) -> int:
     token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
     try:
         cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device, threads=args.threads,
+                          tls_cert=args.tls_cert, tls_key=args.tls_key,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
                           max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
                           seed=args.seed, binarize_gripper=not args.raw_gripper)
@@ -65,7 +68,7 @@ def _serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     def ready(server) -> None:
-        print(f"serving {args.checkpoint} on ws://{cfg.host}:{server.port} "
+        print(f"serving {args.checkpoint} on {server.url} "
               f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'})", flush=True)
 
     try:

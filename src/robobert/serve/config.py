@@ -27,6 +27,7 @@ class ServeConfig(Config):
     threads: torch CPU threads of the inference worker (None: torch's default). On a shared or busy CPU,
         1 gives steadier latency: oversubscribed thread pools turned 45 ms chunks into seconds here.
     seed: seed of the diffusion sampler's noise (None: not seeded).
+    tls_cert / tls_key: PEM certificate chain and private key: serve ``wss://`` (TLS) instead of ``ws://``.
     """
 
     host: str = "127.0.0.1"
@@ -43,6 +44,16 @@ class ServeConfig(Config):
     device: str = "cpu"
     threads: int | None = None
     seed: int | None = 0
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    @property
+    def scheme(self) -> str:
+        return "wss" if self.tls_cert else "ws"
+
+    @property
+    def is_loopback(self) -> bool:
+        return self.host in ("localhost", "::1") or self.host.startswith("127.")
 
     def validate(self) -> None:
         require(bool(self.host), "ServeConfig.host is empty")
@@ -57,3 +68,4 @@ class ServeConfig(Config):
         require(self.max_batch >= 1, "ServeConfig.max_batch must be >= 1")
         require(0 <= self.batch_wait_s <= 1, "ServeConfig.batch_wait_s must be in [0, 1] s")
         require(self.threads is None or self.threads >= 1, "ServeConfig.threads must be >= 1 or None")
+        require((self.tls_cert is None) == (self.tls_key is None), "ServeConfig: give both tls_cert and tls_key, or neither")

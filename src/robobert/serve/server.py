@@ -47,16 +47,34 @@ class PolicyServer:
     async def start(self) -> "PolicyServer":
         from websockets.asyncio.server import serve
 
+        context = None
+        if self.cfg.tls_cert:
+            import ssl
+
+            context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+            try:
+                context.load_cert_chain(self.cfg.tls_cert, self.cfg.tls_key)
+            except (OSError, ssl.SSLError) as e:
+                raise OSError(f"cannot load the TLS certificate {self.cfg.tls_cert} / key {self.cfg.tls_key}: {e}") from e
+        if not self.cfg.is_loopback and (self.cfg.token is None or context is None):
+            log.warning("listening on %s %s: anyone who can reach this address can %s", self.cfg.host,
+                        "without a token" if self.cfg.token is None else "without TLS",
+                        "drive the policy" if self.cfg.token is None else "read the token and the camera frames")
         self.engine.start()
         self._server = await serve(
-            self._handle, self.cfg.host, self.cfg.port,
+            self._handle, self.cfg.host, self.cfg.port, ssl=context,
             max_size=self.cfg.max_message_bytes * self.cfg.transport_limit_factor,
             compression=None, ping_interval=20, ping_timeout=60,
         )
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("serving %s on ws://%s:%d (token %s)", self.spec.cameras, self.cfg.host, self.port,
-                 "required" if self.cfg.token else "off")
+        log.info("serving %s on %s (token %s)", self.spec.cameras, self.url, "required" if self.cfg.token else "off")
         return self
+
+    @property
+    def url(self) -> str:
+        """``ws://host:port`` (``wss://`` with TLS) once started."""
+        host = f"[{self.cfg.host}]" if ":" in self.cfg.host else self.cfg.host
+        return f"{self.cfg.scheme}://{host}:{self.port}"
 
     async def wait_closed(self) -> None:
         assert self._server is not None
@@ -197,7 +215,7 @@ class BackgroundServer:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.server.cfg.host}:{self.server.port}"
+        return self.server.url
 
     def start(self) -> "BackgroundServer":
         self._thread.start()
