@@ -61,6 +61,9 @@ def test_example_drives_the_play_table_through_the_server(server):
     assert out["dropped"] == 0  # simulated time: every planned action is executed
     out = run_example(url, "--steps", "6", "--mode", "act")
     assert out["steps"] == 6
+    # wall-clock pacing with asynchronous inference: every tick gets an action, chunks arrive ahead
+    out = run_example(url, "--steps", "12", "--realtime", "--control-period", "0.2")
+    assert out["realtime"] and out["executed"] == 12 and out["chunks"] >= 3
     assert proc.poll() is None
 
 
