@@ -134,7 +134,7 @@ def main() -> None:
           f"load average before {load[0]:.2f} (other processes share the cores)")
     for name in args.presets:
         res = bench_preset(name, args.runs)
-        print(f"\npreset {name} (median of {args.runs} runs, batch 1, fp32)")
+        print(f"\npreset {name} (median of {args.runs} runs, batch 1, precisions as the preset configures)")
         for k, v in res.items():
             print(f"  {k:<40} {v * 1000:9.1f} ms")
         replan = res["replan (cached), act() that plans"]

@@ -42,3 +42,17 @@ def test_tiny_preset_and_unknown_preset():
     out = subprocess.run([sys.executable, "-m", "robobert.cli", "info", "--preset", "huge"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode != 0 and "huge" in out.stderr
+
+
+def test_info_of_a_checkpoint(tmp_path, capsys):
+    from robobert.cli import main
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import make_tiny_bert, micro_config
+
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=make_tiny_bert(tmp_path / "bert"), action_dim=5))
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert main(["info", "--checkpoint", str(tmp_path / "ckpt")]) == 0
+    text = capsys.readouterr().out
+    assert "action_dim 5" in text
+    total = sum(p.numel() for p in policy.parameters())
+    assert _row(text, "total")[0] == total

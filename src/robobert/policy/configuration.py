@@ -139,7 +139,9 @@ class DiffusionConfig(Config):
 
 @dataclasses.dataclass
 class PolicyConfig(Config):
-    """The whole RoboBERT policy. See docs/policy.md for every field."""
+    """The whole RoboBERT policy: cameras, action and proprio sizes, timing, one config per component.
+
+    Presets and the meaning of each choice: docs/policy.md."""
 
     name: str = "custom"
     cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
