@@ -217,7 +217,7 @@ class ScriptedExpert:
         z = max(pos[2] - half + 0.018, 0.02)
         start = np.array([pos[0] - sign * (half + FINGER_HALF + 0.015), pos[1], z])
         end = start + np.array([sign * 0.17, 0, 0])
-        yaw = NOMINAL_YAW
+        yaw = grasp_yaw(b["euler"][2])  # a finger's flat outer face against the cube's face
         return self._up_from_here(TRANSIT_Z, yaw, CLOSE) + [
             Waypoint(np.array([start[0], start[1], TRANSIT_Z]), yaw, CLOSE, tol=0.01),
             Waypoint(start, yaw, CLOSE, speed=0.6),

@@ -60,7 +60,8 @@ DRAWER_OPEN = 0.20  # joint value of an open drawer in a symbolic state
 SWITCH_RANGE = 0.08
 BUTTON_TRAVEL = 0.012
 
-_SLOTS = ((-0.15, 0.32), (-0.02, 0.42), (0.09, 0.31), (-0.14, 0.47), (0.07, 0.45))
+# One slot per row (rows 7.2 cm apart), so that a block pushed sideways never meets another one.
+_SLOTS = ((-0.12, 0.285), (0.07, 0.357), (-0.06, 0.429), (0.08, 0.501))
 
 
 def _mirror(xy: tuple[float, float]) -> tuple[float, float]:

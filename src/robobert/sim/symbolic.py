@@ -7,7 +7,7 @@ standing on another block has the location of the block beneath it).
 
 Imposing a state puts the fixtures at their end positions (slider left = door over the left half of the
 shelf), blocks on the table on the scene's table slots with a seeded shuffle, position jitter
-(+-1.5 cm) and yaw noise (+-20 deg), blocks on the shelf or in the drawer at the centre of that place,
+(+-1 cm) and yaw noise (+-20 deg), blocks on the shelf or in the drawer at the centre of that place,
 and the robot in its neutral pose with the gripper open; then the physics settles for a moment.
 """
 
@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 LOCATIONS = ("table", "slider_left", "slider_right", "drawer")
 FIXTURE_VALUES = {"led": (0, 1), "lightbulb": (0, 1), "slider": ("left", "right"), "drawer": ("open", "closed")}
 DRAWER_OPEN_THRESHOLD = 0.10  # joint value above which the drawer counts as open
-TABLE_JITTER = 0.015
+TABLE_JITTER = 0.01
 YAW_NOISE = 0.35
 _SURFACES = {"table", "slider", "drawer"}
 _FINGERS = {9, 10}
