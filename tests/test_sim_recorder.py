@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from robobert.sim.recorder import CollectConfig, collect, load_unit, plan_units, sentence_embeddings
+from robobert.sim.calvin_format import load_unit, sentence_embeddings
+from robobert.sim.recorder import CollectConfig, collect, plan_units
 from robobert.sim.tasks import train_sentences
 
 TASKS = "open_drawer,place_in_slider,turn_on_led"
