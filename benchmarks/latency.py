@@ -39,22 +39,14 @@ from robobert.policy.configuration import MINILM, TextConfig
 SENTENCE = "pull the handle to open the drawer"
 
 
-def _median_time(fn, runs: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def _frame(rng, cams):
     sizes = {"rgb_static": 200, "rgb_gripper": 84}
     return {"images": {c: rng.integers(0, 256, (sizes.get(c, 128),) * 2 + (3,), dtype=np.uint8) for c in cams}}
 
 
 def bench_preset(name: str, runs: int) -> dict[str, float]:
+    """Median seconds per item; the items are measured round-robin, so load bursts from other
+    processes hit all of them alike."""
     cfg = make_preset(name)
     if name == "paper":
         cfg = cfg.replace(text=TextConfig(**{**cfg.text.to_dict(), "tokenizer": MINILM}))
@@ -67,57 +59,62 @@ def bench_preset(name: str, runs: int) -> dict[str, float]:
     window = {c: torch.from_numpy(np.stack([f["images"][c] for f in frames]))[None] for c in cfg.cameras}
     one = {c: w[:, -1:] for c, w in window.items()}
     enc = policy.text_encoder
-    out: dict[str, float] = {}
-    with torch.no_grad():
-        def text_uncached():
-            enc.clear_cache()
-            policy.encode_instructions([SENTENCE])
+    policy.encode_instructions([SENTENCE])
+    tokens = policy.encode_images(window)
+    emb, mask = policy.encode_instructions([SENTENCE])
+    cond = policy.condition(tokens, emb, mask)
+    shape = (1, cfg.horizon, cfg.action_dim)
 
-        out["text (BERT, uncached)"] = _median_time(text_uncached, runs)
+    def text_uncached():
+        enc.clear_cache()
         policy.encode_instructions([SENTENCE])
-        out["text (cache look-up)"] = _median_time(lambda: policy.encode_instructions([SENTENCE]), runs)
-        out["vision, one frame (all cameras)"] = _median_time(lambda: policy.encode_images(one), runs)
-        tokens = policy.encode_images(window)
-        emb, mask = policy.encode_instructions([SENTENCE])
-        out["connector + fusion"] = _median_time(lambda: policy.condition(tokens, emb, mask), runs)
-        cond = policy.condition(tokens, emb, mask)
-        out[f"head ({cfg.diffusion.inference_steps} {cfg.diffusion.scheduler} steps)"] = _median_time(
-            lambda: policy._sample(cond, None), runs)
 
-        def recompute():
-            enc.clear_cache()
-            policy.predict_chunk(window, SENTENCE)
+    def recompute():
+        enc.clear_cache()
+        policy.predict_chunk(window, SENTENCE)
 
-        out["recompute (everything)"] = _median_time(recompute, runs)
+    def official():  # fp32 everywhere, FiLM map of the whole condition at every denoising step
+        enc.clear_cache()
+        e, m = policy.encode_instructions([SENTENCE])
+        pix = {c: policy.preprocess(w.reshape(-1, *w.shape[2:]), cfg.vision.size_for(c)) for c, w in window.items()}
+        toks = {c: policy.vision(p).reshape(1, to, -1, policy.vision.dim) for c, p in pix.items()}
+        cnd = policy.condition(toks, e, m)
+        policy.diffusion.sample(lambda x, t: policy.head(x, t, cnd), shape, cnd.device, None)
 
-        def official():  # fp32 everywhere, FiLM map of the whole condition at every denoising step
-            enc.clear_cache()
-            e, m = policy.encode_instructions([SENTENCE])
-            pix = {c: policy.preprocess(w.reshape(-1, *w.shape[2:]), cfg.vision.size_for(c)) for c, w in window.items()}
-            toks = {c: policy.vision(p).reshape(1, to, -1, policy.vision.dim) for c, p in pix.items()}
-            cnd = policy.condition(toks, e, m)
-            shape = (1, cfg.horizon, cfg.action_dim)
-            policy.diffusion.sample(lambda x, t: policy.head(x, t, cnd), shape, cnd.device, None)
-
-        out["recompute, official style (fp32, no reuse)"] = _median_time(official, runs)
-
+    items = {
+        "text (BERT, uncached)": text_uncached,
+        "text (cache look-up)": lambda: policy.encode_instructions([SENTENCE]),
+        "vision, one frame (all cameras)": lambda: policy.encode_images(one),
+        "connector + fusion": lambda: policy.condition(tokens, emb, mask),
+        f"head ({cfg.diffusion.inference_steps} {cfg.diffusion.scheduler} steps)": lambda: policy._sample(cond, None),
+        "recompute (everything)": recompute,
+        "recompute, official style (fp32, no reuse)": official,
+    }
+    times: dict[str, list[float]] = {k: [] for k in items}
+    times.update({"replan (cached), act() that plans": [], "act (no plan)": [], "act, mean over a rollout": []})
     session = policy.new_session(seed=0)
-    plan_times, step_times, all_times = [], [], []
-    steps = (runs + 1) * cfg.n_action_steps
-    for i in range(steps):
-        frame = _frame(rng, cfg.cameras)
-        plans = session.plans
-        t0 = time.perf_counter()
-        policy.act(frame, SENTENCE, session)
-        dt = time.perf_counter() - t0
-        if i < cfg.n_action_steps:
-            continue  # the first cycle warms up (and plans with an uncached instruction)
-        all_times.append(dt)
-        (plan_times if session.plans > plans else step_times).append(dt)
-    out["replan (cached), act() that plans"] = statistics.median(plan_times)
-    out["act (no plan)"] = statistics.median(step_times)
-    out["act, mean over a rollout"] = statistics.fmean(all_times)
-    return out
+    for _ in range(cfg.n_action_steps):  # warm-up cycle (its plan encodes the instruction)
+        policy.act(_frame(rng, cfg.cameras), SENTENCE, session)
+    with torch.no_grad():
+        for fn in items.values():
+            fn()  # warm-up
+    for _ in range(runs):
+        with torch.no_grad():
+            for key, fn in items.items():
+                t0 = time.perf_counter()
+                fn()
+                times[key].append(time.perf_counter() - t0)
+        cycle = []
+        for _ in range(cfg.n_action_steps):  # one receding-horizon cycle: one plan, Ta-1 queue pops
+            frame = _frame(rng, cfg.cameras)
+            plans = session.plans
+            t0 = time.perf_counter()
+            policy.act(frame, SENTENCE, session)
+            dt = time.perf_counter() - t0
+            cycle.append(dt)
+            times["replan (cached), act() that plans" if session.plans > plans else "act (no plan)"].append(dt)
+        times["act, mean over a rollout"].append(statistics.fmean(cycle))
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def main() -> None:
