@@ -38,6 +38,13 @@ def test_cli_two_stage_tiny_preset(setup, tmp_path, capsys):
     policy = RoboBERTPolicy.from_pretrained(out / "policy")
     assert policy.config.name == "tiny"
     assert json.loads((out / "stage2" / "DONE.json").read_text())["steps"] == 2
+    # a second stage-2 run from that stage 1, as its own recipe
+    rc = main(["train", "--preset", "tiny", "--data", str(setup.store), "--out", str(tmp_path / "again"),
+               "--recipe", "stage2", "--init-from", str(out / "stage1" / "policy"), "--steps", "1",
+               "--batch-size", "2", "--no-tensorboard", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    assert load_run_config(tmp_path / "again").stage_names() == ["stage2"]
+    assert (tmp_path / "again" / "policy" / "model.safetensors").is_file()
 
 
 def test_cli_names_bad_input(setup, tmp_path, capsys):

@@ -73,7 +73,6 @@ def build_run_config(args: argparse.Namespace):
             cfg = align_data_with_policy(cfg.replace(policy=make_preset(args.preset)))
     else:
         cfg = align_data_with_policy(RunConfig(policy=make_preset(args.preset or "tiny")))
-    cfg = cfg.replace(out=args.out, recipe=args.recipe or cfg.recipe)
     data = cfg.data
     if args.data:
         data = data.replace(path=args.data)
@@ -103,7 +102,7 @@ def build_run_config(args: argparse.Namespace):
         if name == "stage2" and args.init_from:
             stage = stage.replace(init_from=args.init_from)
         stages[name] = stage
-    return cfg.replace(data=data, **stages)
+    return cfg.replace(out=args.out, recipe=args.recipe or cfg.recipe, data=data, **stages)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -122,7 +121,8 @@ def _train(args: argparse.Namespace) -> int:
         else:
             cfg = build_run_config(args)
         result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu)
-    except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError) as e:
+    except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError,
+            ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     if not result.main_process:
