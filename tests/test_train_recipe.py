@@ -197,3 +197,14 @@ def test_policy_action_dim_must_match_the_data(setup, tmp_path):
     cfg = cfg.replace(policy=cfg.policy.replace(action_dim=4))
     with pytest.raises(ConfigError, match="actions have 7 dimensions"):
         train(cfg, progress=False)
+
+
+def test_stage_length_in_epochs(setup, tmp_path):
+    import json
+    import math
+
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", epochs=0.2, batch_size=4)
+    train(cfg, progress=False)
+    n = len(build_datasets(cfg.data)[0])
+    done = json.loads((tmp_path / "run" / "stage1" / "DONE.json").read_text())
+    assert done["steps"] == math.ceil(0.2 * (n // 4)) > 1

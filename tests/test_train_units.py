@@ -265,3 +265,33 @@ def test_autocast_precision_choice():
     assert resolve_precision("auto", cpu) is None
     assert resolve_precision("fp32", cpu) is None
     assert resolve_precision("bf16", cpu) is torch.bfloat16
+
+
+def test_epochs_resolve_to_steps_and_paper_stages_follow_the_official_settings():
+    from robobert.train.config import paper_stages
+
+    tc = TrainConfig(epochs=2.5, batch_size=8, grad_accum=2)
+    assert tc.resolve_steps(100, world_size=2).steps == math.ceil(2.5 * (100 // 16) / 2)
+    assert TrainConfig(steps=7).resolve_steps(100).steps == 7
+    stages = paper_stages()
+    assert stages["stage1"].language == "standard" and stages["stage2"].language == "natural"
+    assert stages["stage1"].train.epochs == 10 and stages["stage2"].train.epochs == 5
+    assert stages["stage1"].train.lr == 2e-5 and stages["stage1"].train.batch_size == 64
+    assert stages["stage1"].train.warmup_steps == 500
+
+
+def test_cli_paper_preset_takes_the_official_optimisation(tmp_path):
+    import argparse
+
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["train", "--preset", "paper", "--data", "STORE", "--out", str(tmp_path),
+                              "--epochs-stage2", "15"])
+    cfg = build_run_config(args)
+    assert cfg.policy.name == "paper" and cfg.stage1.train.epochs == 10 and cfg.stage2.train.epochs == 15
+    args = parser.parse_args(["train", "--preset", "paper", "--data", "STORE", "--out", str(tmp_path),
+                              "--steps-stage1", "100"])
+    assert build_run_config(args).stage1.train.epochs is None
+    assert build_run_config(args).stage1.train.steps == 100

@@ -24,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its run_config.json")
     p.add_argument("--config", help="a run_config.json to start from (other options override it)")
-    p.add_argument("--preset", default=None, help="policy preset: tiny or paper (default: tiny)")
+    p.add_argument("--preset", default=None,
+                   help="policy preset: tiny or paper (default: tiny); paper also takes the official optimisation "
+                        "(AdamW 2e-5, batch 64, 500 warm-up steps, 10 + 5 epochs)")
     p.add_argument("--data", help="store folder written by `robobert convert`")
     p.add_argument("--val-data", help="separate store for validation (default: held-out episodes of --data)")
     p.add_argument("--scenes", help="comma-separated scenes to train on, e.g. A,B,C")
@@ -33,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps-stage1", type=int, help="optimizer steps of stage 1")
     p.add_argument("--steps-stage2", type=int, help="optimizer steps of stage 2")
     p.add_argument("--steps", type=int, help="optimizer steps of every stage the recipe runs")
+    p.add_argument("--epochs-stage1", type=float, help="stage 1 length in epochs (instead of steps)")
+    p.add_argument("--epochs-stage2", type=float, help="stage 2 length in epochs")
+    p.add_argument("--epochs", type=float, help="length of every stage in epochs")
     p.add_argument("--stage2-language", choices=["natural", "natural+standard"], help="stage-2 language pool")
     p.add_argument("--batch-size", type=int, help="per-process batch size")
     p.add_argument("--grad-accum", type=int, help="micro-batches per optimizer step")
@@ -64,7 +69,7 @@ def build_run_config(args: argparse.Namespace):
     from robobert.config import ConfigError
     from robobert.data import AugmentConfig
     from robobert.policy import make_preset
-    from robobert.train.config import RunConfig
+    from robobert.train.config import RunConfig, paper_stages
     from robobert.train.recipe import align_data_with_policy
 
     if args.config:
@@ -72,7 +77,9 @@ def build_run_config(args: argparse.Namespace):
         if args.preset:
             cfg = align_data_with_policy(cfg.replace(policy=make_preset(args.preset)))
     else:
-        cfg = align_data_with_policy(RunConfig(policy=make_preset(args.preset or "tiny")))
+        preset = args.preset or "tiny"
+        stages = paper_stages() if preset == "paper" else {}
+        cfg = align_data_with_policy(RunConfig(policy=make_preset(preset), **stages))
     data = cfg.data
     if args.data:
         data = data.replace(path=args.data)
@@ -90,8 +97,11 @@ def build_run_config(args: argparse.Namespace):
         tc = stage.train
         changes = {field: getattr(args, opt) for opt, field in _OVERRIDES.items() if getattr(args, opt) is not None}
         steps = {"stage1": args.steps_stage1, "stage2": args.steps_stage2}.get(name) or args.steps
+        epochs = {"stage1": args.epochs_stage1, "stage2": args.epochs_stage2}.get(name) or args.epochs
         if steps is not None:
-            changes["steps"] = steps
+            changes.update(steps=steps, epochs=None)
+        if epochs is not None:
+            changes["epochs"] = epochs
         if args.no_tensorboard:
             changes["tensorboard"] = False
         if args.wandb:

@@ -17,6 +17,7 @@ ablation: one stage on natural language from the start, everything unfrozen.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 from robobert.config import Config, require
@@ -33,6 +34,7 @@ class TrainConfig(Config):
     """Optimisation of one stage. ``steps`` counts optimizer steps (each of ``grad_accum`` micro-batches)."""
 
     steps: int = 1000
+    epochs: float | None = None              # when set, steps = ceil(epochs * batches per epoch / grad_accum)
     batch_size: int = 32                     # per process and micro-batch
     grad_accum: int = 1
     lr: float = 1e-4
@@ -60,6 +62,7 @@ class TrainConfig(Config):
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
+        require(self.epochs is None or self.epochs > 0, f"train.epochs must be positive, got {self.epochs}")
         require(self.batch_size >= 1, f"train.batch_size must be >= 1, got {self.batch_size}")
         require(self.grad_accum >= 1, f"train.grad_accum must be >= 1, got {self.grad_accum}")
         require(self.lr > 0, f"train.lr must be positive, got {self.lr}")
@@ -75,6 +78,15 @@ class TrainConfig(Config):
         require(self.val_every >= 0 and self.val_batches >= 0, "train.val_every / val_batches must be >= 0")
         require(self.log_every >= 1, "train.log_every must be >= 1")
         require(self.num_workers >= 0, "train.num_workers must be >= 0")
+
+    def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
+        """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows
+        (unchanged when ``epochs`` is None). An epoch is ``num_samples // (batch_size * world_size)``
+        micro-batches."""
+        if self.epochs is None:
+            return self
+        per_epoch = max(1, num_samples // (self.batch_size * world_size))
+        return self.replace(steps=max(1, math.ceil(self.epochs * per_epoch / self.grad_accum)))
 
     @property
     def samples_per_step(self) -> int:
@@ -102,6 +114,18 @@ def _default_stage2() -> StageConfig:
 
 def _default_direct() -> StageConfig:
     return StageConfig(freeze="direct", language="natural")
+
+
+def paper_stages(stage2_epochs: float = 5.0) -> dict[str, StageConfig]:
+    """The official RoboBERT optimisation: AdamW lr 2e-5, weight decay 1e-6, cosine schedule with 500
+    warm-up steps, batch 64 per process; stage 1 for 10 epochs, stage 2 for 5 (ABCD->D; the authors
+    used 15 for ABC->D). ``direct`` gets stage 1 + stage 2's epochs. Keys: stage1, stage2, direct."""
+    def tc(epochs: float) -> TrainConfig:
+        return TrainConfig(epochs=epochs, batch_size=64, lr=2e-5, weight_decay=1e-6, warmup_steps=500)
+
+    return {"stage1": StageConfig(freeze="stage1", language="standard", train=tc(10.0)),
+            "stage2": StageConfig(freeze="stage2", language="natural", train=tc(stage2_epochs)),
+            "direct": StageConfig(freeze="direct", language="natural", train=tc(10.0 + stage2_epochs))}
 
 
 @dataclasses.dataclass

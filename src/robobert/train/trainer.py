@@ -208,6 +208,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
 
     torch.manual_seed(tc.seed * 1000 + rank)
     train_ds, val_ds = build_datasets(run_cfg.data, language=stage.language)
+    tc = tc.resolve_steps(len(train_ds), world)
     if init_from is not None:
         policy = RoboBERTPolicy.from_pretrained(init_from)
     else:
