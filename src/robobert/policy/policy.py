@@ -181,9 +181,10 @@ class RoboBERTPolicy(nn.Module):
             if self._head_bf16 is None:
                 self._head_bf16 = Bfloat16Shadow(self.head)
             terms16 = [t.to(torch.bfloat16) for t in terms]
+            weights16 = self._head_bf16.tensors()  # checked once per plan, used by every step
 
             def denoise(x, t):
-                return self._head_bf16(x.to(torch.bfloat16), t, cond_terms=terms16).float()
+                return self._head_bf16.run(weights16, x.to(torch.bfloat16), t, cond_terms=terms16).float()
         else:
             def denoise(x, t):
                 return self.head(x, t, cond_terms=terms)

@@ -27,15 +27,23 @@ class Bfloat16Shadow:
     def _state_key(self) -> tuple:
         return tuple((t.data_ptr(), t._version) for t in self.module.state_dict().values())
 
-    def __call__(self, *args, **kwargs):
-        from torch.func import functional_call
-
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The bfloat16 copies, rebuilt first if any original changed (about 1 ms to check)."""
         key = self._state_key()
         if key != self._key:
             self._tensors = {k: v.to(torch.bfloat16) if v.is_floating_point() else v
                              for k, v in self.module.state_dict().items()}
             self._key = key
-        return functional_call(self.module, self._tensors, args, kwargs)
+        return self._tensors
+
+    def run(self, tensors: dict[str, torch.Tensor], *args, **kwargs):
+        """Run the module with ``tensors`` (from :meth:`tensors`; check once, run many times)."""
+        from torch.func import functional_call
+
+        return functional_call(self.module, tensors, args, kwargs)
+
+    def __call__(self, *args, **kwargs):
+        return self.run(self.tensors(), *args, **kwargs)
 
 
 def use_cpu_bf16(enabled: bool, device: torch.device) -> bool:
