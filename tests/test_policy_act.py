@@ -67,10 +67,12 @@ def test_new_instruction_replans_and_reset_clears(policy):
     frames = _frames(4, seed=2)
     session = policy.new_session(seed=0)
     policy.act(frames[0], "open the drawer", session)
+    queries = session.queries
     policy.act(frames[1], "open the drawer", session)
-    assert session.plans == 1
+    assert session.plans == 1 and session.queries is queries
     policy.act(frames[2], "close the drawer", session)
     assert session.plans == 2 and session.instruction == "close the drawer"
+    assert session.queries is not queries  # the connector output follows the instruction
     assert len(session.queue) == policy.config.n_action_steps - 1
     policy.reset(session)
     assert not session.queue and not session.frames and session.instruction is None

@@ -128,6 +128,11 @@ class RoboBERTPolicy(nn.Module):
                   proprio: torch.Tensor | None = None) -> torch.Tensor:
         """Global condition of the action head, ``(B, To * (d_model + P))``."""
         queries, query_mask = self.connector(lang_emb, lang_mask)
+        return self.fuse(tokens, queries, query_mask, proprio)
+
+    def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
+             proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """Fusion of connector queries ``(B, Lq, d)`` with image tokens -> condition ``(B, To * (d + P))``."""
         fused = self.fusion(queries, query_mask, tokens)
         if self.config.proprio_dim:
             fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
@@ -234,8 +239,9 @@ class RoboBERTPolicy(nn.Module):
         frames = list(session.frames)
         tokens = {c: torch.cat([f.tokens[c] for f in frames], dim=1) for c in cfg.cameras}
         prop = torch.stack([f.proprio for f in frames])[None] if cfg.proprio_dim else None
-        emb, mask = self.encode_instructions([session.instruction])
-        chunk = self._sample(self.condition(tokens, emb, mask, prop), session.generator)
+        if session.queries is None:  # the connector's output depends on the instruction only
+            session.queries = self.connector(*self.encode_instructions([session.instruction]))
+        chunk = self._sample(self.fuse(tokens, *session.queries, prop), session.generator)
         start = cfg.n_obs_steps - 1
         actions = chunk[0, start: start + cfg.n_action_steps].float().cpu().numpy()
         if cfg.gripper_index is not None:
@@ -264,6 +270,7 @@ class RoboBERTPolicy(nn.Module):
         if instruction != session.instruction:
             session.queue.clear()
             session.instruction = instruction
+            session.queries = None
         session.push(frame)
         with self._inference():
             if not session.queue:

@@ -21,7 +21,8 @@ class Frame:
 
 class Session:
     """History of the last To frames (padded at the start by repeating the first frame), the queue of
-    planned raw actions, the current instruction, and counters (``plans``, ``encoded_frames``)."""
+    planned raw actions, the current instruction and its language-connector output (computed at the
+    instruction's first plan, reused by the later ones), and counters (``plans``, ``encoded_frames``)."""
 
     def __init__(self, n_obs_steps: int, generator: torch.Generator | None = None):
         self.n_obs_steps = n_obs_steps
@@ -29,6 +30,7 @@ class Session:
         self.frames: deque[Frame] = deque(maxlen=n_obs_steps)
         self.queue: deque[np.ndarray] = deque()
         self.instruction: str | None = None
+        self.queries: tuple[torch.Tensor, torch.Tensor] | None = None  # connector output for the instruction
         self.plans = 0
         self.encoded_frames = 0
 
@@ -37,6 +39,7 @@ class Session:
         self.frames.clear()
         self.queue.clear()
         self.instruction = None
+        self.queries = None
 
     def push(self, frame: Frame) -> None:
         if not self.frames:
