@@ -111,7 +111,11 @@ def test_ema_differs_from_raw_and_is_what_is_exported(setup, tmp_path):
     moved = [k for k in raw if raw[k].is_floating_point() and not torch.equal(raw[k], ema[k])]
     assert moved, "the EMA weights equal the raw weights"
     for k, v in exported.items():
-        assert torch.equal(v, ema[k]), k
+        if k.startswith("text_encoder."):      # frozen: reloaded from its reference, not stored in the state
+            assert k not in ema and k not in raw
+        else:
+            assert torch.equal(v, ema[k]), k
+    assert set(exported) - set(ema) and all(k.startswith("text_encoder.") for k in set(exported) - set(ema))
     import json
     assert json.loads((ckpt / "state" / "trainer.json").read_text())["ema_updates"] == 8   # one per step
     # action statistics of the training set went into the policy before training

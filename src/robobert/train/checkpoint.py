@@ -3,8 +3,9 @@
 Layout of one checkpoint (``<stage>/checkpoints/step_0000100/``)::
 
     policy/                   the EMA weights, ``save_pretrained`` -> ``RoboBERTPolicy.from_pretrained``
-    state/model.safetensors   the raw (non-EMA) weights being optimised
-    state/ema.safetensors     the EMA shadow weights
+    state/model.safetensors   the raw (non-EMA) weights being optimised (a frozen text encoder is left
+                              out: building the policy reloads it from its reference, as in policy/)
+    state/ema.safetensors     the EMA shadow weights (same rule)
     state/optimizer.safetensors + trainer.json["optimizer"]   AdamW moments and param groups
     state/rng_rank<r>.safetensors + trainer.json["rng"][r]    torch (CPU, CUDA), numpy, python RNGs
     state/trainer.json        step, data position, scheduler, EMA count, extra metadata
@@ -84,6 +85,20 @@ def _atomic_write_json(path: Path, data: Any) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def reloaded_prefixes(model: torch.nn.Module) -> tuple[str, ...]:
+    """Weight-name prefixes a checkpoint leaves out because building the policy reloads them exactly:
+    a frozen text encoder comes from its reference (hub id or folder), as ``save_pretrained`` does."""
+    text_cfg = getattr(getattr(model, "config", None), "text", None)
+    encoder = getattr(model, "text_encoder", None)
+    if text_cfg is None or encoder is None or getattr(text_cfg, "trainable", True):
+        return ()
+    return () if any(p.requires_grad for p in encoder.parameters()) else ("text_encoder.",)
+
+
+def _without(state: dict[str, torch.Tensor], prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in state.items() if not k.startswith(prefixes)} if prefixes else state
 
 
 # ----------------------------------------------------------------------------------------- RNG
@@ -204,8 +219,9 @@ def save_checkpoint(root: str | Path, step: int, *, model: torch.nn.Module, ema:
     _atomic_write_json(tmp / "state" / f"rng_rank{rank}.json", rng_meta)
     if main:
         ema.model.save_pretrained(tmp / "policy")
-        save_file(_saveable(model.state_dict()), str(tmp / "state" / "model.safetensors"))
-        save_file(_saveable(ema.state_dict()), str(tmp / "state" / "ema.safetensors"))
+        skip = reloaded_prefixes(model)
+        save_file(_saveable(_without(model.state_dict(), skip)), str(tmp / "state" / "model.safetensors"))
+        save_file(_saveable(_without(ema.state_dict(), skip)), str(tmp / "state" / "ema.safetensors"))
         opt_meta, opt_tensors = _optimizer_to_flat(optimizer)
         save_file(_saveable(opt_tensors), str(tmp / "state" / "optimizer.safetensors"))
     accelerator.wait_for_everyone()
@@ -252,12 +268,14 @@ def load_checkpoint(path: str | Path, *, model: torch.nn.Module, ema: EMA, optim
             f"{path} was written by {trainer['world_size']} process(es) but this run has "
             f"{accelerator.num_processes}; resume with the same number of processes")
     device = next(model.parameters()).device
-    raw = _load_tensors(state_dir / "model.safetensors")
-    missing, unexpected = model.load_state_dict(raw, strict=False)
-    if missing or unexpected:
-        raise CheckpointError(f"{path}: weights do not match the policy (missing {missing[:5]}, "
-                              f"unexpected {unexpected[:5]})")
-    ema.load_state_dict(_load_tensors(state_dir / "ema.safetensors"), trainer["ema_updates"])
+    skip = reloaded_prefixes(model)
+    for target, name in ((model, "model.safetensors"), (ema.model, "ema.safetensors")):
+        missing, unexpected = target.load_state_dict(_load_tensors(state_dir / name), strict=False)
+        missing = [k for k in missing if not k.startswith(skip)] if skip else missing
+        if missing or unexpected:
+            raise CheckpointError(f"{path}/state/{name}: weights do not match the policy (missing {missing[:5]}, "
+                                  f"unexpected {unexpected[:5]})")
+    ema.num_updates = int(trainer["ema_updates"])
     opt_tensors = {k: v.to(device) if v.dim() else v for k, v in
                    _load_tensors(state_dir / "optimizer.safetensors").items()}
     try:

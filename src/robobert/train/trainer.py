@@ -22,12 +22,11 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from robobert.config import ConfigError
@@ -37,7 +36,7 @@ from robobert.train.config import RunConfig, StageConfig
 from robobert.train.ema import EMA
 from robobert.train.logging import CSV_NAME, PNG_NAME, MetricsLogger, plot_loss_curve
 from robobert.train.optim import build_optimizer, build_scheduler
-from robobert.train.sampler import DataPosition, EpochBatchSampler, epoch_seed
+from robobert.train.sampler import BatchStream, DataPosition, SeededSamples
 from robobert.train.validation import validate
 
 DONE = "DONE.json"
@@ -60,69 +59,6 @@ class StageResult:
     metrics: dict[str, float] = dataclasses.field(default_factory=dict)
     samples_per_s: float = float("nan")
     data_wait_share: float = float("nan")
-
-
-# ------------------------------------------------------------------------------------- data
-
-class _SeededSamples(Dataset):
-    """Each sample's own randomness (e.g. the instruction drawn from the language pool) comes from a
-    seed fixed by (run seed, epoch, index), whatever process or DataLoader worker reads it and
-    whatever the global RNG state is: resuming mid-epoch or changing ``num_workers`` reads the same
-    samples."""
-
-    def __init__(self, dataset: Dataset, seed: int, epoch: int):
-        self.dataset, self.base = dataset, epoch_seed(seed, epoch)
-
-    def __len__(self) -> int:
-        return len(self.dataset)  # type: ignore[arg-type]
-
-    def __getitem__(self, i: int) -> Any:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed((self.base * 1_000_033 + int(i)) % (2**63 - 1))
-            return self.dataset[i]
-
-
-class BatchStream:
-    """Endless per-process batches across epochs; ``position`` is the next batch to be read."""
-
-    def __init__(self, dataset: Dataset, *, batch_size: int, seed: int, num_workers: int, start: DataPosition,
-                 rank: int, world_size: int, pin_memory: bool):
-        self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
-        self.num_workers, self.rank, self.world_size, self.pin_memory = num_workers, rank, world_size, pin_memory
-        self.position = DataPosition(start.epoch, start.batch)
-        self._it: Iterator | None = None
-
-    def _open(self) -> None:
-        sampler = EpochBatchSampler(len(self.dataset), self.batch_size, seed=self.seed,  # type: ignore[arg-type]
-                                    epoch=self.position.epoch, start_batch=self.position.batch,
-                                    rank=self.rank, world_size=self.world_size)
-        if len(sampler) == 0:
-            self.position = DataPosition(self.position.epoch + 1, 0)
-            return self._open()
-        loader = DataLoader(_SeededSamples(self.dataset, self.seed, self.position.epoch), batch_sampler=sampler,
-                            num_workers=self.num_workers, pin_memory=self.pin_memory,
-                            generator=torch.Generator().manual_seed(epoch_seed(self.seed, self.position.epoch)),
-                            persistent_workers=False)
-        self._it = iter(loader)
-        self.batches_per_epoch = sampler.batches_per_epoch
-
-    def __next__(self) -> dict[str, Any]:
-        if self._it is None:
-            self._open()
-        try:
-            batch = next(self._it)  # type: ignore[arg-type]
-        except StopIteration:
-            self.position = DataPosition(self.position.epoch + 1, 0)
-            self._open()
-            batch = next(self._it)  # type: ignore[arg-type]
-        self.position = DataPosition(self.position.epoch, self.position.batch + 1)
-        if self.position.batch >= self.batches_per_epoch:
-            self.position = DataPosition(self.position.epoch + 1, 0)
-            self._it = None
-        return batch
-
-    def close(self) -> None:
-        self._it = None
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -261,7 +197,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     def val_batches():
         if val_ds is None:
             return []
-        return DataLoader(_SeededSamples(val_ds, tc.seed + 1, 0), batch_size=tc.batch_size, shuffle=False,
+        return DataLoader(SeededSamples(val_ds, tc.seed + 1, 0), batch_size=tc.batch_size, shuffle=False,
                           num_workers=0)
 
     def run_validation(step: int) -> dict[str, float]:
