@@ -13,17 +13,22 @@ import numpy as np
 from robobert._optional import require_module
 
 
-def caption(frame: np.ndarray, text: str, height: int = 14) -> np.ndarray:
-    """``(H, W, 3) uint8`` -> ``(H + height, W, 3) uint8`` with ``text`` in a dark strip below the image."""
+def caption(frame: np.ndarray, text: str, lines: int = 2) -> np.ndarray:
+    """``(H, W, 3) uint8`` -> ``(H + 12 * lines, W, 3) uint8``: ``text`` wrapped in a dark strip below."""
+    import textwrap
+
     from PIL import Image, ImageDraw
 
     frame = np.asarray(frame)
     if frame.ndim != 3 or frame.shape[-1] != 3:
         raise ValueError(f"a video frame must be (H, W, 3), got {frame.shape}")
     h, w, _ = frame.shape
-    canvas = Image.new("RGB", (w, h + height), (20, 20, 20))
+    wrapped = textwrap.wrap(text, width=max(1, w // 6))[:lines]
+    canvas = Image.new("RGB", (w, h + 12 * lines + 2), (20, 20, 20))
     canvas.paste(Image.fromarray(frame.astype(np.uint8)), (0, 0))
-    ImageDraw.Draw(canvas).text((2, h + 1), text[: max(1, w // 6)], fill=(235, 235, 235))
+    draw = ImageDraw.Draw(canvas)
+    for i, line in enumerate(wrapped):
+        draw.text((2, h + 1 + 12 * i), line, fill=(235, 235, 235))
     return np.asarray(canvas)
 
 
