@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.torch_threads)  # workers set their own
     try:
         summary = evaluate(cfg, out, progress=not args.no_progress)
-    except (ConfigError, FileNotFoundError, ImportError) as e:
+    except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"robobert eval: {e}", file=sys.stderr)
         return 1
     print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))

@@ -248,6 +248,10 @@ def evaluate(
         from robobert.evaluate.calvin import require_calvin_env
 
         require_calvin_env()  # fail here, with the install hint, rather than inside a worker
+    if cfg.policy == "checkpoint" and policy_factory is build_policy:
+        ckpt = Path(cfg.checkpoint or "")
+        if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
+            raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, cfg)
