@@ -262,3 +262,12 @@ def test_config_validation():
         EvalConfig(policy="noop", chains=0)
     with pytest.raises(ConfigError):
         EvalConfig(policy="expert", env="calvin", calvin_dataset="x")
+
+
+def broken_env(cfg):
+    raise RuntimeError("simulator failed to start")
+
+
+def test_a_failing_worker_is_reported(tmp_path):
+    with pytest.raises(RuntimeError, match="simulator failed to start"):
+        evaluate(_cfg(workers=2), tmp_path, broken_env, solver_policy, chains=CHAINS[:2], progress=False)

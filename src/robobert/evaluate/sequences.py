@@ -16,6 +16,7 @@ import functools
 import hashlib
 import json
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -114,6 +115,8 @@ def _generate(total: int, model: SymbolicModel, length: int, use_disk_cache: boo
                 return tuple(chains)
         except (ValueError, KeyError, TypeError):
             pass  # a damaged cache file is regenerated below
+    if use_disk_cache:
+        print(f"generating the {total} fixed evaluation chains (once; cached in {path.parent})", file=sys.stderr)
     chains = _compute(total, model, length)
     if use_disk_cache:
         try:
