@@ -132,3 +132,18 @@ def test_presets_round_trip_through_json(name, tmp_path):
     cfg.save(tmp_path / "config.json")
     assert PolicyConfig.load(tmp_path / "config.json") == cfg
     assert cfg.name == name
+
+
+def test_lang_emb_errors(policy):
+    batch = _batch()
+    batch["lang_emb"], batch["lang_mask"] = policy.encode_instructions(batch["instruction"])
+    bad = dict(batch, lang_mask=torch.zeros_like(batch["lang_mask"]))
+    with pytest.raises(ValueError, match="without any valid token"):
+        policy.loss(bad)
+    bad = dict(batch, lang_emb=batch["lang_emb"][..., :5])
+    with pytest.raises(ValueError, match="lang_emb must have shape"):
+        policy.loss(bad)
+    nan = batch["lang_emb"].clone()
+    nan[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="lang_emb contains NaN"):
+        policy.loss(dict(batch, lang_emb=nan))

@@ -149,7 +149,10 @@ class RoboBERTPolicy(nn.Module):
             mask = torch.ones(emb.shape[:2], dtype=torch.bool) if mask is None else mask
             if tuple(mask.shape) != tuple(emb.shape[:2]):
                 raise ValueError(f"lang_mask must have shape {tuple(emb.shape[:2])}, got {tuple(mask.shape)}")
-            return emb, mask.to(self.device).bool()
+            mask = mask.to(self.device).bool()
+            if not mask.any(dim=1).all():
+                raise ValueError("lang_mask has a row without any valid token (True = real token)")
+            return emb, mask
         instructions = batch.get("instruction")
         if instructions is None or len(instructions) != b:
             raise ValueError(f"the batch needs 'instruction' (a list of {b} strings) or 'lang_emb'/'lang_mask'")
