@@ -8,6 +8,7 @@ for ``inference_steps`` steps; the schedulers clip the predicted clean sample to
 
 from __future__ import annotations
 
+import copy
 from typing import Callable
 
 import torch
@@ -52,7 +53,7 @@ class ActionDiffusion:
         """Denoise from pure noise; ``generator`` (any device) makes the result reproducible."""
         gen_device = generator.device if generator is not None else device
         x = torch.randn(shape, generator=generator, device=gen_device).to(device)
-        sched = self.sample_scheduler
+        sched = copy.copy(self.sample_scheduler)  # set_timesteps mutates it: one copy per call, thread-safe
         sched.set_timesteps(self.cfg.inference_steps, device=device)
         for t in sched.timesteps:
             eps = denoise(x, t.expand(shape[0]).to(device))
