@@ -41,8 +41,8 @@ def validate(policy: Any, batches: Iterable[dict[str, Any]], *, device: torch.de
             loss, _ = policy.loss(batch)
             loss_sum += float(loss)
             pred = policy.predict_chunk(batch["images"], list(batch["instruction"]),
-                                        proprio=batch.get("proprio"), generator=gen)
-            target = batch["actions"].to(pred.dtype)
+                                        proprio=batch.get("proprio"), generator=gen).float()
+            target = batch["actions"].float()
             valid = ~batch["action_is_pad"].to(torch.bool)                     # (B, T)
             sq = ((pred - target) ** 2).mean(dim=-1)                            # (B, T)
             mse_sum += float(sq[valid].sum())
