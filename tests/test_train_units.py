@@ -295,3 +295,37 @@ def test_cli_paper_preset_takes_the_official_optimisation(tmp_path):
                               "--steps-stage1", "100"])
     assert build_run_config(args).stage1.train.epochs is None
     assert build_run_config(args).stage1.train.steps == 100
+
+
+def test_validation_mse_counts_only_unpadded_steps_and_restores_rng():
+    from robobert.train.validation import validate
+
+    class Offset(nn.Module):
+        """predict_chunk returns the demonstrated actions + 1 on the first half of the horizon, + 3 after."""
+
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.zeros(()))
+
+        def loss(self, batch):
+            return torch.tensor(0.25), {}
+
+        def predict_chunk(self, images, instruction, proprio=None, generator=None):
+            a = self.current["actions"].clone()
+            a[:, :2] += 1.0
+            a[:, 2:] += 3.0
+            return a
+
+    policy = Offset()
+    actions = torch.randn(2, 4, 3)
+    pad = torch.tensor([[False, False, True, True], [False, False, True, True]])
+    batch = {"images": {"cam": torch.zeros(2, 1, 4, 4, 3, dtype=torch.uint8)}, "actions": actions,
+             "action_is_pad": pad, "instruction": ["a", "b"]}
+    policy.current = batch
+    torch.manual_seed(5)
+    expected_next = torch.rand(3)
+    torch.manual_seed(5)
+    metrics = validate(policy, [batch, batch], device=torch.device("cpu"), max_batches=1)
+    assert metrics == {"val/diffusion_loss": 0.25, "val/action_mse": 1.0, "val/batches": 1.0}
+    assert torch.equal(torch.rand(3), expected_next)       # validation left the global RNG alone
+    assert policy.training
