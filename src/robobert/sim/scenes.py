@@ -60,8 +60,9 @@ DRAWER_OPEN = 0.20  # joint value of an open drawer in a symbolic state
 SWITCH_RANGE = 0.08
 BUTTON_TRAVEL = 0.012
 
-# One slot per row (rows 7.2 cm apart), so that a block pushed sideways never meets another one.
-_SLOTS = ((-0.12, 0.285), (0.07, 0.357), (-0.06, 0.429), (0.08, 0.501))
+# Rows 9 cm apart and, within a row, 26 cm between slots: a block pushed sideways (about 15 cm) never meets
+# another one, and a turning hand at the back row stays clear of the shelf.
+_SLOTS = ((-0.10, 0.29), (-0.16, 0.38), (0.10, 0.38), (0.0, 0.47))
 
 
 def _mirror(xy: tuple[float, float]) -> tuple[float, float]:
@@ -75,7 +76,7 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="wood",
         fixture_rgb=(0.85, 0.82, 0.75),
         slider_x=0.0,
-        drawer_xy=(0.40, 0.40),
+        drawer_xy=(0.42, 0.40),
         button_xy=(-0.40, 0.28),
         led_xy=(-0.40, 0.37),
         switch_xy=(-0.38, 0.50),
@@ -89,7 +90,7 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="checker",
         fixture_rgb=(0.35, 0.40, 0.50),
         slider_x=0.03,
-        drawer_xy=(-0.41, 0.41),
+        drawer_xy=(-0.43, 0.41),
         button_xy=(0.40, 0.29),
         led_xy=(0.40, 0.38),
         switch_xy=(0.38, 0.51),
@@ -103,7 +104,7 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="stripes",
         fixture_rgb=(0.90, 0.90, 0.92),
         slider_x=-0.03,
-        drawer_xy=(0.41, 0.42),
+        drawer_xy=(0.43, 0.42),
         button_xy=(-0.38, 0.50),
         led_xy=(-0.47, 0.50),
         switch_xy=(-0.40, 0.29),
@@ -117,7 +118,7 @@ SCENES: dict[str, SceneSpec] = {
         table_texture="speckle",
         fixture_rgb=(0.55, 0.35, 0.25),
         slider_x=-0.02,
-        drawer_xy=(-0.40, 0.40),
+        drawer_xy=(-0.42, 0.40),
         button_xy=(0.38, 0.50),
         led_xy=(0.47, 0.50),
         switch_xy=(0.40, 0.29),
