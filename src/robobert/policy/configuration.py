@@ -193,7 +193,7 @@ def _paper() -> PolicyConfig:
         fusion=FusionConfig(d_model=768, layers=2, heads=8, ff_dim=2048, dropout=0.1),
         unet=UnetConfig(down_dims=(256, 512, 1024), kernel_size=5, n_groups=8, step_embed_dim=256,
                         cpu_inference_bf16=True),
-        diffusion=DiffusionConfig(scheduler="ddpm", train_timesteps=100, inference_steps=10),
+        diffusion=DiffusionConfig(scheduler="ddpm", train_timesteps=10, inference_steps=10),
     )
 
 
