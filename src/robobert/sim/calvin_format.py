@@ -26,7 +26,7 @@ def save_unit(path: Path, result: dict | None) -> None:
         np.savez(tmp, failed=np.array(1))
     else:
         meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"]})
-        np.savez(tmp, meta=np.array(meta), **result["arrays"])
+        np.savez_compressed(tmp, meta=np.array(meta), **result["arrays"])
     os.replace(tmp, path)
 
 
