@@ -115,3 +115,15 @@ def test_reset_is_seeded():
         np.testing.assert_allclose(a.reset()["scene_obs"], b.reset()["scene_obs"], atol=1e-6)
     with pytest.raises(ValueError, match="unknown scene"):
         PlayTableEnv("E")
+
+
+def test_a_block_off_the_table_lands_on_the_floor_and_is_no_push(env):
+    env.reset()
+    start = env.get_info()
+    uid = env.handles.blocks["red_block"]
+    env.p.resetBasePositionAndOrientation(uid, [0.9, 0.3, 0.1], [0, 0, 0, 1], physicsClientId=env.client)
+    for _ in range(40):
+        _, _, _, info = env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    assert info["blocks"]["red_block"]["support"] == "floor"
+    assert -0.8 < info["blocks"]["red_block"]["pos"][2] < -0.7
+    assert "push_red_block_right" not in TaskOracle().completed(start, info)
