@@ -11,7 +11,7 @@ import numpy as np
 
 STATIC_EYE = (0.0, 0.98, 1.05)
 STATIC_TARGET = (0.0, 0.38, 0.0)
-STATIC_FOV = 52.0
+STATIC_FOV = 58.0
 GRIPPER_FOV = 75.0
 NEAR, FAR = 0.02, 3.0
 
