@@ -125,3 +125,31 @@ def test_in_process_collect_with_depth_and_minilm(tmp_path):
     # similar sentences get similar real embeddings
     e = sentence_embeddings(["open the drawer", "pull the drawer open", "turn on the led"], "minilm")[:, 0]
     assert e[0] @ e[1] > e[0] @ e[2]
+
+
+def test_interrupted_collect_resumes(tmp_path):
+    import signal
+    import time
+
+    cmd = [sys.executable, "-m", "robobert.cli", "collect", str(tmp_path), "--scenes", "C",
+           "--tasks", "turn_on_led,turn_off_led,open_drawer", "--episodes-per-task", "1", "--static-size", "32",
+           "--gripper-size", "16", "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    units = tmp_path / ".units" / "training"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (units.is_dir() and list(units.glob("C_*.npz"))):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    done = sorted(units.glob("C_*.npz"))
+    if proc.returncode == 0:  # it finished before the signal arrived: nothing to resume
+        pytest.skip("collection finished before it could be interrupted")
+    assert proc.returncode == 130 and "resume" in err
+    assert 1 <= len(done) < 3 and not (tmp_path / "training" / "ep_start_end_ids.npy").exists()
+    stamps = {u: u.stat().st_mtime_ns for u in done}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert {u: u.stat().st_mtime_ns for u in done} == stamps
+    ids = np.load(tmp_path / "training" / "ep_start_end_ids.npy")
+    assert len(ids) == 3
