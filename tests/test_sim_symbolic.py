@@ -61,3 +61,18 @@ def test_bad_states_are_rejected(bad, words):
     with PlayTableEnv("A", seed=0, render=False) as env:
         with pytest.raises(SymbolicStateError, match=words):
             env.set_symbolic_state(bad, seed=0)
+
+
+def test_lights_are_visible_in_the_static_camera():
+    base = {"led": 0, "lightbulb": 0, "slider": "right", "drawer": "closed", "red_block": "table",
+            "blue_block": "table", "pink_block": "table"}
+    with PlayTableEnv("A", seed=0, static_size=(96, 96)) as env:
+        dark = env.set_symbolic_state(base, seed=2)["rgb_obs"]["rgb_static"].astype(int)
+        led = env.set_symbolic_state(dict(base, led=1), seed=2)["rgb_obs"]["rgb_static"].astype(int)
+        bulb = env.set_symbolic_state(dict(base, lightbulb=1), seed=2)["rgb_obs"]["rgb_static"].astype(int)
+    # a lit LED adds green, a lit bulb yellow (red + green), somewhere in the image
+    assert (led[..., 1] - dark[..., 1]).max() > 60
+    assert ((bulb[..., 0] - dark[..., 0]).max() > 40) and ((bulb[..., 1] - dark[..., 1]).max() > 40)
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.zeros(7))

@@ -140,6 +140,10 @@ class PlayTableEnv:
         except Exception:
             pass
 
+    def _check_open(self) -> None:
+        if self.client is None:
+            raise RuntimeError("this PlayTableEnv is closed; create a new one")
+
     @property
     def scene(self) -> str:
         return self.spec.name
@@ -148,6 +152,7 @@ class PlayTableEnv:
     def reset(self, robot_obs: np.ndarray | None = None, scene_obs: np.ndarray | None = None) -> dict:
         """Reset to the given ``robot_obs`` (15,) / ``scene_obs`` (24,); a missing part is drawn at random
         (scene: a random valid symbolic state from ``self.rng``; robot: the neutral pose)."""
+        self._check_open()
         if scene_obs is None:
             state = symbolic.random_state(self.rng)
             symbolic.impose(self, state, seed=int(self.rng.integers(2**31)))
@@ -162,6 +167,7 @@ class PlayTableEnv:
 
     def step(self, action: Any) -> tuple[dict, float, bool, dict]:
         """Apply one 30 Hz action (see the module docstring) -> (obs, reward 0.0, done False, info)."""
+        self._check_open()
         kind, pos, orn, grip = _parse_action(action)
         if kind == "rel":
             pos, orn = np.clip(pos, -1, 1), np.clip(orn, -1, 1)
