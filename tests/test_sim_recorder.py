@@ -47,6 +47,8 @@ def test_calvin_layout(recording):
         assert z["actions"].shape == (7,) and z["rel_actions"].shape == (7,)
         assert z["robot_obs"].shape == (15,) and z["scene_obs"].shape == (24,)
         assert np.all(np.abs(z["rel_actions"]) <= 1) and z["rel_actions"][6] in (-1.0, 1.0)
+    stats = (root / "statistics.yaml").read_text()
+    assert "robot_obs:" in stats and "scene_obs:" in stats and "act_min_bound:" in stats
     ann = np.load(root / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
     indx, sentences, tasks = ann["info"]["indx"], ann["language"]["ann"], ann["language"]["task"]
     assert len(indx) == len(sentences) == len(tasks) >= 6 + 2 * 1  # place_in_slider needs a lift first

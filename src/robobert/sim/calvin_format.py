@@ -4,7 +4,8 @@ A recording is first kept as one ``.npz`` per *unit* (a demonstration with its a
 atomically as soon as it is finished); :func:`write_split` then lays the units out as a CALVIN split
 folder: ``episode_XXXXXXX.npz`` per frame (7-digit global index), ``ep_start_end_ids.npy`` (inclusive
 frame range of each unit), ``scene_info.npy`` (``calvin_scene_X`` -> [first, last] frame) and
-``lang_annotations/auto_lang_ann.npy`` (``info.indx``, ``language.ann`` / ``task`` / ``emb`` (N, 1, 384)).
+``lang_annotations/auto_lang_ann.npy`` (``info.indx``, ``language.ann`` / ``task`` / ``emb`` (N, 1, 384)) and
+``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions).
 """
 
 from __future__ import annotations
@@ -119,6 +120,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
             stale.unlink()
     np.save(root / "ep_start_end_ids.npy", np.array(ranges, dtype=np.int64))
     np.save(root / "scene_info.npy", {k: [int(a), int(b)] for k, (a, b) in scene_ranges.items()}, allow_pickle=True)
+    write_statistics(root / "statistics.yaml", [Path(u) for u, _ in units])
     emb = sentence_embeddings(anns, lang_emb)
     lang = {"info": {"episodes": [], "indx": indx},
             "language": {"ann": anns, "task": tasks, "emb": emb}}
@@ -126,6 +128,31 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
     np.save(root / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
     manifest_path.write_text(json.dumps(layout))
     return root
+
+
+def write_statistics(path: Path, unit_files: list[Path]) -> None:
+    """``statistics.yaml`` as CALVIN's split folders have it: mean/std of robot_obs and scene_obs over all
+    frames, and the bounds of the relative actions."""
+    sums: dict[str, list[np.ndarray]] = {"robot_obs": [], "scene_obs": [], "rel_actions": []}
+    for unit_file in unit_files:
+        with np.load(unit_file, allow_pickle=False) as z:
+            if "failed" in z.files:
+                continue
+            for key in sums:
+                sums[key].append(z[key].astype(np.float64))
+    data = {k: np.concatenate(v) for k, v in sums.items() if v}
+    if not data:
+        return
+
+    def vec(a: np.ndarray) -> str:
+        return "[" + ", ".join(f"{float(x):.6g}" for x in a) + "]"
+
+    lines = []
+    for key in ("robot_obs", "scene_obs"):
+        x = data[key]
+        lines += [f"{key}:", f"  mean: {vec(x.mean(0))}", f"  std: {vec(x.std(0))}"]
+    lines += [f"act_min_bound: {vec(data['rel_actions'].min(0))}", f"act_max_bound: {vec(data['rel_actions'].max(0))}"]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def sentence_embeddings(sentences: list[str], kind: str) -> np.ndarray:
