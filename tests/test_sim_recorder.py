@@ -155,3 +155,15 @@ def test_interrupted_collect_resumes(tmp_path):
     assert {u: u.stat().st_mtime_ns for u in done} == stamps
     ids = np.load(tmp_path / "training" / "ep_start_end_ids.npy")
     assert len(ids) == 3
+
+
+def test_collections_with_other_camera_sizes_in_one_process_do_not_share_an_env(tmp_path):
+    """A worker's cached env must match the collection's settings (sizes were once ignored)."""
+    small = CollectConfig(out=str(tmp_path / "small"), scenes=["A"], tasks=["turn_on_led"],
+                                   episodes_per_task=1, static_size=(32, 32), gripper_size=(16, 16), max_steps=150)
+    large = small.replace(out=str(tmp_path / "large"), static_size=(40, 40), gripper_size=(20, 20))
+    for cfg in (small, large):
+        split = collect(cfg, progress=False)
+        with np.load(sorted(split.glob("episode_*.npz"))[0]) as frame:
+            assert frame["rgb_static"].shape == (*cfg.static_size, 3)
+            assert frame["rgb_gripper"].shape == (*cfg.gripper_size, 3)

@@ -198,7 +198,7 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
 
 
 # -- workers ------------------------------------------------------------------------------------------
-_WORKER_ENVS: dict[str, Any] = {}
+_WORKER_ENVS: dict[tuple, Any] = {}  # one env per (scene, seed, camera sizes, depth) in a worker process
 
 
 def _unit_path(cfg: CollectConfig, unit: Unit) -> Path:
@@ -210,11 +210,12 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
     cfg = CollectConfig.from_dict(cfg_dict)
     from robobert.sim.env import PlayTableEnv
 
-    env = _WORKER_ENVS.get(unit.scene)
+    key = (unit.scene, cfg.seed, tuple(cfg.static_size), tuple(cfg.gripper_size), cfg.depth)
+    env = _WORKER_ENVS.get(key)
     if env is None:
         env = PlayTableEnv(unit.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
                            gripper_size=tuple(cfg.gripper_size), depth=cfg.depth)
-        _WORKER_ENVS[unit.scene] = env
+        _WORKER_ENVS[key] = env
     result = record_unit(env, unit, cfg)
     save_unit(_unit_path(cfg, unit), result)
     return unit.name, result is not None, 0 if result is None else len(result["arrays"]["rel_actions"])
