@@ -36,9 +36,10 @@ PHASES_FILE = "phases.json"
 
 # Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running), used
 # only to turn a time budget into work sizes and to estimate the time left.
-SECONDS_PER_DEMO = 3.0          # one scripted demonstration (target task + chained tasks), per worker
+SECONDS_PER_TASK_DEMO = 2.6     # one scripted subtask recorded (about 70 steps with both cameras), per worker
 SECONDS_PER_TRAIN_STEP = 0.45   # one optimizer step of the tiny preset at batch 32, augmentations on
-SECONDS_PER_CHAIN = 60.0        # one evaluation chain of a learned policy, per worker
+SECONDS_PER_CHAIN = 20.0        # one evaluation chain of a weak policy (360 steps), per worker
+LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
 @dataclasses.dataclass
@@ -81,7 +82,7 @@ class QuickstartConfig(Config):
 
 
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
-    """Turn a time budget into work sizes: about 20% collecting, 55% training, 25% evaluating.
+    """Turn a time budget into work sizes: about 22% collecting, 58% training, 20% evaluating.
 
     The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
     """
@@ -92,10 +93,11 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
 
         n_tasks = len(parse_tasks(overrides.get("tasks") or "all"))
     n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
-    demos = seconds * 0.20 * workers / SECONDS_PER_DEMO
+    chain = overrides.get("chain", 1)
+    demos = seconds * 0.22 * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    steps = max(20, int(seconds * 0.55 / SECONDS_PER_TRAIN_STEP))
-    chains = max(1, int(seconds * 0.25 * workers / SECONDS_PER_CHAIN))
+    steps = max(20, int(seconds * 0.58 / SECONDS_PER_TRAIN_STEP))
+    chains = max(1, int(seconds * 0.20 * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
                   steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
                   chains=chains, workers=workers)
@@ -110,7 +112,7 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     n_tasks = len(TASKS) if cfg.tasks == "all" else len(parse_tasks(cfg.tasks))
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
     return {
-        "collect": demos * SECONDS_PER_DEMO * (1 + cfg.chain) / 2 / cfg.workers,
+        "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.chain) / cfg.workers,
         "convert": max(5.0, demos * 0.15),
         "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32,
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
@@ -230,8 +232,8 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
                             data=DataConfig(path=str(store), augment=augment))
 
         def stage_train(stage, steps: int, seed: int):
-            return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed,
-                                       warmup_steps=min(200, steps // 10), checkpoint_every=max(50, steps // 10))
+            return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed, lr=LEARNING_RATE,
+                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10))
 
         run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
