@@ -16,7 +16,6 @@ paper's ABC->D figures beside ours.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import sys
@@ -106,7 +105,7 @@ def register(subparsers) -> None:
 
 
 def _cli(args: argparse.Namespace) -> int:
-    from robobert.quickstart import plan
+    from robobert.quickstart import config_from_args
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
@@ -115,11 +114,7 @@ def _cli(args: argparse.Namespace) -> int:
         return 2
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-        overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(plan(1.0)) if
-                     f.name in vars(args) and getattr(args, f.name) is not None
-                     and f.name not in ("out", "workers")}
-        overrides.pop("budget_minutes", None)
-        base = plan(args.budget, workers=args.workers, **overrides)
+        base = config_from_args(args)  # its out is replaced per variant and seed
         print(run_ablation(base, variants, seeds, Path(args.out), progress=not args.quiet))
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

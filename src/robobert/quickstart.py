@@ -308,10 +308,11 @@ def register(subparsers) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
+    """``--budget``'s plan with every option the command line gave (quickstart and ablate share it)."""
     overrides = {k: v for k, v in vars(args).items()
                  if k in {f.name for f in dataclasses.fields(QuickstartConfig)} and v is not None
                  and k not in ("budget_minutes", "workers", "out")}
-    if args.no_augment:
+    if getattr(args, "no_augment", False):
         overrides["augment"] = False
     return plan(args.budget, workers=args.workers, out=args.out, **overrides)
 
