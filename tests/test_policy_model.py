@@ -286,3 +286,36 @@ def test_bf16_cpu_sampling_of_the_unet_stays_close_to_fp32(bert):
     assert fast._head_bf16 is not None and exact._head_bf16 is None
     assert not torch.equal(a, b)
     assert (a - b).abs().max() < 0.05  # actions in [-1, 1]
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_diffusion_loss_regresses_the_configured_target(prediction):
+    from robobert.policy.configuration import DiffusionConfig
+    from robobert.policy.diffusion import ActionDiffusion
+
+    diff = ActionDiffusion(DiffusionConfig(scheduler="ddim", train_timesteps=50, inference_steps=5, prediction=prediction))
+    actions = torch.rand(6, 8, 3) * 2 - 1
+
+    def noise_of(noisy, steps):  # recovers the injected noise exactly
+        ab = diff.train_scheduler.alphas_cumprod[steps].view(-1, 1, 1)
+        return (noisy - ab.sqrt() * actions) / (1 - ab).sqrt()
+
+    def clean(noisy, steps):
+        return actions
+
+    right, wrong = (noise_of, clean) if prediction == "epsilon" else (clean, noise_of)
+    torch.manual_seed(0)
+    assert diff.loss(right, actions).item() < 1e-8
+    torch.manual_seed(0)
+    assert diff.loss(wrong, actions).item() > 0.1  # the other target is not what is regressed
+    # sampling with an oracle of the clean chunk lands on it
+    if prediction == "sample":
+        out = diff.sample(lambda x, t: actions, tuple(actions.shape), torch.device("cpu"), torch.Generator().manual_seed(0))
+        assert torch.allclose(out, actions, atol=1e-4)
+
+
+def test_tiny_preset_predicts_the_clean_chunk():
+    from robobert.policy import make_preset
+
+    assert make_preset("tiny").diffusion.prediction == "sample"
+    assert make_preset("paper").diffusion.prediction == "epsilon"

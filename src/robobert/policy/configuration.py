@@ -121,9 +121,14 @@ class UnetConfig(Config):
 
 @dataclasses.dataclass
 class DiffusionConfig(Config):
-    """Noise schedule (``diffusers`` DDPM/DDIM), epsilon prediction, clipping."""
+    """Noise schedule (``diffusers`` DDPM/DDIM), what the head predicts, clipping.
+
+    ``prediction``: "epsilon" (the noise, as Diffusion Policy and the paper) or "sample" (the clean
+    chunk): with a few thousand CPU steps the clean-chunk target is learnt several times faster
+    (docs/policy.md), so the ``tiny`` preset uses it."""
 
     scheduler: Literal["ddpm", "ddim"] = "ddpm"
+    prediction: Literal["epsilon", "sample"] = "epsilon"
     train_timesteps: int = 100
     inference_steps: int = 10
     beta_schedule: Literal["linear", "scaled_linear", "squaredcos_cap_v2"] = "squaredcos_cap_v2"
@@ -206,7 +211,7 @@ def _tiny() -> PolicyConfig:
                             camera_sizes={"rgb_static": 96}, conv_channels=(16, 32, 64, 128), conv_dim=128),
         fusion=FusionConfig(d_model=128, layers=2, heads=4, ff_dim=256, dropout=0.0),
         unet=UnetConfig(down_dims=(64, 128, 256), kernel_size=5, n_groups=8, step_embed_dim=64),
-        diffusion=DiffusionConfig(scheduler="ddim", train_timesteps=100, inference_steps=10),
+        diffusion=DiffusionConfig(scheduler="ddim", train_timesteps=100, inference_steps=10, prediction="sample"),
     )
 
 

@@ -1,7 +1,7 @@
 """Denoising diffusion over normalised action chunks, with ``diffusers`` DDPM/DDIM schedulers.
 
-Training: add scheduled Gaussian noise at a random step k and regress the noise (epsilon
-prediction), masked where the chunk ran past its episode. Sampling: start from N(0, I) and denoise
+Training: add scheduled Gaussian noise at a random step k and regress the noise (``prediction``
+"epsilon") or the clean chunk ("sample"), masked where the chunk ran past its episode. Sampling: start from N(0, I) and denoise
 for ``inference_steps`` steps; the schedulers clip the predicted clean sample to
 ``[-clip_sample_range, clip_sample_range]`` (normalised action space) when ``clip_sample``.
 """
@@ -15,7 +15,7 @@ import torch
 
 from robobert.policy.configuration import DiffusionConfig
 
-Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (noisy (B,T,A), steps (B,)) -> eps
+Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (noisy (B,T,A), steps (B,)) -> eps or x0
 
 
 def _make(kind: str, cfg: DiffusionConfig):
@@ -23,12 +23,13 @@ def _make(kind: str, cfg: DiffusionConfig):
 
     kwargs = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
                   clip_sample=cfg.clip_sample, clip_sample_range=cfg.clip_sample_range,
-                  prediction_type="epsilon")
+                  prediction_type=cfg.prediction)
     return DDPMScheduler(**kwargs) if kind == "ddpm" else DDIMScheduler(**kwargs)
 
 
 class ActionDiffusion:
-    """Epsilon-prediction loss and sampling for ``(B, T, A)`` chunks in normalised action space."""
+    """Diffusion loss and sampling for ``(B, T, A)`` chunks in normalised action space; the denoiser
+    predicts the noise or the clean chunk (``cfg.prediction``)."""
 
     def __init__(self, cfg: DiffusionConfig):
         self.cfg = cfg
@@ -36,12 +37,14 @@ class ActionDiffusion:
         self.sample_scheduler = _make(cfg.scheduler, cfg)
 
     def loss(self, denoise: Denoiser, actions: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        """Mean squared epsilon error over valid steps. actions (B, T, A), valid (B, T) bool or None."""
+        """Mean squared error of the prediction (noise or clean chunk) over valid steps.
+        actions (B, T, A), valid (B, T) bool or None."""
         b = actions.shape[0]
         noise = torch.randn_like(actions)
         steps = torch.randint(0, self.cfg.train_timesteps, (b,), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
-        err = (denoise(noisy, steps) - noise).pow(2)
+        target = noise if self.cfg.prediction == "epsilon" else actions
+        err = (denoise(noisy, steps) - target).pow(2)
         if valid is None:
             return err.mean()
         weight = valid.to(err.dtype)[..., None].expand_as(err)

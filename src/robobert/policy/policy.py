@@ -160,8 +160,9 @@ class RoboBERTPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training
     def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Epsilon-prediction diffusion loss of a training batch (docs/contracts.md, "The training batch");
-        padded action steps (``action_is_pad``) are left out. Returns (scalar, {"loss": float})."""
+        """Diffusion loss of a training batch (docs/contracts.md, "The training batch"), noise or clean
+        chunk as target (``DiffusionConfig.prediction``); padded action steps (``action_is_pad``) are
+        left out. Returns (scalar, {"loss": float})."""
         cfg = self.config
         images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
         b = next(iter(images.values())).shape[0]

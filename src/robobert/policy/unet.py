@@ -2,7 +2,8 @@
 
 A 1-D U-Net over the action chunk's time axis. Every residual block modulates its features with a
 per-channel scale and bias computed from the diffusion-step embedding and the global condition (the
-fused observation). ``forward(sample (B, T, A), timestep (B,), cond (B, C)) -> epsilon (B, T, A)``.
+fused observation). ``forward(sample (B, T, A), timestep (B,), cond (B, C)) -> (B, T, A)``, the
+predicted noise or clean chunk.
 T must be divisible by ``2 ** (len(down_dims) - 1)``.
 """
 
