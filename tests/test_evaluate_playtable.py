@@ -54,6 +54,21 @@ def test_scripted_experts_reach_average_length_near_5(tmp_path):
     assert [tuple(c["tasks"]) for c in doc["chains"]] == [c.tasks for c in fixed]
 
 
+def test_eval_env_renders_at_the_configured_camera_sizes():
+    from robobert.evaluate.runner import build_env
+    from robobert.evaluate.symbolic import calvin_initial_states
+
+    env = build_env(EvalConfig(policy="noop", scene="D", static_size=(96, 96), gripper_size=(64, 48)))
+    try:
+        obs = env.reset_to(calvin_initial_states()[0], seed=0)
+        assert obs["rgb_obs"]["rgb_static"].shape == (96, 96, 3)
+        assert obs["rgb_obs"]["rgb_gripper"].shape == (64, 48, 3)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="static_size"):
+        EvalConfig(policy="noop", static_size=(4, 4))
+
+
 def test_do_nothing_scores_zero_and_an_interrupted_cli_run_resumes(tmp_path):
     out = tmp_path / "noop"
     cmd = [sys.executable, "-m", "robobert.cli", "eval", "--policy", "noop", "--chains", "3", "--max-steps", "30",

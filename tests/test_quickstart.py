@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from robobert.ablation import VARIANTS, augment_config, summarize
+from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summarize
 from robobert.config import ConfigError
 from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart
 
@@ -44,6 +44,9 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                  "policy/config.json", "policy/model.safetensors"):
         assert (out / name).is_file(), name
     assert list(out.glob("rollout.*")), "a rollout video of the first chain"
+    # cameras rendered at the sizes the tiny preset consumes, in collection and in evaluation alike
+    assert store_camera_sizes(out / "store") == (cfg.static_size, cfg.gripper_size) == (96, 84)
+    assert json.loads((out / "eval" / "results.json").read_text())["meta"]["config"]["static_size"] == [96, 96]
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 
@@ -67,6 +70,8 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
         assert recipe in ("two-stage", "direct")
         for flag in ("salt_pepper", "translate", "color_jitter", "mixup"):
             assert getattr(aug, flag) == (flag in enabled), (name, flag)
-    text = summarize(tmp_path, {"two-stage": [2.0, 3.0], "nl-directly": [1.0]})
-    assert "2.50 +- 0.50" in text and "3.79" in text and "1.25" in text
-    assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"] == [2.0, 3.0]
+    rows = {"two-stage": [{"avg_len": 2.0, "first_subtask": 0.8}, {"avg_len": 3.0, "first_subtask": 0.9}],
+            "nl-directly": [{"avg_len": 1.0, "first_subtask": 0.5}]}
+    text = summarize(tmp_path, rows)
+    assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "3.79" in text and "1.25" in text
+    assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0

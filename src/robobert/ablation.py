@@ -9,8 +9,10 @@ the same chains of the unseen scene D. Variants:
 - augmentation (two-stage): none, each augmentation alone, all four, all but affine translation.
 
 Each (variant, seed) lives in ``OUT/<variant>/seed<k>/`` and resumes like the quickstart; the table
-(``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length, its spread over seeds and the
-paper's ABC->D figures beside ours.
+(``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length and the first subtask's success
+rate, their spread over seeds, and the paper's ABC->D figures beside ours. ``--store`` reuses the
+demonstrations of an earlier run (e.g. a quickstart's ``OUT/store``); evaluation then renders the
+cameras at that store's image sizes.
 """
 
 from __future__ import annotations
@@ -58,32 +60,62 @@ def run_variant(base, name: str, seed: int, out: Path, store: Path, progress: bo
     return evaluate_policy(cfg, policy, folder / "eval", progress=progress)
 
 
-def summarize(out: Path, rows: dict[str, list[float]]) -> str:
-    """Write ``ablation.json`` / ``ablation.md`` from per-variant lists of average lengths."""
-    lines = ["| variant | ours: avg. len. (mean +- std over seeds) | seeds | paper (ABC->D) |", "|---|---:|---:|---:|"]
-    for name, values in rows.items():
-        mean = statistics.fmean(values)
-        std = statistics.pstdev(values) if len(values) > 1 else 0.0
+def _spread(values: list[float], scale: float = 1.0, digits: int = 2) -> str:
+    mean = statistics.fmean(values) * scale
+    std = (statistics.pstdev(values) if len(values) > 1 else 0.0) * scale
+    return f"{mean:.{digits}f} +- {std:.{digits}f}"
+
+
+def summarize(out: Path, rows: dict[str, list[dict[str, float]]]) -> str:
+    """Write ``ablation.json`` / ``ablation.md`` from per-variant lists of per-seed results
+    (``{"avg_len": ..., "first_subtask": ...}``, one per seed)."""
+    lines = ["| variant | ours: avg. len. (mean +- std over seeds) | ours: 1st subtask success % | seeds "
+             "| paper (ABC->D) |", "|---|---:|---:|---:|---:|"]
+    for name, results in rows.items():
         label = VARIANTS[name][3] + (" = Combining All w/o Aff." if name == "two-stage" else "")
-        lines.append(f"| {label} | {mean:.2f} +- {std:.2f} | {len(values)} | {VARIANTS[name][2]} |")
+        avg = _spread([r["avg_len"] for r in results])
+        first = _spread([r["first_subtask"] for r in results], 100.0, 1)
+        lines.append(f"| {label} | {avg} | {first} | {len(results)} | {VARIANTS[name][2]} |")
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     (out / "ablation.json").write_text(json.dumps(rows, indent=2) + "\n")
     return text
 
 
-def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progress: bool = True) -> str:
-    """Collect and convert once (the quickstart's first phases), then every variant and seed."""
+def store_camera_sizes(store: Path) -> tuple[int, int]:
+    """(static, gripper) image sizes of a store's cameras (square images, as the play table records)."""
+    from robobert.data import Store
+
+    arrays = Store(store).manifest["arrays"]
+    sizes = []
+    for cam in ("rgb_static", "rgb_gripper"):
+        if cam not in arrays:
+            raise ConfigError(f"{store}: has no {cam} images (has {sorted(arrays)})")
+        h, w = arrays[cam]["shape"][1:3]
+        if h != w:
+            raise ConfigError(f"{store}: {cam} images are {h}x{w}; the play table renders square images")
+        sizes.append(int(h))
+    return sizes[0], sizes[1]
+
+
+def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progress: bool = True,
+                 store: Path | None = None) -> str:
+    """Collect and convert once (the quickstart's first phases) unless ``store`` is given, then every
+    variant and seed; a finished (variant, seed) is read back, not redone."""
     from robobert.quickstart import prepare_store
 
     out.mkdir(parents=True, exist_ok=True)
-    store = prepare_store(base.replace(out=str(out / "data")), progress=progress)
-    rows: dict[str, list[float]] = {}
+    if store is None:
+        store = prepare_store(base.replace(out=str(out / "data")), progress=progress)
+    static, gripper = store_camera_sizes(store)
+    base = base.replace(static_size=static, gripper_size=gripper)
+    rows: dict[str, list[dict[str, float]]] = {}
     for name in variants:
         for seed in seeds:
             print(f"== {name}, seed {seed}")
             summary = run_variant(base, name, seed, out, store, progress=progress)
-            rows.setdefault(name, []).append(summary["avg_len"])
+            rows.setdefault(name, []).append({"avg_len": float(summary["avg_len"]),
+                                              "first_subtask": float(summary["success_rates"][0])})
             summarize(out, rows)
     return summarize(out, rows)
 
@@ -97,6 +129,8 @@ def register(subparsers) -> None:
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, from {', '.join(VARIANTS)}")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--store", default=None, help="reuse this converted store (e.g. a quickstart's OUT/store) "
+                                                 "instead of collecting demonstrations")
     for name in ("episodes-per-task", "steps-stage1", "steps-stage2", "chains", "max-steps", "batch-size"):
         p.add_argument(f"--{name}", type=int, default=None, help="override the budget's plan")
     p.add_argument("--tasks", default=None)
@@ -115,7 +149,10 @@ def _cli(args: argparse.Namespace) -> int:
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
         base = config_from_args(args)  # its out is replaced per variant and seed
-        print(run_ablation(base, variants, seeds, Path(args.out), progress=not args.quiet))
+        store = Path(args.store) if args.store else None
+        if store is not None and not store.is_dir():
+            raise FileNotFoundError(f"--store {store}: no such folder")
+        print(run_ablation(base, variants, seeds, Path(args.out), progress=not args.quiet, store=store))
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -36,9 +36,11 @@ PHASES_FILE = "phases.json"
 
 # Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running), used
 # only to turn a time budget into work sizes and to estimate the time left.
-SECONDS_PER_TASK_DEMO = 2.6     # one scripted subtask recorded (about 70 steps with both cameras), per worker
-SECONDS_PER_TRAIN_STEP = 0.45   # one optimizer step of the tiny preset at batch 32, augmentations on
-SECONDS_PER_CHAIN = 20.0        # one evaluation chain of a weak policy (360 steps), per worker
+SECONDS_PER_TASK_DEMO = 0.75    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
+SECONDS_PER_CONVERTED_FRAME = 0.0015  # one frame into the store (cameras 96 + 84)
+FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
+SECONDS_PER_TRAIN_STEP = 0.33   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations on
+SECONDS_PER_CHAIN = 14.0        # one evaluation chain of a weak policy (360 steps), per worker
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -65,6 +67,10 @@ class QuickstartConfig(Config):
     workers: int = 2
     video_chains: int = 1
     seed: int = 0
+    # cameras rendered at the sizes the tiny preset consumes (it would resize CALVIN's 200x200 to 96x96):
+    # collection, augmentation, loading and evaluation then move 4x fewer pixels
+    static_size: int = 96
+    gripper_size: int = 84
 
     def validate(self) -> None:
         require(self.budget_minutes > 0, f"budget must be positive, got {self.budget_minutes}")
@@ -79,10 +85,12 @@ class QuickstartConfig(Config):
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(self.workers >= 1, "workers must be >= 1")
         require(self.video_chains >= 0, "video_chains must be >= 0")
+        require(16 <= self.static_size <= 400 and 16 <= self.gripper_size <= 400,
+                f"camera sizes must be in [16, 400], got {self.static_size} and {self.gripper_size}")
 
 
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
-    """Turn a time budget into work sizes: about 22% collecting, 58% training, 20% evaluating.
+    """Turn a time budget into work sizes: about 16% collecting, 3% converting, 61% training, 20% evaluating.
 
     The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
     """
@@ -94,9 +102,9 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
         n_tasks = len(parse_tasks(overrides.get("tasks") or "all"))
     n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
     chain = overrides.get("chain", 1)
-    demos = seconds * 0.22 * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
+    demos = seconds * 0.16 * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    steps = max(20, int(seconds * 0.58 / SECONDS_PER_TRAIN_STEP))
+    steps = max(20, int(seconds * 0.61 / SECONDS_PER_TRAIN_STEP))
     chains = max(1, int(seconds * 0.20 * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
                   steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
@@ -113,7 +121,7 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
     return {
         "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.chain) / cfg.workers,
-        "convert": max(5.0, demos * 0.15),
+        "convert": max(5.0, demos * (1 + cfg.chain) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
         "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32,
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
@@ -185,7 +193,8 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
 
     ccfg = CollectConfig(out=str(data), split="training", scenes=list(cfg.train_scenes),
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
-                         workers=cfg.workers, seed=cfg.seed)
+                         workers=cfg.workers, seed=cfg.seed, static_size=(cfg.static_size, cfg.static_size),
+                         gripper_size=(cfg.gripper_size, cfg.gripper_size))
     split = collect(ccfg, progress=progress)
     return {"frames": len(list(split.glob("episode_*.npz")))}
 
@@ -253,7 +262,8 @@ def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, pro
 
     ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
                       max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
-                      checkpoint=str(policy_dir), seed=cfg.seed)
+                      checkpoint=str(policy_dir), seed=cfg.seed, static_size=(cfg.static_size, cfg.static_size),
+                      gripper_size=(cfg.gripper_size, cfg.gripper_size))
     return evaluate(ecfg, eval_dir, progress=progress)
 
 
@@ -299,7 +309,7 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     for name, typ in (("episodes-per-task", int), ("steps-stage1", int), ("steps-stage2", int), ("chains", int),
                       ("max-steps", int), ("batch-size", int), ("chain", int), ("video-chains", int),
-                      ("seed", int)):
+                      ("seed", int), ("static-size", int), ("gripper-size", int)):
         p.add_argument(f"--{name}", type=typ, default=None, help="override the budget's plan")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from robobert.evaluate.rollout import EP_LEN
 from robobert.evaluate.sequences import NUM_CHAINS
+from robobert.sim.commands import parse_image_size
 
 
 def register(subparsers) -> None:
@@ -37,6 +38,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--calvin-dataset", help="--env calvin: a CALVIN split folder (e.g. task_D_D/validation)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval-ENV-SCENE, or runs/eval-POLICY-ENV-SCENE)")
+    p.add_argument("--static-size", type=parse_image_size, default=(200, 200),
+                   help="play table: static camera HxW, as the training demonstrations (default 200x200)")
+    p.add_argument("--gripper-size", type=parse_image_size, default=(84, 84),
+                   help="play table: gripper camera HxW (default 84x84)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
@@ -80,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             torch_threads=args.threads,
+            static_size=args.static_size,
+            gripper_size=args.gripper_size,
         )
     except ConfigError as e:
         print(f"robobert eval: {e}", file=sys.stderr)

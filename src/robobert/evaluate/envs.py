@@ -63,15 +63,18 @@ class PlayTableEvalEnv:
     Args:
         scene: scene variant "A".."D" (evaluation conventionally runs on the unseen "D").
         seed: seed of the simulator (rendering noise, physics randomisation if any).
+        static_size, gripper_size: camera image sizes (height, width), as the training data's.
     """
 
-    def __init__(self, scene: str = "D", seed: int = 0) -> None:
+    def __init__(self, scene: str = "D", seed: int = 0, static_size: tuple[int, int] = (200, 200),
+                 gripper_size: tuple[int, int] = (84, 84)) -> None:
         from robobert.sim import PlayTableEnv
         from robobert.sim.oracle import TaskOracle
         from robobert.sim import tasks as sim_tasks
 
         self.scene = scene
-        self.env = PlayTableEnv(scene=scene, seed=seed)
+        self.env = PlayTableEnv(scene=scene, seed=seed, static_size=tuple(static_size),
+                                gripper_size=tuple(gripper_size))
         self.oracle = TaskOracle()
         self._tasks = sim_tasks
         self._obs: Obs | None = None

@@ -53,6 +53,8 @@ class EvalConfig(Config):
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
+    static_size, gripper_size: play-table camera sizes (height, width); render at the sizes the
+    training demonstrations were recorded at (CALVIN's are 200x200 and 84x84).
     """
 
     env: Literal["playtable", "calvin"] = "playtable"
@@ -69,6 +71,8 @@ class EvalConfig(Config):
     seed: int = 0
     device: str = "cpu"
     torch_threads: int = 1
+    static_size: tuple[int, int] = (200, 200)
+    gripper_size: tuple[int, int] = (84, 84)
 
     def validate(self) -> None:
         require(self.total_chains >= 1, f"total_chains must be positive, got {self.total_chains}")
@@ -77,6 +81,10 @@ class EvalConfig(Config):
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
         require(self.video >= 0, f"video must be >= 0, got {self.video}")
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
+        for name in ("static_size", "gripper_size"):
+            size = getattr(self, name)
+            require(len(size) == 2 and all(8 <= int(v) <= 1024 for v in size),
+                    f"{name} must be (height, width) in [8, 1024], got {size}")
         if self.env == "playtable":
             require(self.scene in ("A", "B", "C", "D"), f"play-table scene must be one of A, B, C, D; got {self.scene!r}")
         if self.policy == "checkpoint":
@@ -96,7 +104,8 @@ def build_env(cfg: EvalConfig) -> EvalEnv:
     if cfg.env == "playtable":
         from robobert.evaluate.envs import PlayTableEvalEnv
 
-        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed)
+        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
+                                gripper_size=tuple(cfg.gripper_size))
     from robobert.evaluate.calvin import CalvinEvalEnv
 
     return CalvinEvalEnv(cfg.calvin_dataset or "")

@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 
-def _size(text: str) -> tuple[int, int]:
+def parse_image_size(text: str) -> tuple[int, int]:
+    """"HxW" or "N" (square) -> (height, width), for image-size options."""
     try:
         parts = [int(v) for v in text.lower().split("x")]
     except ValueError:
@@ -34,8 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--split", default="training", choices=("training", "validation"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, default=0.05, help="std of the expert's action noise")
-    p.add_argument("--static-size", type=_size, default=(200, 200), help="static camera HxW")
-    p.add_argument("--gripper-size", type=_size, default=(84, 84), help="gripper camera HxW")
+    p.add_argument("--static-size", type=parse_image_size, default=(200, 200), help="static camera HxW")
+    p.add_argument("--gripper-size", type=parse_image_size, default=(84, 84), help="gripper camera HxW")
     p.add_argument("--depth", action="store_true", help="also store depth_static / depth_gripper")
     p.add_argument("--lang-emb", choices=("zeros", "minilm"), default="zeros",
                    help="language.emb of auto_lang_ann.npy: zeros or real MiniLM embeddings")
@@ -45,8 +46,8 @@ def register(subparsers) -> None:
     q.add_argument("out", help="output folder")
     q.add_argument("--scenes", default="A,B,C,D")
     q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--static-size", type=_size, default=(200, 200))
-    q.add_argument("--gripper-size", type=_size, default=(84, 84))
+    q.add_argument("--static-size", type=parse_image_size, default=(200, 200))
+    q.add_argument("--gripper-size", type=parse_image_size, default=(84, 84))
     q.set_defaults(func=_preview)
 
 
