@@ -109,14 +109,14 @@ def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progres
         store = prepare_store(base.replace(out=str(out / "data")), progress=progress)
     static, gripper = store_camera_sizes(store)
     base = base.replace(static_size=static, gripper_size=gripper)
-    rows: dict[str, list[dict[str, float]]] = {}
-    for name in variants:
-        for seed in seeds:
+    rows: dict[str, list[dict[str, float]]] = {name: [] for name in variants}
+    for seed in seeds:  # seed-major: a partial ablation (stopped, out of time) already covers every variant
+        for name in variants:
             print(f"== {name}, seed {seed}")
             summary = run_variant(base, name, seed, out, store, progress=progress)
-            rows.setdefault(name, []).append({"avg_len": float(summary["avg_len"]),
-                                              "first_subtask": float(summary["success_rates"][0])})
-            summarize(out, rows)
+            rows[name].append({"avg_len": float(summary["avg_len"]),
+                               "first_subtask": float(summary["success_rates"][0])})
+            summarize(out, {k: v for k, v in rows.items() if v})
     return summarize(out, rows)
 
 
