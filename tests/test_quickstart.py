@@ -70,8 +70,20 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
         assert recipe in ("two-stage", "direct")
         for flag in ("salt_pepper", "translate", "color_jitter", "mixup"):
             assert getattr(aug, flag) == (flag in enabled), (name, flag)
-    rows = {"two-stage": [{"avg_len": 2.0, "first_subtask": 0.8}, {"avg_len": 3.0, "first_subtask": 0.9}],
-            "nl-directly": [{"avg_len": 1.0, "first_subtask": 0.5}]}
+    rows = {"two-stage": [{"avg_len": 2.0, "first_subtask": 0.8, "val_action_mse": 0.1},
+                          {"avg_len": 3.0, "first_subtask": 0.9, "val_action_mse": 0.2}],
+            "nl-directly": [{"avg_len": 1.0, "first_subtask": 0.5, "val_action_mse": 0.3}]}
     text = summarize(tmp_path, rows)
-    assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "3.79" in text and "1.25" in text
+    assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "0.150 +- 0.050" in text
+    assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
+
+
+def test_ablation_reads_the_last_stage_validation(tmp_path):
+    from robobert.ablation import final_validation
+
+    (tmp_path / "stage2").mkdir()
+    (tmp_path / "stage2" / "DONE.json").write_text(json.dumps({"validation": {"val/action_mse": 0.125}}))
+    assert final_validation(tmp_path, "two-stage") == 0.125
+    with pytest.raises(ConfigError, match="direct"):
+        final_validation(tmp_path, "direct")  # the direct recipe's stage folder holds nothing yet

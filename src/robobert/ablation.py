@@ -9,8 +9,8 @@ the same chains of the unseen scene D. Variants:
 - augmentation (two-stage): none, each augmentation alone, all four, all but affine translation.
 
 Each (variant, seed) lives in ``OUT/<variant>/seed<k>/`` and resumes like the quickstart; the table
-(``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length and the first subtask's success
-rate, their spread over seeds, and the paper's ABC->D figures beside ours. ``--store`` reuses the
+(``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length, the first subtask's success
+rate and the held-out sampled-action error (the signal of short runs), their spread over seeds, and the paper's ABC->D figures beside ours. ``--store`` reuses the
 demonstrations of an earlier run (e.g. a quickstart's ``OUT/store``); evaluation then renders the
 cameras at that store's image sizes.
 """
@@ -57,7 +57,19 @@ def run_variant(base, name: str, seed: int, out: Path, store: Path, progress: bo
     cfg = base.replace(out=str(folder), seed=seed)
     policy = train_policy(cfg, store, folder / "train", folder / "policy", recipe=recipe,
                           augment=augment_config(enabled), progress=progress)
-    return evaluate_policy(cfg, policy, folder / "eval", progress=progress)
+    summary = dict(evaluate_policy(cfg, policy, folder / "eval", progress=progress))
+    summary["val_action_mse"] = final_validation(folder / "train", recipe)
+    return summary
+
+
+def final_validation(run: Path, recipe: str) -> float:
+    """Held-out sampled-action MSE at the end of the recipe's last stage (from its ``DONE.json``);
+    every variant validates on the same held-out episodes, so the figure compares variants."""
+    done = run / ("stage2" if recipe == "two-stage" else recipe) / "DONE.json"
+    try:
+        return float(json.loads(done.read_text())["validation"]["val/action_mse"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{done}: no final validation to read ({e}); was the stage trained with validation data?") from e
 
 
 def _spread(values: list[float], scale: float = 1.0, digits: int = 2) -> str:
@@ -68,14 +80,15 @@ def _spread(values: list[float], scale: float = 1.0, digits: int = 2) -> str:
 
 def summarize(out: Path, rows: dict[str, list[dict[str, float]]]) -> str:
     """Write ``ablation.json`` / ``ablation.md`` from per-variant lists of per-seed results
-    (``{"avg_len": ..., "first_subtask": ...}``, one per seed)."""
-    lines = ["| variant | ours: avg. len. (mean +- std over seeds) | ours: 1st subtask success % | seeds "
-             "| paper (ABC->D) |", "|---|---:|---:|---:|---:|"]
+    (``{"avg_len": ..., "first_subtask": ..., "val_action_mse": ...}``, one per seed)."""
+    lines = ["| variant | ours: avg. len. (mean +- std over seeds) | ours: 1st subtask success % "
+             "| ours: held-out action MSE | seeds | paper (ABC->D) |", "|---|---:|---:|---:|---:|---:|"]
     for name, results in rows.items():
         label = VARIANTS[name][3] + (" = Combining All w/o Aff." if name == "two-stage" else "")
         avg = _spread([r["avg_len"] for r in results])
         first = _spread([r["first_subtask"] for r in results], 100.0, 1)
-        lines.append(f"| {label} | {avg} | {first} | {len(results)} | {VARIANTS[name][2]} |")
+        mse = _spread([r["val_action_mse"] for r in results], digits=3)
+        lines.append(f"| {label} | {avg} | {first} | {mse} | {len(results)} | {VARIANTS[name][2]} |")
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     (out / "ablation.json").write_text(json.dumps(rows, indent=2) + "\n")
@@ -115,7 +128,8 @@ def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progres
             print(f"== {name}, seed {seed}")
             summary = run_variant(base, name, seed, out, store, progress=progress)
             rows[name].append({"avg_len": float(summary["avg_len"]),
-                               "first_subtask": float(summary["success_rates"][0])})
+                               "first_subtask": float(summary["success_rates"][0]),
+                               "val_action_mse": summary["val_action_mse"]})
             summarize(out, {k: v for k, v in rows.items() if v})
     return summarize(out, rows)
 
