@@ -149,3 +149,9 @@ def require(cond: bool, message: str) -> None:
     """Raise :class:`ConfigError` with ``message`` unless ``cond``."""
     if not cond:
         raise ConfigError(message)
+
+
+def require_image_size(name: str, size: Any) -> None:
+    """``size`` must be a camera image size ``(height, width)``, each in [8, 1024]."""
+    require(len(size) == 2 and all(8 <= int(v) <= 1024 for v in size),
+            f"{name} must be (height, width) in [8, 1024], got {size}")

@@ -26,7 +26,7 @@ from typing import Any, Callable, Literal
 
 import numpy as np
 
-from robobert.config import Config, ConfigError, require
+from robobert.config import Config, ConfigError, require, require_image_size
 from robobert.evaluate.envs import EvalEnv
 from robobert.evaluate.policies import EvalPolicy
 from robobert.evaluate.report import write_report
@@ -81,10 +81,8 @@ class EvalConfig(Config):
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
         require(self.video >= 0, f"video must be >= 0, got {self.video}")
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
-        for name in ("static_size", "gripper_size"):
-            size = getattr(self, name)
-            require(len(size) == 2 and all(8 <= int(v) <= 1024 for v in size),
-                    f"{name} must be (height, width) in [8, 1024], got {size}")
+        require_image_size("static_size", self.static_size)
+        require_image_size("gripper_size", self.gripper_size)
         if self.env == "playtable":
             require(self.scene in ("A", "B", "C", "D"), f"play-table scene must be one of A, B, C, D; got {self.scene!r}")
         if self.policy == "checkpoint":

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from robobert.config import Config, require
+from robobert.config import Config, require, require_image_size
 from robobert.sim import symbolic
 from robobert.sim.assets import (BULB_OFF, BULB_ON, LED_OFF, LED_ON, SceneHandles, build_scene)
 from robobert.sim.cameras import Cameras
@@ -53,9 +53,8 @@ class EnvConfig(Config):
 
     def validate(self) -> None:
         get_scene(self.scene)
-        for name in ("static_size", "gripper_size"):
-            size = getattr(self, name)
-            require(len(size) == 2 and all(8 <= s <= 1024 for s in size), f"{name} must be 2 sizes in [8, 1024], got {size}")
+        require_image_size("static_size", self.static_size)
+        require_image_size("gripper_size", self.gripper_size)
         require(self.gripper_force > 0, "gripper_force must be > 0")
         require(self.settle_steps >= 0, "settle_steps must be >= 0")
 
