@@ -9,7 +9,7 @@ import pytest
 
 from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summarize
 from robobert.config import ConfigError
-from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart
+from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart, train_policy
 
 
 def _tiny(out) -> QuickstartConfig:
@@ -47,6 +47,11 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     # cameras rendered at the sizes the tiny preset consumes, in collection and in evaluation alike
     assert store_camera_sizes(out / "store") == (cfg.static_size, cfg.gripper_size) == (96, 84)
     assert json.loads((out / "eval" / "results.json").read_text())["meta"]["config"]["static_size"] == [96, 96]
+    # what the ablation compares: the last stage's final validation, read back on a finished run
+    policy_dir, validation = train_policy(cfg, out / "store", out / "train", out / "policy", progress=False)
+    done = json.loads((out / "train" / "stage2" / "DONE.json").read_text())
+    assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
+    assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 
@@ -78,12 +83,3 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
 
-
-def test_ablation_reads_the_last_stage_validation(tmp_path):
-    from robobert.ablation import final_validation
-
-    (tmp_path / "stage2").mkdir()
-    (tmp_path / "stage2" / "DONE.json").write_text(json.dumps({"validation": {"val/action_mse": 0.125}}))
-    assert final_validation(tmp_path, "two-stage") == 0.125
-    with pytest.raises(ConfigError, match="direct"):
-        final_validation(tmp_path, "direct")  # the direct recipe's stage folder holds nothing yet

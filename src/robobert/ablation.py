@@ -10,7 +10,9 @@ the same chains of the unseen scene D. Variants:
 
 Each (variant, seed) lives in ``OUT/<variant>/seed<k>/`` and resumes like the quickstart; the table
 (``OUT/ablation.md``, ``OUT/ablation.json``) gives the average length, the first subtask's success
-rate and the held-out sampled-action error (the signal of short runs), their spread over seeds, and the paper's ABC->D figures beside ours. ``--store`` reuses the
+rate and the held-out sampled-action error at the end of training (the signal of short runs; every
+variant validates on the same held-out episodes), their spread over seeds, and the paper's ABC->D
+figures beside ours. ``--store`` reuses the
 demonstrations of an earlier run (e.g. a quickstart's ``OUT/store``); evaluation then renders the
 cameras at that store's image sizes.
 """
@@ -49,27 +51,21 @@ def augment_config(enabled: tuple[str, ...]):
 
 
 def run_variant(base, name: str, seed: int, out: Path, store: Path, progress: bool = True) -> dict[str, Any]:
-    """Train and evaluate one (variant, seed) under ``base``'s budget; returns its evaluation summary."""
+    """Train and evaluate one (variant, seed) under ``base``'s budget; returns its evaluation summary
+    with ``val_action_mse``, the held-out sampled-action error at the end of its last stage."""
     from robobert.quickstart import evaluate_policy, train_policy
 
     recipe, enabled, _, _ = VARIANTS[name]
     folder = out / name / f"seed{seed}"
     cfg = base.replace(out=str(folder), seed=seed)
-    policy = train_policy(cfg, store, folder / "train", folder / "policy", recipe=recipe,
-                          augment=augment_config(enabled), progress=progress)
+    policy, validation = train_policy(cfg, store, folder / "train", folder / "policy", recipe=recipe,
+                                      augment=augment_config(enabled), progress=progress)
+    if "val/action_mse" not in validation:
+        raise ConfigError(f"{folder / 'train'}: the last stage has no final validation "
+                          f"(got {sorted(validation)}); was it trained with validation data?")
     summary = dict(evaluate_policy(cfg, policy, folder / "eval", progress=progress))
-    summary["val_action_mse"] = final_validation(folder / "train", recipe)
+    summary["val_action_mse"] = float(validation["val/action_mse"])
     return summary
-
-
-def final_validation(run: Path, recipe: str) -> float:
-    """Held-out sampled-action MSE at the end of the recipe's last stage (from its ``DONE.json``);
-    every variant validates on the same held-out episodes, so the figure compares variants."""
-    done = run / ("stage2" if recipe == "two-stage" else recipe) / "DONE.json"
-    try:
-        return float(json.loads(done.read_text())["validation"]["val/action_mse"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ConfigError(f"{done}: no final validation to read ({e}); was the stage trained with validation data?") from e
 
 
 def _spread(values: list[float], scale: float = 1.0, digits: int = 2) -> str:

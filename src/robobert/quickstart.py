@@ -171,7 +171,7 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
         "collect": lambda: _collect(cfg, paths["data"], progress),
         "convert": lambda: _convert(paths["data"], paths["store"], progress),
         "train": lambda: {"policy": train_policy(cfg, paths["store"], paths["run"], paths["policy"],
-                                                 progress=progress).name},
+                                                 progress=progress)[0].name},
         "evaluate": lambda: {"avg_len": evaluate_policy(cfg, paths["policy"], paths["eval"], progress)["avg_len"]},
         "report": lambda: _report(cfg, out, paths, phases, log),
     }
@@ -221,8 +221,9 @@ def prepare_store(cfg: QuickstartConfig, progress: bool = True) -> Path:
 
 
 def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path, recipe: str = "two-stage",
-                 augment: Any = None, progress: bool = True) -> Path:
+                 augment: Any = None, progress: bool = True) -> tuple[Path, dict[str, float]]:
     """Train the ``tiny`` preset on ``store`` into ``run`` (resuming it if it exists); export to ``policy_dir``.
+    Returns ``policy_dir`` and the last stage's final validation metrics (e.g. ``val/action_mse``).
 
     ``recipe`` "two-stage" runs ``steps_stage1`` + ``steps_stage2``; "direct" one stage of their sum.
     ``augment``: an AugmentConfig (default: the paper's, translation off).
@@ -253,7 +254,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     if policy_dir.exists():
         shutil.rmtree(policy_dir)
     shutil.copytree(result.policy_dir, policy_dir)
-    return policy_dir
+    return policy_dir, dict(result.stages[-1].metrics)
 
 
 def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, progress: bool = True) -> dict[str, Any]:
