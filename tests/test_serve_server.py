@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from websockets.exceptions import InvalidMessage
 
 from robobert.client import ChunkedController, PolicyClient, ServerError
 from robobert.serve import protocol as P
@@ -258,7 +259,17 @@ def test_tls_serves_wss_and_refuses_unverified_or_plain_clients(policy, tmp_path
             PolicyClient(srv.url, token="t").connect()  # the self-signed certificate is not trusted
         with pytest.raises(Exception):
             PolicyClient(srv.url.replace("wss://", "ws://"), token="t", timeout=5).connect()
-        with PolicyClient(srv.url, token="t", ca_file=str(cert)) as c:  # still serving
-            assert c.ping() > 0
+        # still serving. Under heavy CPU contention (2 cores, CI), the TLS connection right after a refused
+        # one has been seen to stall until the server's 10 s opening-handshake timeout drops it (about 1 run
+        # in 30, the HTTP upgrade request never reaching the server's handler; cause not found). A server
+        # that stopped serving fails all three attempts.
+        for attempt in range(3):
+            try:
+                with PolicyClient(srv.url, token="t", ca_file=str(cert)) as c:
+                    assert c.ping() > 0
+                break
+            except InvalidMessage:
+                if attempt == 2:
+                    raise
     with pytest.raises(Exception, match="tls_cert and tls_key"):
         ServeConfig(tls_cert=str(cert))
