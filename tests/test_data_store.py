@@ -29,6 +29,18 @@ def store(calvin, tmp_path_factory) -> Store:
     return convert(calvin, tmp_path_factory.mktemp("st") / "store", chunk_frames=16, progress=False)
 
 
+def test_raw_source_frames_give_the_stores_statistics(calvin, store):
+    from robobert.data.datasets import SourceFrames
+
+    frames = SourceFrames(CalvinSource(calvin))
+    for key in ("min", "max", "mean", "std"):
+        np.testing.assert_allclose(frames.action_stats[key], store.action_stats[key], rtol=1e-6, atol=1e-7)
+    robot_obs = store.array("robot_obs").astype(np.float64)
+    for frame_stats in (frames.proprio_stats, store.proprio_stats):
+        np.testing.assert_allclose(frame_stats["proprio_mean"], robot_obs.mean(0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(frame_stats["proprio_std"], robot_obs.std(0), rtol=1e-4, atol=1e-6)
+
+
 def _digests(store: Store) -> dict:
     return {k: v["sha256"] for k, v in store.manifest["arrays"].items()}
 

@@ -212,3 +212,19 @@ def test_stage_length_in_epochs(setup, tmp_path):
     n = len(build_datasets(cfg.data)[0])
     done = json.loads((tmp_path / "run" / "stage1" / "DONE.json").read_text())
     assert done["steps"] == math.ceil(0.2 * (n // 4)) > 1
+
+
+def test_proprioception_is_standardised_with_the_datas_statistics(setup, tmp_path):
+    import numpy as np
+
+    from robobert.data.store import Store
+
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", steps=1)
+    cfg = cfg.replace(policy=cfg.policy.replace(proprio_dim=15), data=cfg.data.replace(use_proprio=True))
+    train(cfg, progress=False)
+    robot_obs = Store(setup.store).array("robot_obs").astype(np.float64)
+    saved = RoboBERTPolicy.from_pretrained(tmp_path / "run" / "policy").action_stats()
+    assert np.abs(robot_obs.mean(0)).max() > 0.01  # the default (zero mean, unit std) would not pass below
+    np.testing.assert_allclose(saved["proprio_mean"], robot_obs.mean(0), rtol=1e-5, atol=1e-6)
+    std = robot_obs.std(0)
+    np.testing.assert_allclose(saved["proprio_std"], np.where(std < 1e-6, 1.0, std), rtol=1e-4, atol=1e-6)

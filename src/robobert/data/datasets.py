@@ -19,7 +19,7 @@ from robobert.data.config import DataConfig, LanguageMode
 from robobert.data.convert import plan_conversion
 from robobert.data.language import LanguagePool
 from robobert.data.sources import DataError, Source, match_scenes
-from robobert.data.stats import action_stats
+from robobert.data.stats import action_stats, proprio_stats
 from robobert.data.store import Store, StoredAnnotation, is_store
 from robobert.data.windows import WindowDataset, split_by_episode
 
@@ -39,6 +39,7 @@ class SourceFrames:
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_frames = cache_frames
         self._stats: dict[str, np.ndarray] | None = None
+        self._proprio_stats: dict[str, np.ndarray] | None = None
 
     def _frame(self, row: int) -> dict[str, np.ndarray]:
         frame = self._cache.get(row)
@@ -58,6 +59,13 @@ class SourceFrames:
         if self._stats is None:
             self._stats = action_stats(self.get("actions", 0, len(self.frame_ids)))
         return self._stats
+
+    @property
+    def proprio_stats(self) -> dict[str, np.ndarray]:
+        """``proprio_mean``/``proprio_std`` of ``robot_obs``, computed on first use by reading every frame."""
+        if self._proprio_stats is None:
+            self._proprio_stats = proprio_stats(self.get("robot_obs", 0, len(self.frame_ids)))
+        return self._proprio_stats
 
 
 def _select_scenes(store: Store, annotations: list[StoredAnnotation], scenes: tuple[str, ...]

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from robobert.data.sources import DataError
-from robobert.data.stats import stats_from_json
+from robobert.data.stats import proprio_stats, stats_from_json
 
 STORE_FORMAT = "robobert-store"
 STORE_VERSION = 1
@@ -115,6 +115,7 @@ class Store:
                                 f"outside the store's {self.n_frames} frames / {len(self.episodes)} episodes")
         self.action_stats = stats_from_json(manifest["action_stats"])
         self._arrays: dict[str, np.ndarray] = {}
+        self._proprio_stats: dict[str, np.ndarray] | None = None
         for key, info in manifest["arrays"].items():
             self._check_array(key, info)
         if verify:
@@ -155,6 +156,13 @@ class Store:
             arr = np.load(self.path / f"{key}.npy", mmap_mode="r", allow_pickle=False)
             self._arrays[key] = arr
         return arr
+
+    @property
+    def proprio_stats(self) -> dict[str, np.ndarray]:
+        """``proprio_mean``/``proprio_std`` ``(P,)`` of ``robot_obs`` over every frame (read once, on first use)."""
+        if self._proprio_stats is None:
+            self._proprio_stats = proprio_stats(self.array("robot_obs"))
+        return self._proprio_stats
 
     def get(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows ``start .. stop-1`` of array ``key``, copied into memory."""

@@ -28,6 +28,7 @@ class FrameTable(Protocol):
     cameras: tuple[str, ...]
     annotations: list[StoredAnnotation]
     action_stats: dict[str, np.ndarray]
+    proprio_stats: dict[str, np.ndarray]
 
     def get(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows ``start .. stop-1`` of per-frame array ``key`` as ``(stop-start, ...)``."""
@@ -97,6 +98,11 @@ class WindowDataset(Dataset):
     @property
     def action_stats(self) -> dict[str, np.ndarray]:
         return self.frames.action_stats
+
+    @property
+    def proprio_stats(self) -> dict[str, np.ndarray]:
+        """``proprio_mean``/``proprio_std`` ``(P,)`` of the frames' ``robot_obs``."""
+        return self.frames.proprio_stats
 
     @property
     def tasks(self) -> tuple[str, ...]:

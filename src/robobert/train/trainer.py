@@ -153,7 +153,11 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     if action_dim != policy.config.action_dim:
         raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
                           f"{policy.config.action_dim}; set policy.action_dim to {action_dim}")
-    policy.set_action_stats(train_ds.action_stats)
+    stats = dict(train_ds.action_stats)
+    if policy.config.proprio_dim:  # the policy standardises its proprioception with the data's statistics
+        p = policy.config.proprio_dim
+        stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
+    policy.set_action_stats(stats)
     policy.apply_freezing(stage.freeze)
     groups = policy.parameter_groups(tc)
     policy.to(device)
