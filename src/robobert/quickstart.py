@@ -88,6 +88,12 @@ class QuickstartConfig(Config):
         require(16 <= self.static_size <= 400 and 16 <= self.gripper_size <= 400,
                 f"camera sizes must be in [16, 400], got {self.static_size} and {self.gripper_size}")
 
+    @property
+    def camera_sizes(self) -> dict[str, tuple[int, int]]:
+        """``{"static_size": (H, W), "gripper_size": (H, W)}``, as recording and evaluation both take them."""
+        return {"static_size": (self.static_size, self.static_size),
+                "gripper_size": (self.gripper_size, self.gripper_size)}
+
 
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
     """Turn a time budget into work sizes: about 16% collecting, 3% converting, 61% training, 20% evaluating.
@@ -193,8 +199,7 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
 
     ccfg = CollectConfig(out=str(data), split="training", scenes=list(cfg.train_scenes),
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
-                         workers=cfg.workers, seed=cfg.seed, static_size=(cfg.static_size, cfg.static_size),
-                         gripper_size=(cfg.gripper_size, cfg.gripper_size))
+                         workers=cfg.workers, seed=cfg.seed, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
     return {"frames": len(list(split.glob("episode_*.npz")))}
 
@@ -263,8 +268,7 @@ def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, pro
 
     ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
                       max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
-                      checkpoint=str(policy_dir), seed=cfg.seed, static_size=(cfg.static_size, cfg.static_size),
-                      gripper_size=(cfg.gripper_size, cfg.gripper_size))
+                      checkpoint=str(policy_dir), seed=cfg.seed, **cfg.camera_sizes)
     return evaluate(ecfg, eval_dir, progress=progress)
 
 
