@@ -133,8 +133,10 @@ def test_interrupted_collect_resumes(tmp_path):
     import signal
     import time
 
+    # five units of about a second each: the signal lands while four are still to record
+    tasks = ["turn_on_led", "turn_off_led", "open_drawer", "close_drawer", "turn_on_lightbulb"]
     cmd = [sys.executable, "-m", "robobert.cli", "collect", str(tmp_path), "--scenes", "C",
-           "--tasks", "turn_on_led,turn_off_led,open_drawer", "--episodes-per-task", "1", "--static-size", "32",
+           "--tasks", ",".join(tasks), "--episodes-per-task", "1", "--static-size", "32",
            "--gripper-size", "16", "--workers", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, OMP_NUM_THREADS="1"))
@@ -148,13 +150,13 @@ def test_interrupted_collect_resumes(tmp_path):
     if proc.returncode == 0:  # it finished before the signal arrived: nothing to resume
         pytest.skip("collection finished before it could be interrupted")
     assert proc.returncode == 130 and "resume" in err
-    assert 1 <= len(done) < 3 and not (tmp_path / "training" / "ep_start_end_ids.npy").exists()
+    assert 1 <= len(done) < len(tasks) and not (tmp_path / "training" / "ep_start_end_ids.npy").exists()
     stamps = {u: u.stat().st_mtime_ns for u in done}
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert again.returncode == 0, again.stderr[-2000:]
     assert {u: u.stat().st_mtime_ns for u in done} == stamps
     ids = np.load(tmp_path / "training" / "ep_start_end_ids.npy")
-    assert len(ids) == 3
+    assert len(ids) == len(tasks)
 
 
 def test_collections_with_other_camera_sizes_in_one_process_do_not_share_an_env(tmp_path):
