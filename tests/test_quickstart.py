@@ -52,6 +52,17 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     done = json.loads((out / "train" / "stage2" / "DONE.json").read_text())
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
+    # the per-dimension error diagnostic reads the finished run
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "action_error.py"
+    diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
+                           "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert diag.returncode == 0, diag.stderr[-2000:]
+    assert sum(line.startswith("| ") and line[2].isdigit() for line in diag.stdout.splitlines()) == 7
+    assert "gripper command with the demonstrated sign" in diag.stdout
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 

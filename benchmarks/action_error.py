@@ -1,0 +1,75 @@
+"""Where a trained policy's held-out action error lies: per action dimension, against that dimension's
+own variance, and how often the sampled gripper command has the demonstrated sign.
+
+A dimension whose error is not below its variance is no better predicted than by its mean: the policy
+has not learnt to condition it on the observation. Reads a finished quickstart (or any run folder with
+``train/run_config.json`` and ``policy/``), samples chunks for ``--batches`` held-out batches with a
+fixed seed and prints the table with the machine it ran on.
+
+    python benchmarks/action_error.py runs/quickstart --batches 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+from pathlib import Path
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="a quickstart output folder (train/run_config.json, policy/)")
+    p.add_argument("--batches", type=int, default=6)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+
+    import numpy as np
+    import torch
+    from torch.utils.data import DataLoader
+
+    from robobert.data import build_datasets
+    from robobert.policy import RoboBERTPolicy
+    from robobert.train.config import RunConfig
+
+    config_path, policy_dir = args.run / "train" / "run_config.json", args.run / "policy"
+    for path in (config_path, policy_dir):
+        if not path.exists():
+            raise SystemExit(f"{path} does not exist: pass a finished quickstart folder")
+    torch.set_num_threads(args.threads)
+    cfg = RunConfig.load(config_path)
+    _, val = build_datasets(cfg.data, language="natural")
+    if val is None:
+        raise SystemExit(f"{cfg.data.path}: the run holds out no episodes (data.val_fraction = 0)")
+    policy = RoboBERTPolicy.from_pretrained(policy_dir).eval()
+    loader = DataLoader(val, batch_size=args.batch_size, shuffle=True,
+                        generator=torch.Generator().manual_seed(args.seed))
+    gen = torch.Generator().manual_seed(args.seed)
+    sq, spread, agree = [], [], []
+    with torch.no_grad():
+        for i, batch in enumerate(loader):
+            if i >= args.batches:
+                break
+            pred = policy.predict_chunk(batch["images"], list(batch["instruction"]), proprio=batch.get("proprio"),
+                                        generator=gen)                          # (B, T, A) raw actions
+            target, valid = batch["actions"], ~batch["action_is_pad"]           # (B, T, A), (B, T)
+            sq.append(((pred - target) ** 2)[valid].numpy())                    # (n, A)
+            spread.append(target[valid].numpy())
+            agree.append((torch.sign(pred[..., -1]) == torch.sign(target[..., -1]))[valid].numpy())
+    sq, spread, agree = np.concatenate(sq), np.concatenate(spread), np.concatenate(agree)
+    mse, var = sq.mean(0), spread.var(0)
+
+    print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
+    print(f"run: {args.run.name}, {len(spread)} held-out action steps ({args.batches} batches of {args.batch_size})")
+    print("| dim | sampled-action MSE | variance of the dim | MSE / variance |")
+    print("|---:|---:|---:|---:|")
+    for d, (m, v) in enumerate(zip(mse, var)):
+        ratio = f"{m / v:.2f}" if v > 1e-8 else "(constant)"
+        print(f"| {d} | {m:.4f} | {v:.4f} | {ratio} |")
+    print(f"gripper command with the demonstrated sign: {agree.mean():.1%} of steps")
+
+
+if __name__ == "__main__":
+    main()
