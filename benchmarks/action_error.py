@@ -1,8 +1,10 @@
 """Where a trained policy's held-out action error lies: per action dimension, against that dimension's
 own variance, and how often the sampled gripper command has the demonstrated sign.
 
-A dimension whose error is not below its variance is no better predicted than by its mean: the policy
-has not learnt to condition it on the observation. Reads a finished quickstart (or any run folder with
+The ratio MSE / variance is 1 for a predictor that always outputs the dimension's mean and 2 for a
+sampler that ignores the observation (drawing from the dimension's marginal); a sampler that knows
+the demonstrated action gets 0. A ratio near or above 1 means little of that dimension is read from
+the observation. Reads a finished quickstart (or any run folder with
 ``train/run_config.json`` and ``policy/``), samples chunks for ``--batches`` held-out batches with a
 fixed seed and prints the table with the machine it ran on.
 
