@@ -4,6 +4,9 @@ second run that resumes without redoing finished phases; and the ablation driver
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -53,10 +56,6 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
     # the per-dimension error diagnostic reads the finished run
-    import subprocess
-    import sys
-    from pathlib import Path
-
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "action_error.py"
     diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
                            "--threads", "1"], capture_output=True, text=True, timeout=300)
@@ -93,4 +92,3 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "0.150 +- 0.050" in text
     assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
-

@@ -9,6 +9,7 @@ official code reads CALVIN), which is slow and exists for comparison and small d
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
@@ -38,8 +39,6 @@ class SourceFrames:
         self.annotations = [StoredAnnotation(**r) for r in records]
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_frames = cache_frames
-        self._stats: dict[str, np.ndarray] | None = None
-        self._proprio_stats: dict[str, np.ndarray] | None = None
 
     def _frame(self, row: int) -> dict[str, np.ndarray]:
         frame = self._cache.get(row)
@@ -53,19 +52,15 @@ class SourceFrames:
     def get(self, key: str, start: int, stop: int) -> np.ndarray:
         return np.stack([self._frame(r)[key] for r in range(start, stop)])
 
-    @property
+    @functools.cached_property
     def action_stats(self) -> dict[str, np.ndarray]:
         """Computed on first use by reading every frame (the store computes them at conversion)."""
-        if self._stats is None:
-            self._stats = action_stats(self.get("actions", 0, len(self.frame_ids)))
-        return self._stats
+        return action_stats(self.get("actions", 0, len(self.frame_ids)))
 
-    @property
+    @functools.cached_property
     def proprio_stats(self) -> dict[str, np.ndarray]:
         """``proprio_mean``/``proprio_std`` of ``robot_obs``, computed on first use by reading every frame."""
-        if self._proprio_stats is None:
-            self._proprio_stats = proprio_stats(self.get("robot_obs", 0, len(self.frame_ids)))
-        return self._proprio_stats
+        return proprio_stats(self.get("robot_obs", 0, len(self.frame_ids)))
 
 
 def _select_scenes(store: Store, annotations: list[StoredAnnotation], scenes: tuple[str, ...]

@@ -18,6 +18,7 @@ A folder without a complete manifest, or whose arrays disagree with it, is not a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -115,7 +116,6 @@ class Store:
                                 f"outside the store's {self.n_frames} frames / {len(self.episodes)} episodes")
         self.action_stats = stats_from_json(manifest["action_stats"])
         self._arrays: dict[str, np.ndarray] = {}
-        self._proprio_stats: dict[str, np.ndarray] | None = None
         for key, info in manifest["arrays"].items():
             self._check_array(key, info)
         if verify:
@@ -157,12 +157,10 @@ class Store:
             self._arrays[key] = arr
         return arr
 
-    @property
+    @functools.cached_property
     def proprio_stats(self) -> dict[str, np.ndarray]:
         """``proprio_mean``/``proprio_std`` ``(P,)`` of ``robot_obs`` over every frame (read once, on first use)."""
-        if self._proprio_stats is None:
-            self._proprio_stats = proprio_stats(self.array("robot_obs"))
-        return self._proprio_stats
+        return proprio_stats(self.array("robot_obs"))
 
     def get(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows ``start .. stop-1`` of array ``key``, copied into memory."""
