@@ -62,6 +62,19 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert diag.returncode == 0, diag.stderr[-2000:]
     assert sum(line.startswith("| ") and line[2].isdigit() for line in diag.stdout.splitlines()) == 7
     assert "gripper command with the demonstrated sign" in diag.stdout
+    swapped = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
+                              "--threads", "1", "--language", "other"], capture_output=True, text=True, timeout=300)
+    assert swapped.returncode == 0 and "another task sentence" in swapped.stdout, swapped.stderr[-2000:]
+    # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
+    trials = Path(__file__).resolve().parents[1] / "benchmarks" / "single_task.py"
+    for who, steps in (("expert", 360), (str(out / "policy"), 6)):
+        run = subprocess.run([sys.executable, str(trials), who, "--tasks", "turn_on_led", "--trials", "1",
+                              "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        row = next(line for line in run.stdout.splitlines() if line.startswith("| turn_on_led |"))
+        assert row.split("|")[3].strip() == "1"  # trials
+        if who == "expert":
+            assert row.split("|")[2].strip() == "1", run.stdout
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 

@@ -1,0 +1,95 @@
+"""Success rate of a checkpoint on single subtasks of the play table, from random states suiting each task.
+
+CALVIN's chains only give one attempt at their first subtask each, spread over all tasks; this
+script attempts chosen tasks many times, which separates "the closed loop cannot do this task at
+all" from "it does it sometimes". Each trial draws a random symbolic state in which the task can be
+done (the recorder's ``prepare_state``; place / stack / unstack first have the scripted expert lift
+or stack a block), resets the policy and rolls it out for at most ``--max-steps`` steps with the
+task's held-out evaluation sentence (``--sentence standard``: the task name with spaces).
+Trials are seeded, so two checkpoints meet the same states. Prints one row per task and the machine.
+
+    python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint", help="policy folder (config.json + model.safetensors), or 'expert' for the "
+                                      "scripted experts (a check of the harness: they should solve every trial)")
+    p.add_argument("--scene", default="A")
+    p.add_argument("--tasks", required=True, help="comma-separated task names")
+    p.add_argument("--trials", type=int, default=10, help="attempts per task")
+    p.add_argument("--max-steps", type=int, default=360)
+    p.add_argument("--sentence", choices=["eval", "standard"], default="eval")
+    p.add_argument("--static-size", type=int, default=96, help="static camera side, as the training data's")
+    p.add_argument("--gripper-size", type=int, default=84)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+
+    import numpy as np
+    import torch
+
+    from robobert.evaluate.envs import PlayTableEvalEnv
+    from robobert.evaluate.policies import CheckpointPolicy, ExpertPolicy
+    from robobert.evaluate.rollout import run_subtask
+    from robobert.sim.experts import ScriptedExpert, run_expert
+    from robobert.sim.recorder import prepare_state
+    from robobert.sim.tasks import check_task, standard_sentence
+
+    class TrialEnv(PlayTableEvalEnv):
+        """The evaluation env whose scene is set up by the recorder's state sampler, not a chain."""
+
+        def get_obs(self):
+            return self.env.get_obs()
+
+        def eval_sentence(self, task: str) -> str:
+            return standard_sentence(task) if args.sentence == "standard" else super().eval_sentence(task)
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    for task in tasks:
+        check_task(task)
+    if args.checkpoint != "expert" and not Path(args.checkpoint).is_dir():
+        raise SystemExit(f"{args.checkpoint} is not a policy folder")
+    torch.set_num_threads(args.threads)
+    env = TrialEnv(scene=args.scene, seed=args.seed, static_size=(args.static_size, args.static_size),
+                   gripper_size=(args.gripper_size, args.gripper_size))
+    policy = ExpertPolicy.for_env(env) if args.checkpoint == "expert" else CheckpointPolicy.from_pretrained(args.checkpoint)
+    expert = ScriptedExpert(env.env)
+
+    print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
+    print(f"checkpoint: {args.checkpoint}, scene {args.scene}, {args.trials} trials per task, "
+          f"{args.sentence} sentences, at most {args.max_steps} steps")
+    print("| task | successes | trials | mean steps of a success | wall time |")
+    print("|---|---:|---:|---:|---:|")
+    total = 0
+    for k, task in enumerate(tasks):
+        wins, steps, t0 = 0, [], time.perf_counter()
+        for trial in range(args.trials):
+            rng = np.random.default_rng([args.seed, k, trial])
+            torch.manual_seed(args.seed * 100_003 + trial)
+            for pre in prepare_state(env.env, task, rng):
+                ok, _ = run_expert(env.env, expert, pre)
+                if not ok:
+                    raise RuntimeError(f"the scripted expert failed the prerequisite {pre} of {task}")
+            result = run_subtask(env, policy, task, args.max_steps)
+            wins += result.success
+            if result.success:
+                steps.append(result.steps)
+        total += wins
+        mean_steps = f"{np.mean(steps):.0f}" if steps else "-"
+        print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {time.perf_counter() - t0:.0f} s |", flush=True)
+    print(f"all tasks: {total} / {args.trials * len(tasks)}")
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
