@@ -4,8 +4,8 @@ own variance, and how often the sampled gripper command has the demonstrated sig
 The ratio MSE / variance is 1 for a predictor that always outputs the dimension's mean and 2 for a
 sampler that ignores the observation (drawing from the dimension's marginal); a sampler that knows
 the demonstrated action gets 0. A ratio near or above 1 means little of that dimension is read from
-the observation. ``--language other`` gives each held-out window the sentence of another task (the
-next one in a fixed shuffle of the tasks present): if the error barely rises, the policy does not
+the observation. ``--language other`` gives each held-out window the sentence of another trained
+task (the next one in a fixed shuffle of them): if the error barely rises, the policy does not
 read the instruction. Reads a finished quickstart (or any run folder with
 ``train/run_config.json`` and ``policy/``), samples chunks for ``--batches`` held-out batches with a
 fixed seed and prints the table with the machine it ran on.
@@ -47,16 +47,22 @@ def main() -> None:
             raise SystemExit(f"{path} does not exist: pass a finished quickstart folder")
     torch.set_num_threads(args.threads)
     cfg = RunConfig.load(config_path)
-    _, val = build_datasets(cfg.data, language="natural")
+    train, val = build_datasets(cfg.data, language="natural")
     if val is None:
         raise SystemExit(f"{cfg.data.path}: the run holds out no episodes (data.val_fraction = 0)")
     policy = RoboBERTPolicy.from_pretrained(policy_dir).eval()
     loader = DataLoader(val, batch_size=args.batch_size, shuffle=True,
                         generator=torch.Generator().manual_seed(args.seed))
     gen = torch.Generator().manual_seed(args.seed)
-    tasks = list(val.tasks)
-    order = [tasks[i] for i in np.random.default_rng(args.seed).permutation(len(tasks))]
-    other = {t: order[(order.index(t) + 1) % len(order)] for t in order}  # a task -> a different one
+    # another task's sentence comes from the tasks the policy was trained on: the one after the window's
+    # task in a fixed shuffle of them (the first when the window's task is not among them)
+    order = [train.pool.tasks[i] for i in np.random.default_rng(args.seed).permutation(len(train.pool.tasks))]
+    if args.language == "other" and len(order) < 2:
+        raise SystemExit(f"--language other needs two trained tasks, the run has {order}")
+
+    def other(task: str) -> str:
+        return order[(order.index(task) + 1) % len(order) if task in order else 0]
+
     sq, spread, agree = [], [], []
     with torch.no_grad():
         for i, batch in enumerate(loader):
@@ -64,7 +70,7 @@ def main() -> None:
                 break
             sentences = list(batch["instruction"])
             if args.language == "other":
-                sentences = [val.pool.choose(other[t], 0.0) for t in batch["task"]]
+                sentences = [train.pool.choose(other(t), 0.0) for t in batch["task"]]
             pred = policy.predict_chunk(batch["images"], sentences, proprio=batch.get("proprio"),
                                         generator=gen)                          # (B, T, A) raw actions
             target, valid = batch["actions"], ~batch["action_is_pad"]           # (B, T, A), (B, T)

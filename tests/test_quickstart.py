@@ -56,7 +56,8 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
     # the per-dimension error diagnostic reads the finished run
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "action_error.py"
+    benchmarks = Path(__file__).resolve().parents[1] / "benchmarks"
+    script = benchmarks / "action_error.py"
     diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
                            "--threads", "1"], capture_output=True, text=True, timeout=300)
     assert diag.returncode == 0, diag.stderr[-2000:]
@@ -66,7 +67,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                               "--threads", "1", "--language", "other"], capture_output=True, text=True, timeout=300)
     assert swapped.returncode == 0 and "another task sentence" in swapped.stdout, swapped.stderr[-2000:]
     # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
-    trials = Path(__file__).resolve().parents[1] / "benchmarks" / "single_task.py"
+    trials = benchmarks / "single_task.py"
     for who, steps in (("expert", 360), (str(out / "policy"), 6)):
         run = subprocess.run([sys.executable, str(trials), who, "--tasks", "turn_on_led", "--trials", "1",
                               "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)

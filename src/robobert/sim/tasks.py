@@ -65,8 +65,11 @@ def task_category(name: str) -> str:
 
 
 def standard_sentence(name: str) -> str:
-    """RoboBERT's stage-1 "standard language": the task name with spaces."""
-    return check_task(name, supported_only=False).replace("_", " ")
+    """RoboBERT's stage-1 "standard language" of a CALVIN task (checked): the training data's rule,
+    :func:`robobert.data.language.standard_sentence`, so that evaluation and stage 1 use one sentence."""
+    from robobert.data.language import standard_sentence as rule  # here: importing robobert.data loads torch
+
+    return rule(check_task(name, supported_only=False))
 
 
 # Family templates: ({c} = colour). The last entry of each list is the evaluation sentence.
