@@ -41,8 +41,8 @@ def main() -> None:
     from robobert.evaluate.envs import PlayTableEvalEnv
     from robobert.evaluate.policies import CheckpointPolicy, ExpertPolicy
     from robobert.evaluate.rollout import run_subtask
-    from robobert.sim.experts import ScriptedExpert, run_expert
-    from robobert.sim.recorder import prepare_state
+    from robobert.sim.experts import ScriptedExpert
+    from robobert.sim.recorder import prepare_state, run_expert_tasks
     from robobert.sim.tasks import check_task, standard_sentence
 
     class TrialEnv(PlayTableEvalEnv):
@@ -76,10 +76,9 @@ def main() -> None:
         for trial in range(args.trials):
             rng = np.random.default_rng([args.seed, k, trial])
             torch.manual_seed(args.seed * 100_003 + trial)
-            for pre in prepare_state(env.env, task, rng):
-                ok, _ = run_expert(env.env, expert, pre)
-                if not ok:
-                    raise RuntimeError(f"the scripted expert failed the prerequisite {pre} of {task}")
+            pre = prepare_state(env.env, task, rng)
+            if not run_expert_tasks(env.env, expert, pre, args.max_steps)[0]:
+                raise RuntimeError(f"the scripted expert failed a prerequisite ({', '.join(pre)}) of {task}")
             result = run_subtask(env, policy, task, args.max_steps)
             wins += result.success
             if result.success:

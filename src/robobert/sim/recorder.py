@@ -124,20 +124,17 @@ def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:
     raise RuntimeError(f"no symbolic state found in which {task} can be done")
 
 
-def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_steps: int = 360,
-             on_step=None, on_start=None) -> tuple[bool, list[tuple[int, int, str]]]:
-    """From a fresh random state suiting ``task``: its prerequisites, then ``task``, with the expert.
+def run_expert_tasks(env: Any, expert: Any, tasks: list[str], max_steps: int = 360,
+                     on_step=None) -> tuple[bool, list[tuple[int, int, str]]]:
+    """Run ``tasks`` one after the other with the scripted expert, from the env's current state.
 
-    ``on_start(obs)`` sees the first observation, ``on_step(action, obs, info)`` every step.
-    -> (success of all, annotations (first step, last step, task) of the successful subtasks)."""
+    -> (success of all, annotations (first step, last step, task) of the successful subtasks, steps
+    counted from the first task's start); stops at the first failed or infeasible task."""
     from robobert.sim.experts import TaskNotFeasible, run_expert
 
-    pre = prepare_state(env, task, rng)
-    if on_start is not None:
-        on_start(env.get_obs())
     anns: list[tuple[int, int, str]] = []
     step = 0
-    for sub in pre + [task]:
+    for sub in tasks:
         try:
             success, n = run_expert(env, expert, sub, max_steps, extra_steps=1, on_step=on_step)
         except TaskNotFeasible:
@@ -147,6 +144,18 @@ def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_ste
         anns.append((step, step + n - 1, sub))
         step += n
     return True, anns
+
+
+def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_steps: int = 360,
+             on_step=None, on_start=None) -> tuple[bool, list[tuple[int, int, str]]]:
+    """From a fresh random state suiting ``task``: its prerequisites, then ``task``, with the expert.
+
+    ``on_start(obs)`` sees the first observation, ``on_step(action, obs, info)`` every step.
+    -> (success of all, annotations (first step, last step, task) of the successful subtasks)."""
+    pre = prepare_state(env, task, rng)
+    if on_start is not None:
+        on_start(env.get_obs())
+    return run_expert_tasks(env, expert, pre + [task], max_steps, on_step)
 
 
 def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
