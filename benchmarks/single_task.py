@@ -7,6 +7,9 @@ done (the recorder's ``prepare_state``; place / stack / unstack first have the s
 or stack a block), resets the policy and rolls it out for at most ``--max-steps`` steps with the
 task's held-out evaluation sentence (``--sentence standard``: the task name with spaces).
 Trials are seeded, so two checkpoints meet the same states. Prints one row per task and the machine.
+For a task that names a block (lift_red_block_table, push_blue_block_right, ...) the failed trials
+are also traced: how close the gripper came to that block (median over failures), in how many it
+closed the gripper within 3 cm of it, and in how many it came nearer to another block than to it.
 
     python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
 """
@@ -18,6 +21,18 @@ import os
 import platform
 import time
 from pathlib import Path
+
+
+def block_approach(trace: list, target: int, grasp_radius: float = 0.03) -> tuple[float, bool, bool]:
+    """One rollout's trace -> (closest tcp-to-target distance in m, gripper closed (action < 0) within
+    ``grasp_radius`` of the target at some step, came closer to another block than to the target)."""
+    import numpy as np
+
+    dists = np.array([np.linalg.norm(blocks - tcp, axis=1) for tcp, _, blocks in trace])  # (steps, 3)
+    closed = np.array([grip < 0 for _, grip, _ in trace])
+    others = np.delete(dists, target, axis=1)
+    return (float(dists[:, target].min()), bool((closed & (dists[:, target] < grasp_radius)).any()),
+            bool(others.min() < dists[:, target].min()))
 
 
 def main() -> None:
@@ -45,11 +60,22 @@ def main() -> None:
     from robobert.sim.recorder import prepare_state, run_expert_tasks
     from robobert.sim.tasks import check_task, standard_sentence
 
+    from robobert.sim.scenes import BLOCKS
+
     class TrialEnv(PlayTableEvalEnv):
-        """The evaluation env whose scene is set up by the recorder's state sampler, not a chain."""
+        """The evaluation env whose scene is set up by the recorder's state sampler, not a chain;
+        ``trace`` keeps (tcp position (3,), gripper action, block positions (3 blocks, 3)) per step."""
+
+        trace: list = []
 
         def get_obs(self):
             return self.env.get_obs()
+
+        def step(self, action):
+            out = super().step(action)
+            robot, scene = out[0]["robot_obs"], out[0]["scene_obs"]
+            self.trace.append((robot[:3].copy(), float(robot[-1]), scene[6:24].reshape(3, 6)[:, :3].copy()))
+            return out
 
         def eval_sentence(self, task: str) -> str:
             return standard_sentence(task) if args.sentence == "standard" else super().eval_sentence(task)
@@ -68,24 +94,36 @@ def main() -> None:
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
     print(f"checkpoint: {args.checkpoint}, scene {args.scene}, {args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")
-    print("| task | successes | trials | mean steps of a success | wall time |")
-    print("|---|---:|---:|---:|---:|")
+    print("| task | successes | trials | mean steps of a success | failures: closest approach to the block "
+          "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | wall time |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     total = 0
     for k, task in enumerate(tasks):
-        wins, steps, t0 = 0, [], time.perf_counter()
+        named = [i for i, b in enumerate(BLOCKS) if b in task]
+        wins, steps, misses, t0 = 0, [], [], time.perf_counter()
         for trial in range(args.trials):
             rng = np.random.default_rng([args.seed, k, trial])
             torch.manual_seed(args.seed * 100_003 + trial)
             pre = prepare_state(env.env, task, rng)
             if not run_expert_tasks(env.env, expert, pre, args.max_steps)[0]:
                 raise RuntimeError(f"the scripted expert failed a prerequisite ({', '.join(pre)}) of {task}")
+            env.trace = []
             result = run_subtask(env, policy, task, args.max_steps)
             wins += result.success
             if result.success:
                 steps.append(result.steps)
+            elif named:
+                misses.append(block_approach(env.trace, named[0]))
         total += wins
         mean_steps = f"{np.mean(steps):.0f}" if steps else "-"
-        print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {time.perf_counter() - t0:.0f} s |", flush=True)
+        if misses:
+            near = f"{100 * np.median([m[0] for m in misses]):.1f} cm"
+            closed = f"{sum(m[1] for m in misses)} / {len(misses)}"
+            other = f"{sum(m[2] for m in misses)} / {len(misses)}"
+        else:
+            near = closed = other = "-"
+        print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | "
+              f"{time.perf_counter() - t0:.0f} s |", flush=True)
     print(f"all tasks: {total} / {args.trials * len(tasks)}")
     env.close()
 

@@ -68,14 +68,17 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert swapped.returncode == 0 and "another task sentence" in swapped.stdout, swapped.stderr[-2000:]
     # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
     trials = benchmarks / "single_task.py"
-    for who, steps in (("expert", 360), (str(out / "policy"), 6)):
-        run = subprocess.run([sys.executable, str(trials), who, "--tasks", "turn_on_led", "--trials", "1",
+    for who, steps, tasks in (("expert", 360, "turn_on_led"), (str(out / "policy"), 6, "turn_on_led,lift_red_block_table")):
+        run = subprocess.run([sys.executable, str(trials), who, "--tasks", tasks, "--trials", "1",
                               "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
         row = next(line for line in run.stdout.splitlines() if line.startswith("| turn_on_led |"))
         assert row.split("|")[3].strip() == "1"  # trials
         if who == "expert":
             assert row.split("|")[2].strip() == "1", run.stdout
+    # 6 steps cannot lift a block: the failed trial is traced relative to the red block
+    lift = next(line for line in run.stdout.splitlines() if line.startswith("| lift_red_block_table |")).split("|")
+    assert lift[2].strip() == "0" and lift[5].strip().endswith(" cm") and lift[6].strip().endswith("/ 1"), run.stdout
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 
@@ -106,3 +109,22 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "0.150 +- 0.050" in text
     assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
+
+
+def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
+    import importlib.util
+
+    import numpy as np
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "single_task.py"
+    spec = importlib.util.spec_from_file_location("single_task", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    blocks = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    # the gripper passes 2 cm from block 0 with the gripper open, then closes 1 cm from block 1
+    trace = [(np.array([0.1, 0.0, 0.0]), 1.0, blocks), (np.array([0.02, 0.0, 0.0]), 1.0, blocks),
+             (np.array([0.29, 0.0, 0.0]), -1.0, blocks)]
+    near, closed, other = mod.block_approach(trace, 0)
+    assert near == pytest.approx(0.02) and not closed and other
+    near, closed, other = mod.block_approach(trace, 1)
+    assert near == pytest.approx(0.01) and closed and not other  # block 0 was never nearer than 1 cm
