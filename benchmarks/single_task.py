@@ -58,23 +58,26 @@ def main() -> None:
     from robobert.evaluate.rollout import run_subtask
     from robobert.sim.experts import ScriptedExpert
     from robobert.sim.recorder import prepare_state, run_expert_tasks
-    from robobert.sim.tasks import check_task, standard_sentence
-
     from robobert.sim.scenes import BLOCKS
+    from robobert.sim.tasks import check_task, standard_sentence
 
     class TrialEnv(PlayTableEvalEnv):
         """The evaluation env whose scene is set up by the recorder's state sampler, not a chain;
-        ``trace`` keeps (tcp position (3,), gripper action, block positions (3 blocks, 3)) per step."""
+        ``trace`` keeps (tcp position (3,), gripper action, block positions (3 blocks in BLOCKS order, 3))
+        per step, read from the step's info."""
 
-        trace: list = []
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.trace: list = []
 
         def get_obs(self):
             return self.env.get_obs()
 
         def step(self, action):
             out = super().step(action)
-            robot, scene = out[0]["robot_obs"], out[0]["scene_obs"]
-            self.trace.append((robot[:3].copy(), float(robot[-1]), scene[6:24].reshape(3, 6)[:, :3].copy()))
+            robot, blocks = out[3]["robot"], out[3]["blocks"]
+            self.trace.append((np.asarray(robot["tcp_pos"]), float(robot["gripper_action"]),
+                               np.array([blocks[b]["pos"] for b in BLOCKS])))
             return out
 
         def eval_sentence(self, task: str) -> str:

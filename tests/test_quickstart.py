@@ -14,6 +14,8 @@ from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summ
 from robobert.config import ConfigError
 from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart, train_policy
 
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
 
 def _tiny(out) -> QuickstartConfig:
     return plan(2.0, workers=1, out=str(out), tasks="open_drawer,turn_on_led", episodes_per_task=1, chain=0,
@@ -56,8 +58,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
     # the per-dimension error diagnostic reads the finished run
-    benchmarks = Path(__file__).resolve().parents[1] / "benchmarks"
-    script = benchmarks / "action_error.py"
+    script = BENCHMARKS / "action_error.py"
     diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
                            "--threads", "1"], capture_output=True, text=True, timeout=300)
     assert diag.returncode == 0, diag.stderr[-2000:]
@@ -67,7 +68,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                               "--threads", "1", "--language", "other"], capture_output=True, text=True, timeout=300)
     assert swapped.returncode == 0 and "another task sentence" in swapped.stdout, swapped.stderr[-2000:]
     # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
-    trials = benchmarks / "single_task.py"
+    trials = BENCHMARKS / "single_task.py"
     for who, steps, tasks in (("expert", 360, "turn_on_led"), (str(out / "policy"), 6, "turn_on_led,lift_red_block_table")):
         run = subprocess.run([sys.executable, str(trials), who, "--tasks", tasks, "--trials", "1",
                               "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)
@@ -116,8 +117,7 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
 
     import numpy as np
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "single_task.py"
-    spec = importlib.util.spec_from_file_location("single_task", path)
+    spec = importlib.util.spec_from_file_location("single_task", BENCHMARKS / "single_task.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     blocks = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]])
