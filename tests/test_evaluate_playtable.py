@@ -173,3 +173,23 @@ def test_checkpoint_policy_on_the_table(tmp_path):
     assert summary["num_chains"] == 1 and 0 <= summary["avg_len"] <= 5
     with pytest.raises(KeyError, match="rgb_gripper"):
         env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), None)
+
+
+def test_worker_processes_exit_cleanly_after_the_last_chain(tmp_path):
+    """Workers that got their stop sentinel are joined, not terminated: a terminated worker leaves its
+    semaphores behind, and Python's resource tracker warns about them when the command exits."""
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import make_tiny_bert, micro_config
+
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=make_tiny_bert(tmp_path / "bert")))
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    cmd = [sys.executable, "-m", "robobert.cli", "eval", str(ckpt), "--chains", "2", "--workers", "2",
+           "--max-steps", "5", "--static-size", "48", "--gripper-size", "32", "--out", str(tmp_path / "eval"),
+           "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert len((tmp_path / "eval" / RESULTS_FILE).read_text().splitlines()) == 2
+    assert "leaked" not in proc.stderr, proc.stderr

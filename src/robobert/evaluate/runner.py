@@ -332,6 +332,7 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
     for p in procs:
         p.start()
     remaining = len(todo)
+    finished = False
     try:
         while remaining:
             try:
@@ -348,7 +349,12 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
             remaining -= 1
             bar.update(1)
             _postfix(bar, done)
+        finished = True
     finally:
+        # every worker has its stop sentinel: after the last result let them close their env and exit on
+        # their own (a terminated worker leaks its semaphores); on an error or Ctrl-C stop them at once
+        for p in procs:
+            p.join(timeout=30 if finished else 0)
         for p in procs:
             if p.is_alive():
                 p.terminate()
