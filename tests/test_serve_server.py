@@ -273,3 +273,32 @@ def test_tls_serves_wss_and_refuses_unverified_or_plain_clients(policy, tmp_path
                     raise
     with pytest.raises(Exception, match="tls_cert and tls_key"):
         ServeConfig(tls_cert=str(cert))
+
+
+def test_client_waits_for_a_server_that_comes_up_late(policy):
+    import socket
+    import time
+
+    with socket.socket() as s:  # a free port, nothing listening on it yet
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"ws://127.0.0.1:{port}"
+    t0 = time.perf_counter()
+    with pytest.raises(OSError) as e:
+        PolicyClient(url, token="t", connect_attempts=3, retry_delay=0.05, timeout=5).connect()
+    assert "3 connection attempts" in "".join(getattr(e.value, "__notes__", []))
+    assert time.perf_counter() - t0 >= 0.1  # it waited between the attempts
+    with pytest.raises(ValueError, match="connect_attempts"):
+        PolicyClient(url, connect_attempts=0)
+    server = BackgroundServer(policy, ServeConfig(port=port, token="t"))
+    starter = threading.Timer(0.5, server.start)
+    starter.start()
+    try:
+        with PolicyClient(url, token="t", instruction="open the drawer", connect_attempts=60, retry_delay=0.1) as c:
+            assert c.ping() > 0
+        with pytest.raises(ServerError) as e:  # an error reply is not retried
+            PolicyClient(url, token="wrong", connect_attempts=50, retry_delay=0.1).connect()
+        assert e.value.code == P.UNAUTHORIZED
+    finally:
+        starter.join()
+        server.stop()

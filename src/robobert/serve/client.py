@@ -49,6 +49,13 @@ class Chunk:
     chunk_index: int
 
 
+def ssl_errors() -> tuple[type[BaseException], ...]:
+    """Certificate and TLS failures: OSErrors too, but waiting will not fix them, so never retried."""
+    import ssl
+
+    return (ssl.SSLError,)
+
+
 def _as_frames(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {cam: np.ascontiguousarray(img) for cam, img in images.items()}
 
@@ -60,11 +67,24 @@ class PolicyClient:
     a private or self-signed server certificate).
 
     One request at a time per connection (calls from several threads are serialised).
+
+    ``connect_attempts`` > 1 makes :meth:`connect` wait for a server that is not up yet: a refused or
+    timed-out connection is tried again after ``retry_delay`` seconds, up to that many attempts. An
+    error reply (a wrong token, a full server) is never retried, and a connection lost mid-session is
+    not silently re-opened (the server's history of that robot is gone with it): reconnect and
+    ``reset`` explicitly.
     """
 
     def __init__(self, url: str, token: str | None = None, instruction: str | None = None,
                  control_period: float | None = None, timeout: float = 60.0,
-                 max_message_bytes: int = 64 * 1024 * 1024, ca_file: str | None = None):
+                 max_message_bytes: int = 64 * 1024 * 1024, ca_file: str | None = None,
+                 connect_attempts: int = 1, retry_delay: float = 1.0):
+        if connect_attempts < 1:
+            raise ValueError(f"connect_attempts must be >= 1, got {connect_attempts}")
+        if retry_delay < 0:
+            raise ValueError(f"retry_delay must be >= 0, got {retry_delay}")
+        self.connect_attempts = connect_attempts
+        self.retry_delay = retry_delay
         self.url = url
         self.ca_file = ca_file
         self.token = token
@@ -87,8 +107,17 @@ class PolicyClient:
             import ssl
 
             kwargs["ssl"] = ssl.create_default_context(cafile=self.ca_file)
-        self._ws = connect(self.url, max_size=self._max, compression=None, open_timeout=self.timeout,
-                           close_timeout=5, **kwargs).__enter__()
+        for attempt in range(1, self.connect_attempts + 1):
+            try:
+                self._ws = connect(self.url, max_size=self._max, compression=None, open_timeout=self.timeout,
+                                   close_timeout=5, **kwargs).__enter__()
+                break
+            except OSError as e:  # refused, unreachable, timed out (TimeoutError is an OSError)
+                if isinstance(e, ssl_errors()) or attempt == self.connect_attempts:
+                    if attempt > 1:
+                        e.add_note(f"{self.url}: gave up after {attempt} connection attempts")
+                    raise
+                time.sleep(self.retry_delay)
         msg: dict[str, Any] = {"type": "hello", "protocol": P.PROTOCOL_VERSION}
         if self.token is not None:
             msg["token"] = self.token
