@@ -66,6 +66,7 @@ class VisionConfig(Config):
     freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last block
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each
     conv_dim: int = 128  # token width of the conv backbone
+    language_film: bool = False  # conv only: FiLM every block on the instruction (not in the paper)
     cpu_inference_bf16: bool = False  # inference on CPU runs the encoder with bfloat16 weight copies
 
     def validate(self) -> None:
@@ -75,6 +76,8 @@ class VisionConfig(Config):
         require(self.freeze_blocks is None or self.freeze_blocks >= 0, "vision.freeze_blocks must be >= 0")
         require(len(self.conv_channels) >= 1, "vision.conv_channels needs at least one block")
         require(self.conv_dim >= 8, "vision.conv_dim must be >= 8")
+        require(not self.language_film or self.backbone == "conv",
+                "vision.language_film needs backbone='conv' (the CLIP ViT is not conditioned on language)")
         for name in ("mean", "std"):
             v = getattr(self, name)
             require(v is None or len(v) == 3, f"vision.{name} needs 3 values (RGB)")

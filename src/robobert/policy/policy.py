@@ -2,6 +2,7 @@
 
     instruction -> BERT (cached when frozen) -> perceiver connector -> queries (B, Lq, d)
     cameras (B, To, H, W, 3) -> shared vision encoder -> tokens {cam: (B, To, N, D_vis)}
+        (with ``vision.language_film`` the conv encoder is FiLM-conditioned on the queries' masked mean)
     fusion decoder + masked max-pool -> (B, To, d) [++ proprio (B, To, P)] -> condition (B, To*(d+P))
     ConditionalUnet1D + DDPM/DDIM -> normalised chunk (B, T, A) -> raw actions (B, T, A)
 
@@ -52,7 +53,8 @@ class RoboBERTPolicy(nn.Module):
         cfg = config
         self.text_encoder = InstructionEncoder(cfg.text, pretrained if _text_pretrained is None else _text_pretrained)
         self.connector = LanguageConnector(cfg.text, self.text_encoder.hidden_size, cfg.fusion.d_model)
-        self.vision = build_vision_encoder(cfg.vision, pretrained=pretrained, arch=_vision_arch)
+        self.vision = build_vision_encoder(cfg.vision, pretrained=pretrained, arch=_vision_arch,
+                                           film_dim=cfg.fusion.d_model)
         self.preprocess = ImagePreprocessor(*default_normalization(cfg.vision))
         self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
         self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
@@ -95,40 +97,75 @@ class RoboBERTPolicy(nn.Module):
         Cached per distinct sentence while the text encoder is frozen; differentiable when trainable."""
         return self.text_encoder(sentences)
 
-    def _run_vision(self, pixels: torch.Tensor) -> torch.Tensor:
+    def _run_vision(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
         """The vision encoder; on CPU without gradients optionally with bfloat16 weight copies."""
+        kwargs = {} if film is None else {"film": film}
         if use_cpu_bf16(self.config.vision.cpu_inference_bf16, pixels.device):
             if self._vision_bf16 is None:
                 self._vision_bf16 = Bfloat16Shadow(self.vision)
-            return self._vision_bf16(pixels.to(torch.bfloat16)).float()
-        return self.vision(pixels)
+            kwargs = {k: v.to(torch.bfloat16) for k, v in kwargs.items()}
+            return self._vision_bf16(pixels.to(torch.bfloat16), **kwargs).float()
+        return self.vision(pixels, **kwargs)
 
-    def encode_images(self, images: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    @property
+    def language_conditioned_vision(self) -> bool:
+        """True when image tokens depend on the instruction (``vision.language_film``)."""
+        return bool(self.vision.conditioned)
+
+    @staticmethod
+    def film_vector(queries: torch.Tensor, query_mask: torch.Tensor) -> torch.Tensor:
+        """The instruction as one vector for the vision encoder's FiLM: the masked mean of the connector's
+        queries, ``(B, Lq, d), (B, Lq) -> (B, d)``."""
+        w = query_mask.to(queries.dtype)[..., None]
+        return (queries * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
+
+    def encode_images(self, images: Mapping[str, torch.Tensor], film: torch.Tensor | None = None
+                      ) -> dict[str, torch.Tensor]:
         """``{cam: (B, To, H, W, 3)}`` validated frames -> ``{cam: (B, To, N_cam, D_vis)}`` tokens.
 
         Each camera is resized to its configured size; cameras whose pixels end up the same size share
-        one batched pass of the vision encoder."""
+        one batched pass of the vision encoder. ``film`` ``(B, d)`` (:meth:`film_vector`) is required
+        exactly when the vision encoder is language-conditioned."""
+        if (film is None) == self.language_conditioned_vision:
+            raise ValueError("encode_images needs film=film_vector(queries, mask) for a language-conditioned "
+                             "vision encoder" if film is None else
+                             "encode_images got a film vector but the vision encoder is not language-conditioned")
         pixels: dict[str, torch.Tensor] = {}
+        films: dict[str, torch.Tensor] = {}
         lead: dict[str, tuple[int, int]] = {}
         for cam in self.config.cameras:
             x = images[cam]
             lead[cam] = (x.shape[0], x.shape[1])
             pixels[cam] = self.preprocess(x.reshape(-1, *x.shape[2:]), self.config.vision.size_for(cam))
+            if film is not None:
+                if film.shape[0] != x.shape[0]:
+                    raise ValueError(f"film has {film.shape[0]} rows for a batch of {x.shape[0]}")
+                films[cam] = film.to(pixels[cam].device).repeat_interleave(x.shape[1], dim=0)
         groups: dict[tuple[int, int], list[str]] = {}
         for cam, p in pixels.items():
             groups.setdefault(tuple(p.shape[-2:]), []).append(cam)
         out: dict[str, torch.Tensor] = {}
         for cams in groups.values():
-            tokens = self._run_vision(torch.cat([pixels[c] for c in cams], dim=0))
+            group_film = torch.cat([films[c] for c in cams], dim=0) if films else None
+            tokens = self._run_vision(torch.cat([pixels[c] for c in cams], dim=0), group_film)
             for cam, t in zip(cams, tokens.split([pixels[c].shape[0] for c in cams], dim=0)):
                 out[cam] = t.reshape(*lead[cam], *t.shape[1:])
         return out
 
     def condition(self, tokens: Mapping[str, torch.Tensor], lang_emb: torch.Tensor, lang_mask: torch.Tensor,
                   proprio: torch.Tensor | None = None) -> torch.Tensor:
-        """Global condition of the action head, ``(B, To * (d_model + P))``."""
+        """Global condition of the action head from encoded image tokens, ``(B, To * (d_model + P))``
+        (for a language-conditioned vision encoder use :meth:`observe`, which encodes the images too)."""
         queries, query_mask = self.connector(lang_emb, lang_mask)
         return self.fuse(tokens, queries, query_mask, proprio)
+
+    def observe(self, images: Mapping[str, torch.Tensor], lang_emb: torch.Tensor, lang_mask: torch.Tensor,
+                proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """Validated frames ``{cam: (B, To, H, W, 3)}`` + BERT features -> the head's condition
+        ``(B, To * (d_model + P))``: connector, vision (FiLM-conditioned when configured), fusion."""
+        queries, query_mask = self.connector(lang_emb, lang_mask)
+        film = self.film_vector(queries, query_mask) if self.language_conditioned_vision else None
+        return self.fuse(self.encode_images(images, film), queries, query_mask, proprio)
 
     def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
              proprio: torch.Tensor | None = None) -> torch.Tensor:
@@ -177,7 +214,7 @@ class RoboBERTPolicy(nn.Module):
             valid = ~pad.to(self.device).bool()
         proprio = check_proprio(batch.get("proprio"), cfg.proprio_dim, (b, cfg.n_obs_steps))
         emb, mask = self._language(batch, b)
-        cond = self.condition(self.encode_images(images), emb, mask, proprio)
+        cond = self.observe(images, emb, mask, proprio)
         target = self.normalizer.normalize(actions)
         loss = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
         return loss, {"loss": float(loss.detach())}
@@ -213,7 +250,7 @@ class RoboBERTPolicy(nn.Module):
         prop = check_proprio(proprio, cfg.proprio_dim, (b, cfg.n_obs_steps))
         with self._inference():
             emb, mask = self.encode_instructions(sentences)
-            cond = self.condition(self.encode_images(imgs), emb, mask, prop)
+            cond = self.observe(imgs, emb, mask, prop)
             return self._sample(cond, generator)
 
     def new_session(self, seed: int | None = None) -> Session:
@@ -233,18 +270,19 @@ class RoboBERTPolicy(nn.Module):
 
     def _encode_frame(self, frame: Frame, session: Session) -> None:
         if frame.tokens is None:
-            frame.tokens = self.encode_images({c: x[None, None] for c, x in frame.images.items()})
+            film = self.film_vector(*session.queries) if self.language_conditioned_vision else None
+            frame.tokens = self.encode_images({c: x[None, None] for c, x in frame.images.items()}, film)
             session.encoded_frames += 1
 
     def _plan(self, session: Session) -> None:
         cfg = self.config
+        if session.queries is None:  # the connector's output depends on the instruction only
+            session.queries = self.connector(*self.encode_instructions([session.instruction]))
         for frame in session.frames:
             self._encode_frame(frame, session)
         frames = list(session.frames)
         tokens = {c: torch.cat([f.tokens[c] for f in frames], dim=1) for c in cfg.cameras}
         prop = torch.stack([f.proprio for f in frames])[None] if cfg.proprio_dim else None
-        if session.queries is None:  # the connector's output depends on the instruction only
-            session.queries = self.connector(*self.encode_instructions([session.instruction]))
         chunk = self._sample(self.fuse(tokens, *session.queries, prop), session.generator)
         start = cfg.n_obs_steps - 1
         actions = chunk[0, start: start + cfg.n_action_steps].float().cpu().numpy()
@@ -275,6 +313,9 @@ class RoboBERTPolicy(nn.Module):
             session.queue.clear()
             session.instruction = instruction
             session.queries = None
+            if self.language_conditioned_vision:  # tokens were computed for the old instruction
+                for old in session.frames:
+                    old.tokens = None
         session.push(frame)
         with self._inference():
             if not session.queue:

@@ -6,7 +6,10 @@ Two backbones behind one interface (``forward(pixels (N, 3, H, W)) -> tokens (N,
 - :class:`ClipPatchEncoder`: a ``transformers`` ``CLIPVisionModel``; the patch tokens of its last
   hidden state (no CLS token, no projection), position embeddings interpolated for any input size.
 - :class:`ConvPatchEncoder`: a small from-scratch CNN for CPU presets; its final feature map's cells
-  are the tokens, with fixed 2-D sine-cosine positions (any input size).
+  are the tokens, with fixed 2-D sine-cosine positions (any input size). With
+  ``VisionConfig.language_film`` every block's output is modulated by the instruction,
+  ``h * (1 + gamma(l)) + beta(l)`` (FiLM; ``forward(pixels, film=l)``, ``l`` of shape ``(N, film_dim)``),
+  so the features can already single out what the instruction names; not part of the paper.
 """
 
 from __future__ import annotations
@@ -67,6 +70,8 @@ class ClipPatchEncoder(nn.Module):
         self.dim = int(self.model.config.hidden_size)
         self.patch_size = int(self.model.config.patch_size)
 
+    conditioned = False  # the ViT's tokens never depend on the instruction
+
     @property
     def core(self) -> nn.Module:
         """The module holding embeddings, pre-norm, encoder and post-norm (layouts differ across versions)."""
@@ -114,10 +119,15 @@ def sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
 
 
 class ConvPatchEncoder(nn.Module):
-    """From-scratch CNN: ``(N, 3, H, W) -> (N, ceil(H/2^k) * ceil(W/2^k), conv_dim)``, k = #blocks."""
+    """From-scratch CNN: ``(N, 3, H, W) -> (N, ceil(H/2^k) * ceil(W/2^k), conv_dim)``, k = #blocks.
 
-    def __init__(self, cfg: VisionConfig):
+    ``film_dim``: width of the language vector that FiLM-conditions the blocks (``language_film``);
+    its linear maps start at zero, so an untrained FiLM leaves the features unchanged."""
+
+    def __init__(self, cfg: VisionConfig, film_dim: int | None = None):
         super().__init__()
+        if cfg.language_film and not film_dim:
+            raise ValueError("vision.language_film needs film_dim (the width of the language vector)")
         blocks = []
         c_in = 3
         for i, c_out in enumerate(cfg.conv_channels):
@@ -132,8 +142,19 @@ class ConvPatchEncoder(nn.Module):
             ))
             c_in = c_out
         self.blocks = nn.ModuleList(blocks)
+        self.film = None
+        if cfg.language_film:
+            self.film = nn.ModuleList(nn.Linear(film_dim, 2 * c) for c in cfg.conv_channels)
+            for lin in self.film:
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
         self.out = nn.Conv2d(c_in, cfg.conv_dim, 1)
         self.dim = cfg.conv_dim
+
+    @property
+    def conditioned(self) -> bool:
+        """True when the tokens depend on the instruction (``language_film``)."""
+        return self.film is not None
 
     @property
     def num_blocks(self) -> int:
@@ -151,20 +172,29 @@ class ConvPatchEncoder(nn.Module):
     def frozen_modules(self) -> list[nn.Module]:
         return [b for b in self.blocks if not any(p.requires_grad for p in b.parameters())]
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def forward(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        """``pixels (N, 3, H, W)``, ``film (N, film_dim)`` (required iff ``language_film``) -> tokens."""
+        if (film is None) == self.conditioned:
+            raise ValueError("this conv encoder is FiLM-conditioned: pass film=(N, film_dim)" if self.conditioned
+                             else "this conv encoder takes no film vector (vision.language_film is off)")
         x = pixels
-        for block in self.blocks:
+        for i, block in enumerate(self.blocks):
             x = block(x)
+            if self.film is not None:
+                gamma, beta = self.film[i](film).chunk(2, dim=-1)
+                x = x * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
         x = self.out(x)
         h, w = x.shape[-2:]
         return rearrange(x, "n c h w -> n (h w) c") + sincos_2d(h, w, self.dim, x.device)
 
 
-def build_vision_encoder(cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None) -> nn.Module:
-    """The configured backbone; ``arch`` (a saved ``CLIPVisionConfig`` dict) builds a ViT with no download."""
+def build_vision_encoder(cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None,
+                         film_dim: int | None = None) -> nn.Module:
+    """The configured backbone; ``arch`` (a saved ``CLIPVisionConfig`` dict) builds a ViT with no download;
+    ``film_dim`` is the language vector's width for a FiLM-conditioned conv encoder."""
     if cfg.backbone == "clip":
         return ClipPatchEncoder(cfg, pretrained=pretrained, arch=arch)
-    return ConvPatchEncoder(cfg)
+    return ConvPatchEncoder(cfg, film_dim=film_dim)
 
 
 def default_normalization(cfg: VisionConfig) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
