@@ -40,7 +40,8 @@ SECONDS_PER_TASK_DEMO = 0.75    # one scripted subtask recorded (about 70 steps,
 SECONDS_PER_CONVERTED_FRAME = 0.0015  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.33   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations on
-SECONDS_PER_CHAIN = 14.0        # one evaluation chain of a weak policy (360 steps), per worker
+SECONDS_PER_CHAIN = 14.0        # one evaluation chain, per worker: ~6.3 s measured for a chain that ends at
+                                # its first subtask (360 steps); the rest is room for chains that go on
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
