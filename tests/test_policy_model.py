@@ -228,6 +228,19 @@ def test_normalizer_limits_round_trip_and_constant_dims():
     torch.testing.assert_close(none.unnormalize(none.normalize(x * 7)), x * 7)
 
 
+def test_constant_proprio_dimension_passes_through_centred():
+    """A zero std given directly gets the same rule as the data statistics (std 1), not a tiny divisor."""
+    from robobert.data.stats import proprio_stats
+
+    norm = Normalizer(2, 2, "limits")
+    norm.set_stats({"min": -np.ones(2), "max": np.ones(2), "proprio_mean": np.array([1.0, 3.0]),
+                    "proprio_std": np.array([2.0, 0.0])})
+    out = norm.normalize_proprio(torch.tensor([[5.0, 3.5]]))
+    torch.testing.assert_close(out, torch.tensor([[2.0, 0.5]]))
+    data = proprio_stats(np.array([[0.0, 3.0], [2.0, 3.0]], dtype=np.float32))
+    np.testing.assert_allclose(data["proprio_std"], [1.0, 1.0])
+
+
 def test_cache_filled_under_inference_mode_still_trains(bert):
     """A sentence first seen under torch.inference_mode (serving, validation) can later be trained on."""
     cfg = micro_config(text_encoder_path=bert)

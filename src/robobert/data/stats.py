@@ -10,9 +10,10 @@ STAT_KEYS = ("min", "max", "mean", "std")
 def proprio_stats(robot_obs: np.ndarray) -> dict[str, np.ndarray]:
     """``{"proprio_mean", "proprio_std"}`` (each ``(P,) float32``) of ``robot_obs`` ``(N, P)``, the
     statistics the policy standardises its proprioception with (a constant column gets std 1)."""
+    from robobert.policy.normalize import safe_std
+
     stats = action_stats(robot_obs)
-    std = np.where(stats["std"] < 1e-6, 1.0, stats["std"]).astype(np.float32)
-    return {"proprio_mean": stats["mean"], "proprio_std": std}
+    return {"proprio_mean": stats["mean"], "proprio_std": safe_std(stats["std"]).astype(np.float32)}
 
 
 def action_stats(actions: np.ndarray, chunk: int = 65536) -> dict[str, np.ndarray]:

@@ -16,6 +16,15 @@ from torch import nn
 _EPS = 1e-6
 
 
+def safe_std(std):
+    """A standard deviation to divide by: entries below 1e-6 (a constant dimension) become 1, so that
+    dimension passes through centred instead of being blown up. numpy array or torch tensor."""
+    if isinstance(std, torch.Tensor):
+        return torch.where(std < _EPS, torch.ones_like(std), std)
+    std = np.asarray(std)
+    return np.where(std < _EPS, 1.0, std).astype(std.dtype if std.dtype.kind == "f" else np.float32)
+
+
 def _vector(stats: Mapping, key: str, size: int) -> torch.Tensor:
     value = torch.as_tensor(np.asarray(stats[key], dtype=np.float32))
     if value.shape != (size,):
@@ -64,7 +73,7 @@ class Normalizer(nn.Module):
         if self.proprio_dim and "proprio_mean" in stats:
             self.proprio_mean.copy_(_vector(stats, "proprio_mean", self.proprio_dim))
             std = _vector(stats, "proprio_std", self.proprio_dim) if "proprio_std" in stats else torch.ones(self.proprio_dim)
-            self.proprio_std.copy_(std.clamp_min(_EPS))
+            self.proprio_std.copy_(safe_std(std))
         self.stats_set.fill_(True)
 
     def stats(self) -> dict[str, np.ndarray]:
