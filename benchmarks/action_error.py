@@ -37,20 +37,9 @@ def main() -> None:
     import torch
     from torch.utils.data import DataLoader
 
-    from robobert.data import build_datasets
-    from robobert.policy import RoboBERTPolicy
-    from robobert.train.config import RunConfig
+    from _run_folder import load_run
 
-    config_path, policy_dir = args.run / "train" / "run_config.json", args.run / "policy"
-    for path in (config_path, policy_dir):
-        if not path.exists():
-            raise SystemExit(f"{path} does not exist: pass a finished quickstart folder")
-    torch.set_num_threads(args.threads)
-    cfg = RunConfig.load(config_path)
-    train, val = build_datasets(cfg.data, language="natural")
-    if val is None:
-        raise SystemExit(f"{cfg.data.path}: the run holds out no episodes (data.val_fraction = 0)")
-    policy = RoboBERTPolicy.from_pretrained(policy_dir).eval()
+    _, train, val, policy = load_run(args.run, "natural", args.threads)
     loader = DataLoader(val, batch_size=args.batch_size, shuffle=True,
                         generator=torch.Generator().manual_seed(args.seed))
     gen = torch.Generator().manual_seed(args.seed)

@@ -77,6 +77,10 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
         assert row.split("|")[3].strip() == "1"  # trials
         if who == "expert":
             assert row.split("|")[2].strip() == "1", run.stdout
+    # the block-position probe reads the run, and says plainly that this run has no block task
+    probe = subprocess.run([sys.executable, str(BENCHMARKS / "block_probe.py"), str(out), "--threads", "1"],
+                           capture_output=True, text=True, timeout=300)
+    assert probe.returncode != 0 and "no window of a task that names a block" in probe.stderr, probe.stderr[-2000:]
     # 6 steps cannot lift a block: the failed trial is traced relative to the red block
     lift = next(line for line in run.stdout.splitlines() if line.startswith("| lift_red_block_table |")).split("|")
     assert lift[2].strip() == "0" and lift[5].strip().endswith(" cm") and lift[6].strip().endswith("/ 1"), run.stdout
@@ -128,3 +132,19 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     assert near == pytest.approx(0.02) and not closed and other
     near, closed, other = mod.block_approach(trace, 1)
     assert near == pytest.approx(0.01) and closed and not other  # block 0 was never nearer than 1 cm
+
+
+def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
+    import importlib.util
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("block_probe", BENCHMARKS / "block_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((600, 20))
+    y = np.stack([x @ rng.standard_normal(20), rng.standard_normal(600)], axis=1)  # linear / pure noise
+    r2, alpha = mod.ridge_r2(x[:400], y[:400], x[400:], y[400:])
+    assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
+    assert mod._named_block("rotate_pink_block_left") == "pink_block" and mod._named_block("open_drawer") is None

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from robobert.sim import PlayTableEnv
-from robobert.sim.symbolic import SymbolicStateError, random_state
+from robobert.sim.symbolic import SymbolicStateError, block_poses, random_state
 
 
 @pytest.mark.parametrize("scene", ["A", "B", "C", "D"])
@@ -76,3 +76,16 @@ def test_lights_are_visible_in_the_static_camera():
     env.close()
     with pytest.raises(RuntimeError, match="closed"):
         env.step(np.zeros(7))
+
+
+def test_block_poses_read_the_blocks_out_of_scene_obs():
+    with PlayTableEnv("B", seed=0, render=False) as env:
+        env.set_symbolic_state(random_state(np.random.default_rng(3)), seed=2)
+        poses, info = block_poses(env.get_obs()["scene_obs"]), env.get_info()
+        for name, block in info["blocks"].items():
+            np.testing.assert_allclose(poses[name][:3], block["pos"], atol=1e-5)
+            np.testing.assert_allclose(poses[name][3:], block["euler"], atol=1e-5)
+    stacked = block_poses(np.zeros((5, 24)))
+    assert stacked["pink_block"].shape == (5, 6)
+    with pytest.raises(ValueError, match="24 values"):
+        block_poses(np.zeros(23))

@@ -126,6 +126,15 @@ def impose(env: "PlayTableEnv", state: dict, seed: int) -> None:
     env.step_physics(env.config.settle_steps)
 
 
+def block_poses(scene_obs: np.ndarray) -> dict[str, np.ndarray]:
+    """The blocks' poses in a CALVIN ``scene_obs`` ``(..., 24)``: ``{block: (..., 6)}`` (xyz, Euler xyz),
+    the red, blue and pink block at 6:12, 12:18, 18:24 after the six fixture values."""
+    so = np.asarray(scene_obs)
+    if so.shape[-1] != 24:
+        raise ValueError(f"scene_obs must have 24 values in its last axis, got shape {so.shape}")
+    return {block: so[..., 6 + 6 * i: 12 + 6 * i] for i, block in enumerate(BLOCKS)}
+
+
 def apply_scene_obs(env: "PlayTableEnv", scene_obs: np.ndarray) -> None:
     """Set the fixtures and blocks to a CALVIN ``scene_obs`` (24,); the lightbulb follows the switch position."""
     so = np.asarray(scene_obs, dtype=np.float64)
@@ -135,8 +144,7 @@ def apply_scene_obs(env: "PlayTableEnv", scene_obs: np.ndarray) -> None:
     for uid, q in zip((h.shelf, h.drawer, h.button, h.switch), so[:4]):
         p.resetJointState(uid, 0, float(q), 0.0, physicsClientId=c)
     env.led, env._button_down = int(round(so[5])), False
-    for i, block in enumerate(BLOCKS):
-        pose = so[6 + 6 * i: 12 + 6 * i]
+    for block, pose in block_poses(so).items():
         p.resetBasePositionAndOrientation(h.blocks[block], pose[:3].tolist(), p.getQuaternionFromEuler(pose[3:].tolist()),
                                           physicsClientId=c)
         p.resetBaseVelocity(h.blocks[block], (0, 0, 0), (0, 0, 0), physicsClientId=c)
