@@ -169,3 +169,17 @@ def test_collections_with_other_camera_sizes_in_one_process_do_not_share_an_env(
         with np.load(sorted(split.glob("episode_*.npz"))[0]) as frame:
             assert frame["rgb_static"].shape == (*cfg.static_size, 3)
             assert frame["rgb_gripper"].shape == (*cfg.gripper_size, 3)
+
+
+def test_a_unit_being_written_never_looks_like_a_finished_unit(tmp_path, monkeypatch):
+    """An interrupted write leaves its temporary file; unit-name patterns (scene_*.npz) must not see it."""
+    from robobert.sim import calvin_format
+
+    def interrupted(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(calvin_format.os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        calvin_format.save_unit(tmp_path / "C_0003.npz", None)
+    assert [p.name for p in tmp_path.iterdir()] == ["tmp-C_0003.npz"]
+    assert not list(tmp_path.glob("C_*.npz"))

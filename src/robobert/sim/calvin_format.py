@@ -20,9 +20,10 @@ EMB_DIM = 384
 
 
 def save_unit(path: Path, result: dict | None) -> None:
-    """Write one unit's result atomically (a failed unit is saved as an empty marker)."""
+    """Write one unit's result atomically (a failed unit is saved as an empty marker). The temporary
+    file's name starts with ``tmp-``, so a pattern for unit names (``C_*.npz``) never matches one."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
+    tmp = path.with_name("tmp-" + path.name)
     if result is None:
         np.savez(tmp, failed=np.array(1))
     else:
