@@ -66,7 +66,7 @@ class VisionConfig(Config):
     freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last block
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each
     conv_dim: int = 128  # token width of the conv backbone
-    language_film: bool = False  # conv only: FiLM every block on the instruction (not in the paper)
+    language_film: bool = False  # conv only: FiLM every block on the instruction (not in the paper; on in tiny)
     cpu_inference_bf16: bool = False  # inference on CPU runs the encoder with bfloat16 weight copies
 
     def validate(self) -> None:
@@ -211,7 +211,8 @@ def _tiny() -> PolicyConfig:
         text=TextConfig(encoder=MINILM, trainable=False, max_length=16, connector_depth=1,
                         connector_heads=4, connector_head_dim=32, connector_latents=8, connector_ff_mult=2),
         vision=VisionConfig(backbone="conv", pretrained=False, image_size=None,
-                            camera_sizes={"rgb_static": 96}, conv_channels=(16, 32, 64, 128), conv_dim=128),
+                            camera_sizes={"rgb_static": 96}, conv_channels=(16, 32, 64, 128), conv_dim=128,
+                            language_film=True),
         fusion=FusionConfig(d_model=128, layers=2, heads=4, ff_dim=256, dropout=0.0),
         unet=UnetConfig(down_dims=(64, 128, 256), kernel_size=5, n_groups=8, step_embed_dim=64),
         diffusion=DiffusionConfig(scheduler="ddim", train_timesteps=100, inference_steps=10, prediction="sample"),
