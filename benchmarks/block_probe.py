@@ -55,13 +55,6 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_tes
     return r2(xs @ w + ym, y_test), float(alpha)
 
 
-def _named_block(task: str) -> str | None:
-    for colour in ("red", "blue", "pink"):
-        if f"_{colour}_block" in task:
-            return f"{colour}_block"
-    return None
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="run folder with run_config.json (or train/run_config.json) and policy/")
@@ -75,6 +68,7 @@ def main() -> None:
 
     from _run_folder import load_run
     from robobert.sim.symbolic import block_poses
+    from robobert.sim.tasks import named_block
 
     cfg, train, val, policy = load_run(args.run, "standard", args.threads)
     if "scene_obs" not in train.frames.keys:
@@ -82,7 +76,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
 
     def features(ds, limit):
-        rows = [i for i, (pos, _) in enumerate(ds.index) if _named_block(ds.annotations[int(pos)].task)]
+        rows = [i for i, (pos, _) in enumerate(ds.index) if named_block(ds.annotations[int(pos)].task)]
         if not rows:
             raise SystemExit("no window of a task that names a block")
         if len(rows) > limit:
@@ -97,7 +91,7 @@ def main() -> None:
             for i, it in zip(rows[start: start + args.batch_size], items):
                 t = int(ds.index[i][1])
                 scene = ds.frames.get("scene_obs", t, t + 1)[0]
-                blocks.append(block_poses(scene)[_named_block(it["task"])][:2])
+                blocks.append(block_poses(scene)[named_block(it["task"])][:2])
                 tcps.append(ds.frames.get("robot_obs", t, t + 1)[0, :3])
         return np.concatenate(conds), np.stack(blocks), np.stack(tcps)
 

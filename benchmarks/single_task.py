@@ -59,7 +59,7 @@ def main() -> None:
     from robobert.sim.experts import ScriptedExpert
     from robobert.sim.recorder import prepare_state, run_expert_tasks
     from robobert.sim.scenes import BLOCKS
-    from robobert.sim.tasks import check_task, standard_sentence
+    from robobert.sim.tasks import check_task, named_block, standard_sentence
 
     class TrialEnv(PlayTableEvalEnv):
         """The evaluation env whose scene is set up by the recorder's state sampler, not a chain;
@@ -102,7 +102,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     total = 0
     for k, task in enumerate(tasks):
-        named = [i for i, b in enumerate(BLOCKS) if b in task]
+        named = named_block(task)
         wins, steps, misses, t0 = 0, [], [], time.perf_counter()
         for trial in range(args.trials):
             rng = np.random.default_rng([args.seed, k, trial])
@@ -116,7 +116,7 @@ def main() -> None:
             if result.success:
                 steps.append(result.steps)
             elif named:
-                misses.append(block_approach(env.trace, named[0]))
+                misses.append(block_approach(env.trace, BLOCKS.index(named)))
         total += wins
         mean_steps = f"{np.mean(steps):.0f}" if steps else "-"
         if misses:

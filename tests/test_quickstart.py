@@ -147,4 +147,3 @@ def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
     y = np.stack([x @ rng.standard_normal(20), rng.standard_normal(600)], axis=1)  # linear / pure noise
     r2, alpha = mod.ridge_r2(x[:400], y[:400], x[400:], y[400:])
     assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
-    assert mod._named_block("rotate_pink_block_left") == "pink_block" and mod._named_block("open_drawer") is None

@@ -59,3 +59,10 @@ def test_parse_and_preconditions():
     held = dict(state, red_block="grasped", grasped=1, blue_block="table")
     assert not task_precondition("place_in_slider", dict(held, blue_block="slider_right"))
     assert task_precondition("stack_block", held) and not task_precondition("open_drawer", held)
+
+
+def test_named_block():
+    from robobert.sim.tasks import named_block
+
+    assert named_block("rotate_pink_block_left") == "pink_block" and named_block("open_drawer") is None
+    assert named_block("lift_red_block_slider") == "red_block" and named_block("stack_block") is None

@@ -56,6 +56,12 @@ def parse_tasks(text: str) -> list[str]:
     return [check_task(n) for n in names]
 
 
+def named_block(task: str) -> str | None:
+    """The block a task names (``"lift_red_block_table"`` -> ``"red_block"``), None for a task that
+    names none (fixtures, ``stack_block``, ``unstack_block``)."""
+    return next((f"{c}_block" for c in COLOURS if f"{c}_block" in task), None)
+
+
 def task_category(name: str) -> str:
     check_task(name, supported_only=False)
     for prefix, category in _CATEGORY_PREFIX:
