@@ -63,9 +63,8 @@ def bench_preset(name: str, runs: int) -> dict[str, float]:
     emb, mask = policy.encode_instructions([SENTENCE])
     with torch.no_grad():
         queries, qmask = policy.connector(emb, mask)
-    # a language-conditioned (FiLM) encoder needs the instruction vector; None for the ViT / plain CNN
-    film = policy.film_vector(queries, qmask) if policy.language_conditioned_vision else None
-    frame_film = {} if film is None else {"film": film.repeat_interleave(to, dim=0)}
+    film = policy.vision_film(queries, qmask)  # the instruction vector of a FiLM encoder, else None
+    frame_film = None if film is None else film.repeat_interleave(to, dim=0)
     tokens = policy.encode_images(window, film)
     cond = policy.condition(tokens, emb, mask)
     shape = (1, cfg.horizon, cfg.action_dim)
@@ -82,7 +81,7 @@ def bench_preset(name: str, runs: int) -> dict[str, float]:
         enc.clear_cache()
         e, m = policy.encode_instructions([SENTENCE])
         pix = {c: policy.preprocess(w.reshape(-1, *w.shape[2:]), cfg.vision.size_for(c)) for c, w in window.items()}
-        toks = {c: policy.vision(p, **frame_film).reshape(1, to, -1, policy.vision.dim) for c, p in pix.items()}
+        toks = {c: policy.vision(p, frame_film).reshape(1, to, -1, policy.vision.dim) for c, p in pix.items()}
         cnd = policy.condition(toks, e, m)
         policy.diffusion.sample(lambda x, t: policy.head(x, t, cnd), shape, cnd.device, None)
 

@@ -99,13 +99,12 @@ class RoboBERTPolicy(nn.Module):
 
     def _run_vision(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
         """The vision encoder; on CPU without gradients optionally with bfloat16 weight copies."""
-        kwargs = {} if film is None else {"film": film}
         if use_cpu_bf16(self.config.vision.cpu_inference_bf16, pixels.device):
             if self._vision_bf16 is None:
                 self._vision_bf16 = Bfloat16Shadow(self.vision)
-            kwargs = {k: v.to(torch.bfloat16) for k, v in kwargs.items()}
-            return self._vision_bf16(pixels.to(torch.bfloat16), **kwargs).float()
-        return self.vision(pixels, **kwargs)
+            film16 = None if film is None else film.to(torch.bfloat16)
+            return self._vision_bf16(pixels.to(torch.bfloat16), film16).float()
+        return self.vision(pixels, film)
 
     @property
     def language_conditioned_vision(self) -> bool:
@@ -119,17 +118,18 @@ class RoboBERTPolicy(nn.Module):
         w = query_mask.to(queries.dtype)[..., None]
         return (queries * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
 
+    def vision_film(self, queries: torch.Tensor, query_mask: torch.Tensor) -> torch.Tensor | None:
+        """What :meth:`encode_images` takes as ``film``: :meth:`film_vector` ``(B, d)`` for a
+        language-conditioned vision encoder, None otherwise."""
+        return self.film_vector(queries, query_mask) if self.language_conditioned_vision else None
+
     def encode_images(self, images: Mapping[str, torch.Tensor], film: torch.Tensor | None = None
                       ) -> dict[str, torch.Tensor]:
         """``{cam: (B, To, H, W, 3)}`` validated frames -> ``{cam: (B, To, N_cam, D_vis)}`` tokens.
 
         Each camera is resized to its configured size; cameras whose pixels end up the same size share
-        one batched pass of the vision encoder. ``film`` ``(B, d)`` (:meth:`film_vector`) is required
-        exactly when the vision encoder is language-conditioned."""
-        if (film is None) == self.language_conditioned_vision:
-            raise ValueError("encode_images needs film=film_vector(queries, mask) for a language-conditioned "
-                             "vision encoder" if film is None else
-                             "encode_images got a film vector but the vision encoder is not language-conditioned")
+        one batched pass of the vision encoder. ``film`` ``(B, d)`` (:meth:`vision_film`) is required
+        exactly when the vision encoder is language-conditioned (the encoder refuses it otherwise)."""
         pixels: dict[str, torch.Tensor] = {}
         films: dict[str, torch.Tensor] = {}
         lead: dict[str, tuple[int, int]] = {}
@@ -164,8 +164,8 @@ class RoboBERTPolicy(nn.Module):
         """Validated frames ``{cam: (B, To, H, W, 3)}`` + BERT features -> the head's condition
         ``(B, To * (d_model + P))``: connector, vision (FiLM-conditioned when configured), fusion."""
         queries, query_mask = self.connector(lang_emb, lang_mask)
-        film = self.film_vector(queries, query_mask) if self.language_conditioned_vision else None
-        return self.fuse(self.encode_images(images, film), queries, query_mask, proprio)
+        return self.fuse(self.encode_images(images, self.vision_film(queries, query_mask)), queries, query_mask,
+                         proprio)
 
     def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
              proprio: torch.Tensor | None = None) -> torch.Tensor:
@@ -270,8 +270,8 @@ class RoboBERTPolicy(nn.Module):
 
     def _encode_frame(self, frame: Frame, session: Session) -> None:
         if frame.tokens is None:
-            film = self.film_vector(*session.queries) if self.language_conditioned_vision else None
-            frame.tokens = self.encode_images({c: x[None, None] for c, x in frame.images.items()}, film)
+            frame.tokens = self.encode_images({c: x[None, None] for c, x in frame.images.items()},
+                                              self.vision_film(*session.queries))
             session.encoded_frames += 1
 
     def _plan(self, session: Session) -> None:

@@ -99,7 +99,9 @@ class ClipPatchEncoder(nn.Module):
         mods = [self.core.embeddings, self.core.pre_layrnorm, *self.core.encoder.layers, self.core.post_layernorm]
         return [m for m in mods if not any(p.requires_grad for p in m.parameters())]
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def forward(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        if film is not None:
+            raise ValueError("this vision encoder is not language-conditioned: it takes no film vector")
         h, w = pixels.shape[-2:]
         if h < self.patch_size or w < self.patch_size:
             raise ValueError(f"image {h}x{w} is smaller than the ViT patch size {self.patch_size}")
@@ -175,8 +177,9 @@ class ConvPatchEncoder(nn.Module):
     def forward(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
         """``pixels (N, 3, H, W)``, ``film (N, film_dim)`` (required iff ``language_film``) -> tokens."""
         if (film is None) == self.conditioned:
-            raise ValueError("this conv encoder is FiLM-conditioned: pass film=(N, film_dim)" if self.conditioned
-                             else "this conv encoder takes no film vector (vision.language_film is off)")
+            raise ValueError("this conv encoder is FiLM-conditioned on the instruction: pass film=(N, film_dim)"
+                             if self.conditioned else "this vision encoder is not language-conditioned "
+                             "(vision.language_film is off): it takes no film vector")
         x = pixels
         for i, block in enumerate(self.blocks):
             x = block(x)
