@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import ssl
 import threading
 import time
 from typing import Any, Callable
@@ -47,13 +48,6 @@ class Chunk:
     inference_s: float
     round_trip_s: float
     chunk_index: int
-
-
-def ssl_errors() -> tuple[type[BaseException], ...]:
-    """Certificate and TLS failures: OSErrors too, but waiting will not fix them, so never retried."""
-    import ssl
-
-    return (ssl.SSLError,)
 
 
 def _as_frames(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -104,8 +98,6 @@ class PolicyClient:
         # entered as a context manager (closed by close()), as websockets >= 17.1 asks of connect()
         kwargs: dict[str, Any] = {}
         if self.url.startswith("wss://") and self.ca_file:  # a private CA or a self-signed server certificate
-            import ssl
-
             kwargs["ssl"] = ssl.create_default_context(cafile=self.ca_file)
         for attempt in range(1, self.connect_attempts + 1):
             try:
@@ -113,7 +105,8 @@ class PolicyClient:
                                    close_timeout=5, **kwargs).__enter__()
                 break
             except OSError as e:  # refused, unreachable, timed out (TimeoutError is an OSError)
-                if isinstance(e, ssl_errors()) or attempt == self.connect_attempts:
+                # TLS / certificate failures are OSErrors too, but waiting will not fix them
+                if isinstance(e, ssl.SSLError) or attempt == self.connect_attempts:
                     if attempt > 1:
                         e.add_note(f"{self.url}: gave up after {attempt} connection attempts")
                     raise
