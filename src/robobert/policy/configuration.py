@@ -97,8 +97,10 @@ class FusionConfig(Config):
     heads: int = 8
     ff_dim: int = 2048
     dropout: float = 0.1
+    keypoints: int = 0  # K soft-argmax image coordinates per camera beside the pooled vector (not in the paper)
 
     def validate(self) -> None:
+        require(self.keypoints >= 0, f"fusion.keypoints must be >= 0, got {self.keypoints}")
         require(self.layers >= 1 and self.heads >= 1, "fusion.layers and fusion.heads must be >= 1")
         require(self.d_model % self.heads == 0, f"fusion.d_model {self.d_model} not divisible by heads {self.heads}")
         require(0.0 <= self.dropout < 1.0, "fusion.dropout must be in [0, 1)")
@@ -188,8 +190,10 @@ class PolicyConfig(Config):
 
     @property
     def cond_dim(self) -> int:
-        """Width of the UNet's global condition: To fused frames (+ To proprio vectors)."""
-        return self.n_obs_steps * (self.fusion.d_model + self.proprio_dim)
+        """Width of the UNet's global condition: To fused frames (pooled vector + keypoint coordinates of every
+        camera) + To proprio vectors."""
+        return self.n_obs_steps * (self.fusion.d_model + 2 * self.fusion.keypoints * len(self.cameras)
+                                   + self.proprio_dim)
 
 
 def _paper() -> PolicyConfig:
@@ -213,7 +217,7 @@ def _tiny() -> PolicyConfig:
         vision=VisionConfig(backbone="conv", pretrained=False, image_size=None,
                             camera_sizes={"rgb_static": 96}, conv_channels=(16, 32, 64, 128), conv_dim=128,
                             language_film=True),
-        fusion=FusionConfig(d_model=128, layers=2, heads=4, ff_dim=256, dropout=0.0),
+        fusion=FusionConfig(d_model=128, layers=2, heads=4, ff_dim=256, dropout=0.0, keypoints=16),
         unet=UnetConfig(down_dims=(64, 128, 256), kernel_size=5, n_groups=8, step_embed_dim=64),
         diffusion=DiffusionConfig(scheduler="ddim", train_timesteps=100, inference_steps=10, prediction="sample"),
     )

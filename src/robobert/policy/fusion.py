@@ -4,7 +4,9 @@ For every observation frame separately, the language queries ``(B, Lq, d)`` self
 cross-attend to the image tokens of all cameras of that frame (each camera's tokens tagged with a
 learned camera embedding, the frame with a learned frame embedding). The decoded queries are
 max-pooled over the valid language positions into one vector per frame, and the To frame vectors are
-concatenated: ``(B, To * d)``, the condition of the action head.
+concatenated: ``(B, To * d)``, the condition of the action head. With ``fusion.keypoints`` K > 0 (not in
+the paper) each frame's vector is followed by K soft-argmax image coordinates per camera
+(:mod:`robobert.policy.keypoints`): ``(B, To * (d + n_cam * 2K))``.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ from einops import rearrange, repeat
 from torch import nn
 
 from robobert.policy.configuration import FusionConfig
+from robobert.policy.keypoints import SpatialKeypoints
 
 
 class FusionDecoder(nn.Module):
-    """``queries (B, Lq, d), query_mask (B, Lq) bool, tokens {cam: (B, To, N_cam, D_vis)} -> (B, To, d)``.
+    """``queries (B, Lq, d), query_mask (B, Lq) bool, tokens {cam: (B, To, N_cam, D_vis)} -> (B, To, out_dim)``,
+    ``out_dim = d`` (``+ n_cam * 2K`` keypoint coordinates with ``fusion.keypoints`` K).
 
     ``query_mask`` False marks padding: padded queries are excluded from the self-attention keys
     and from the max-pool, so adding padding leaves the output unchanged.
@@ -33,6 +37,8 @@ class FusionDecoder(nn.Module):
         layer = nn.TransformerDecoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, activation="gelu",
                                            batch_first=True, norm_first=True)
         self.decoder = nn.TransformerDecoder(layer, cfg.layers, norm=nn.LayerNorm(d))
+        self.keypoints = SpatialKeypoints(vision_dim, cfg.keypoints, self.cameras) if cfg.keypoints else None
+        self.out_dim = d + (self.keypoints.out_dim if self.keypoints is not None else 0)
 
     def memory(self, tokens: dict[str, torch.Tensor]) -> torch.Tensor:
         """Image tokens of all cameras -> ``(B, To, sum_cam N_cam, d)`` with camera and frame embeddings."""
@@ -51,4 +57,7 @@ class FusionDecoder(nn.Module):
         valid = repeat(query_mask, "b l -> (b t) l", t=to)
         out = self.decoder(q, mem, tgt_key_padding_mask=~valid)
         out = out.masked_fill(~valid[..., None], float("-inf")).amax(dim=1)
-        return rearrange(out, "(b t) d -> b t d", b=b, t=to)
+        out = rearrange(out, "(b t) d -> b t d", b=b, t=to)
+        if self.keypoints is not None:
+            out = torch.cat([out, self.keypoints(tokens).to(out.dtype)], dim=-1)
+        return out

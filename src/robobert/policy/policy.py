@@ -3,7 +3,8 @@
     instruction -> BERT (cached when frozen) -> perceiver connector -> queries (B, Lq, d)
     cameras (B, To, H, W, 3) -> shared vision encoder -> tokens {cam: (B, To, N, D_vis)}
         (with ``vision.language_film`` the conv encoder is FiLM-conditioned on the queries' masked mean)
-    fusion decoder + masked max-pool -> (B, To, d) [++ proprio (B, To, P)] -> condition (B, To*(d+P))
+    fusion decoder + masked max-pool -> (B, To, d) [++ keypoints (B, To, n_cam*2K)] [++ proprio (B, To, P)]
+        -> condition (B, cond_dim)
     ConditionalUnet1D + DDPM/DDIM -> normalised chunk (B, T, A) -> raw actions (B, T, A)
 
 At run time :meth:`act` keeps the last To frames' image tokens and a queue of planned actions
@@ -137,6 +138,9 @@ class RoboBERTPolicy(nn.Module):
             x = images[cam]
             lead[cam] = (x.shape[0], x.shape[1])
             pixels[cam] = self.preprocess(x.reshape(-1, *x.shape[2:]), self.config.vision.size_for(cam))
+            if self.config.fusion.keypoints and pixels[cam].shape[-2] != pixels[cam].shape[-1]:
+                raise ValueError(f"camera {cam!r} gives {tuple(x.shape[2:4])} images: fusion.keypoints needs square "
+                                 f"images (set vision.image_size or vision.camera_sizes)")
             if film is not None:
                 if film.shape[0] != x.shape[0]:
                     raise ValueError(f"film has {film.shape[0]} rows for a batch of {x.shape[0]}")
@@ -154,7 +158,7 @@ class RoboBERTPolicy(nn.Module):
 
     def condition(self, tokens: Mapping[str, torch.Tensor], lang_emb: torch.Tensor, lang_mask: torch.Tensor,
                   proprio: torch.Tensor | None = None) -> torch.Tensor:
-        """Global condition of the action head from encoded image tokens, ``(B, To * (d_model + P))``
+        """Global condition of the action head from encoded image tokens, ``(B, cond_dim)``
         (for a language-conditioned vision encoder use :meth:`observe`, which encodes the images too)."""
         queries, query_mask = self.connector(lang_emb, lang_mask)
         return self.fuse(tokens, queries, query_mask, proprio)
@@ -162,14 +166,15 @@ class RoboBERTPolicy(nn.Module):
     def observe(self, images: Mapping[str, torch.Tensor], lang_emb: torch.Tensor, lang_mask: torch.Tensor,
                 proprio: torch.Tensor | None = None) -> torch.Tensor:
         """Validated frames ``{cam: (B, To, H, W, 3)}`` + BERT features -> the head's condition
-        ``(B, To * (d_model + P))``: connector, vision (FiLM-conditioned when configured), fusion."""
+        ``(B, cond_dim)``: connector, vision (FiLM-conditioned when configured), fusion."""
         queries, query_mask = self.connector(lang_emb, lang_mask)
         return self.fuse(self.encode_images(images, self.vision_film(queries, query_mask)), queries, query_mask,
                          proprio)
 
     def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
              proprio: torch.Tensor | None = None) -> torch.Tensor:
-        """Fusion of connector queries ``(B, Lq, d)`` with image tokens -> condition ``(B, To * (d + P))``."""
+        """Fusion of connector queries ``(B, Lq, d)`` with image tokens -> condition ``(B, cond_dim)``
+        (``PolicyConfig.cond_dim``: To x (d + keypoint coordinates + P))."""
         fused = self.fusion(queries, query_mask, tokens)
         if self.config.proprio_dim:
             fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
