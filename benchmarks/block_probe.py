@@ -2,12 +2,17 @@
 
 For the windows of tasks that name a block (lift_red_block_table, push_blue_block_right, ...) the
 policy computes the condition its action head sees (``policy.observe``: vision, connector, fusion;
-``(To * d,)`` per window, with the task's standard sentence). A ridge regression from that vector
+``(cond_dim,)`` per window, with the task's standard sentence). A ridge regression from that vector
 to the named block's table position (x, y) at the window's last observed frame is fitted on
 training windows and scored on held-out episodes: R^2 near 1 means the position is there, linearly,
 and a policy that still misses the block fails in its action head; near 0 means the vision and
 fusion do not deliver it. The same probe for the gripper's position (robot_obs[:3]) is the
-reference of a quantity the policy certainly sees. R^2 depends on how much a coordinate varies, so
+reference of a quantity the policy certainly sees. In these windows the gripper is often on its way
+to the block or holding it, so its position alone predicts the block's to some degree: the third
+row fits the block's position from the true gripper position (no policy), the part a condition
+that only knew where the gripper is could explain. The last two rows score the same two fits on the
+held-out windows where the gripper is still more than ``--far`` (10 cm) from the block on the table
+plane: there the gripper's position says little, and a condition that still locates the block sees it. R^2 depends on how much a coordinate varies, so
 the table also gives each coordinate's held-out spread and the probe's error in centimetres. The
 ridge strength is chosen by 5-fold cross-validation on the training windows only.
 
@@ -62,6 +67,7 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--far", type=float, default=0.10, help="gripper-to-block distance (m) of the last rows")
     args = p.parse_args()
 
     import torch
@@ -99,6 +105,12 @@ def main() -> None:
     xva, bva, tva = features(val, max(args.max_windows // 3, 1))
     block_r2, block_alpha = ridge_r2(xtr, btr, xva, bva, seed=args.seed)
     tcp_r2, tcp_alpha = ridge_r2(xtr, ttr, xva, tva, seed=args.seed)
+    from_tcp_r2, from_tcp_alpha = ridge_r2(ttr, btr, tva, bva, seed=args.seed)
+    far = np.linalg.norm(tva[:, :2] - bva, axis=1) > args.far
+    if far.sum() < 10:
+        raise SystemExit(f"only {int(far.sum())} held-out windows with the gripper more than {args.far} m away")
+    far_r2, _ = ridge_r2(xtr, btr, xva[far], bva[far], seed=args.seed)
+    far_tcp_r2, _ = ridge_r2(ttr, btr, tva[far], bva[far], seed=args.seed)
 
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
     print(f"run: {args.run}, {len(xtr)} training / {len(xva)} held-out windows of block tasks, "
@@ -106,7 +118,13 @@ def main() -> None:
     print("| probed quantity | R^2 x | R^2 y | spread x / y (held-out std) | probe error x / y (RMSE) | ridge alpha |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, r2, target, alpha in (("named block, table position", block_r2, bva, block_alpha),
-                                    ("gripper (tcp) position", tcp_r2, tva[:, :2], tcp_alpha)):
+                                    ("gripper (tcp) position", tcp_r2, tva[:, :2], tcp_alpha),
+                                    ("named block, from the true gripper position alone", from_tcp_r2, bva,
+                                     from_tcp_alpha),
+                                    (f"named block, gripper > {100 * args.far:.0f} cm away ({int(far.sum())} "
+                                     f"windows)", far_r2, bva[far], block_alpha),
+                                    (f"named block, gripper > {100 * args.far:.0f} cm away, from the gripper "
+                                     f"position alone", far_tcp_r2, bva[far], from_tcp_alpha)):
         std = target.std(0)
         rmse = np.sqrt(np.clip(1.0 - r2[:2], 0.0, None)) * std  # R^2 = 1 - MSE / variance
         print(f"| {name} | {r2[0]:.2f} | {r2[1]:.2f} | {100 * std[0]:.1f} / {100 * std[1]:.1f} cm | "
