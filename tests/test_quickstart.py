@@ -81,6 +81,10 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     probe = subprocess.run([sys.executable, str(BENCHMARKS / "block_probe.py"), str(out), "--threads", "1"],
                            capture_output=True, text=True, timeout=300)
     assert probe.returncode != 0 and "no window of a task that names a block" in probe.stderr, probe.stderr[-2000:]
+    overlay = subprocess.run([sys.executable, str(BENCHMARKS / "keypoint_overlay.py"), str(out), "--threads", "1",
+                              "--out", str(tmp_path / "kp.png")], capture_output=True, text=True, timeout=300)
+    assert overlay.returncode != 0 and "no held-out window of a task that names a block" in overlay.stderr, \
+        overlay.stderr[-2000:]
     # 6 steps cannot lift a block: the failed trial is traced relative to the red block
     lift = next(line for line in run.stdout.splitlines() if line.startswith("| lift_red_block_table |")).split("|")
     assert lift[2].strip() == "0" and lift[5].strip().endswith(" cm") and lift[6].strip().endswith("/ 1"), run.stdout
