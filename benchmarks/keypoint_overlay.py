@@ -42,7 +42,7 @@ def main() -> None:
     from robobert.sim.scenes import BLOCKS
     from robobert.sim.tasks import named_block
 
-    cfg, _, val, policy = load_run(args.run, "standard", args.threads)
+    _, _, val, policy = load_run(args.run, "standard", args.threads)
     if policy.fusion.keypoints is None:
         raise SystemExit(f"{args.run}: the policy has no spatial keypoints (fusion.keypoints = 0)")
     rows = [i for i, (pos, _) in enumerate(val.index) if named_block(val.annotations[int(pos)].task)]
@@ -66,8 +66,8 @@ def main() -> None:
             points = policy.fusion.keypoints(tokens)[:, -1].reshape(len(order), len(cams), k, 2).numpy()
         frames = {}
         for j, cam in enumerate(cams):
-            side = policy.preprocess(item["images"][cam][-1:], policy.config.vision.size_for(cam)).shape[-1]
             frames[cam] = item["images"][cam][-1].numpy()
+            side = policy.config.vision.size_for(cam) or frames[cam].shape[1]  # the policy's (square) input width
             shifts[cam].append(float(np.linalg.norm(points[1:, j] - points[:1, j], axis=-1).mean() * side / 2))
         drawn.append((item["task"], order, frames, points))
 
