@@ -12,7 +12,7 @@ import pytest
 
 from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summarize
 from robobert.config import ConfigError
-from robobert.quickstart import PHASES, QuickstartConfig, plan, run_quickstart, train_policy
+from robobert.quickstart import PHASES, QuickstartConfig, estimate_seconds, plan, run_quickstart, train_policy
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -31,6 +31,14 @@ def test_plan_scales_with_budget():
         plan(0)
     with pytest.raises(ConfigError, match="unseen"):
         QuickstartConfig(train_scenes=["A", "D"], eval_scene="D")
+
+
+def test_default_plan_is_the_measured_one():
+    """The README's figures are of the default budget's plan; recalibrating the rates must not change it,
+    and the estimate must stay under the 45 minutes the default is allowed."""
+    cfg = plan(40)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2957, 1479, 68)
+    assert 40 * 60 <= sum(estimate_seconds(cfg).values()) < 45 * 60
 
 
 @pytest.mark.slow

@@ -34,14 +34,21 @@ PHASES = ("collect", "convert", "train", "evaluate", "report")
 QUICKSTART_CONFIG = "quickstart_config.json"
 PHASES_FILE = "phases.json"
 
-# Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running), used
-# only to turn a time budget into work sizes and to estimate the time left.
-SECONDS_PER_TASK_DEMO = 0.75    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
-SECONDS_PER_CONVERTED_FRAME = 0.0015  # one frame into the store (cameras 96 + 84)
+# Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running) from the
+# phase times of the default quickstart (README): they turn a time budget into work sizes and estimate
+# the time left.
+SECONDS_PER_TASK_DEMO = 0.65    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
+SECONDS_PER_CONVERTED_FRAME = 0.0013  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
-SECONDS_PER_TRAIN_STEP = 0.33   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations on
-SECONDS_PER_CHAIN = 14.0        # one evaluation chain, per worker: ~6.3 s measured for a chain that ends at
-                                # its first subtask (360 steps); the rest is room for chains that go on
+SECONDS_PER_TRAIN_STEP = 0.42   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
+                                # on, checkpoints and validation included (FiLM + keypoints: 4436 in 1861 s)
+SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
+                                # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
+# Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
+# about 1.07 of the budget (the default of 40 minutes finishes in about 42).
+SHARE_COLLECT = 0.14
+SHARE_TRAIN = 0.7764
+SHARE_EVALUATE = 0.114
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -97,7 +104,8 @@ class QuickstartConfig(Config):
 
 
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
-    """Turn a time budget into work sizes: about 16% collecting, 3% converting, 61% training, 20% evaluating.
+    """Turn a time budget into work sizes: ``SHARE_COLLECT`` of it collecting, ``SHARE_TRAIN`` training and
+    ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%).
 
     The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
     """
@@ -109,10 +117,10 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
         n_tasks = len(parse_tasks(overrides.get("tasks") or "all"))
     n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
     chain = overrides.get("chain", 1)
-    demos = seconds * 0.16 * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
+    demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    steps = max(20, int(seconds * 0.61 / SECONDS_PER_TRAIN_STEP))
-    chains = max(1, int(seconds * 0.20 * workers / SECONDS_PER_CHAIN))
+    steps = max(20, int(seconds * SHARE_TRAIN / SECONDS_PER_TRAIN_STEP))
+    chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
                   steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
                   chains=chains, workers=workers)
