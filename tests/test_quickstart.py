@@ -96,6 +96,19 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     # 6 steps cannot lift a block: the failed trial is traced relative to the red block
     lift = next(line for line in run.stdout.splitlines() if line.startswith("| lift_red_block_table |")).split("|")
     assert lift[2].strip() == "0" and lift[5].strip().endswith(" cm") and lift[6].strip().endswith("/ 1"), run.stdout
+    # more steps: one continuation cycle, trained and evaluated; a second call only reads it back
+    curve = [sys.executable, str(BENCHMARKS / "steps_curve.py"), str(out), "--cycles", "1", "--steps", "2",
+             "--chains", "1", "--workers", "1", "--threads", "1", "--no-progress"]
+    first = subprocess.run(curve, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    rows = [line for line in first.stdout.splitlines() if line.startswith(("| quickstart |", "| cycle 1 |"))]
+    assert [r.split("|")[2].strip() for r in rows] == ["10", "12"], first.stdout
+    done_file = out / "steps_curve" / "cycle_1" / "train" / "stage2" / "DONE.json"
+    assert json.loads(done_file.read_text())["steps"] == 2 and (out / "steps_curve" / "steps_curve.png").is_file()
+    mtime = done_file.stat().st_mtime_ns
+    again_curve = subprocess.run(curve, capture_output=True, text=True, timeout=300)
+    assert again_curve.returncode == 0 and "| cycle 1 | 12 |" in again_curve.stdout, again_curve.stderr[-2000:]
+    assert done_file.stat().st_mtime_ns == mtime, "a finished cycle is not trained again"
     phases_before = json.loads((out / "phases.json").read_text())
     manifest_mtime = (out / "store" / "manifest.json").stat().st_mtime_ns
 
