@@ -44,7 +44,8 @@ def point(name: str, total_steps: int, done: Path, results: Path) -> dict:
     summary = json.loads(results.read_text())["summary"]
     return {"name": name, "steps": total_steps, "val_action_mse": info.get("validation", {}).get("val/action_mse"),
             "avg_len": summary["avg_len"], "first_subtask": summary["success_rates"][0],
-            "chains": summary["num_chains"], "samples_per_s": info.get("samples_per_s")}
+            "chains": summary["num_chains"], "samples_per_s": info.get("samples_per_s"),
+            "per_task": summary.get("per_task", {}), "results": results}
 
 
 def cycle_config(base, folder: Path, init_from: Path, steps: int):
@@ -82,6 +83,57 @@ def table(rows: list[dict], steps_per_cycle: int, batch_size: int) -> str:
         lines.append(f"| {r['name']} | {r['steps']} | {mse} | {r['chains']} | {r['first_subtask']:.1%} | "
                      f"{r['avg_len']:.2f} | {step_s} |")
     return "\n".join(lines) + f"\n\nEach cycle: {steps_per_cycle} stage-2 steps from the row above's policy.\n"
+
+
+def length_cap(chains: list, never: set[str]) -> float:
+    """Average length a policy would reach on ``chains`` (task sequences) if every task in ``never``
+    failed and every other succeeded: each chain ends at its first task from ``never``."""
+    total = 0
+    for tasks in chains:
+        total += next((i for i, t in enumerate(tasks) if t in never), len(tasks))
+    return total / max(1, len(chains))
+
+
+def rarely_solved(rows: list[dict], rate: float = 0.1, min_attempts: int = 5) -> dict[str, tuple[int, int]]:
+    """Tasks that all the curve's policies together solved in fewer than ``rate`` of at least
+    ``min_attempts`` attempts: task -> (successes, attempts)."""
+    out = {}
+    for t in sorted({t for r in rows for t in r["per_task"]}):
+        won = sum(r["per_task"].get(t, {}).get("successes", 0) for r in rows)
+        tried = sum(r["per_task"].get(t, {}).get("attempts", 0) for r in rows)
+        if tried >= min_attempts and won < rate * tried:
+            out[t] = (won, tried)
+    return out
+
+
+def cap_line(rows: list[dict], evaluated: list) -> str:
+    """What the rarely solved tasks cost on their own: the bound on the protocol's 1000 play-table chains
+    and on the chains evaluated here."""
+    from robobert.evaluate.envs import playtable_protocol
+    from robobert.evaluate.sequences import NUM_CHAINS, first_chains
+
+    rare = rarely_solved(rows)
+    if not rare:
+        return "No task was solved in fewer than 1 in 10 of at least 5 attempts.\n"
+    protocol = [c.tasks for c in first_chains(NUM_CHAINS, NUM_CHAINS, playtable_protocol())]
+    listed = ", ".join(f"{t} {w}/{n}" for t, (w, n) in rare.items())
+    return (f"Solved in fewer than 1 in 10 of at least 5 attempts, over all these policies: {listed}. If they "
+            f"always failed and every other task always succeeded, the average length would be "
+            f"{length_cap(protocol, set(rare)):.2f} over the protocol's {NUM_CHAINS} chains "
+            f"({length_cap(evaluated, set(rare)):.2f} over the {len(evaluated)} evaluated here).\n")
+
+
+def task_table(rows: list[dict]) -> str:
+    """Successes / attempts of every task (anywhere in a chain) for each policy of the curve, and over all."""
+    tasks = sorted({t for r in rows for t in r["per_task"]})
+    lines = ["| task | " + " | ".join(r["name"] for r in rows) + " | all |",
+             "|---|" + "---:|" * (len(rows) + 1)]
+    for t in tasks:
+        cells = [r["per_task"].get(t, {"successes": 0, "attempts": 0}) for r in rows]
+        won, tried = sum(c["successes"] for c in cells), sum(c["attempts"] for c in cells)
+        lines.append(f"| {t} | " + " | ".join(f"{c['successes']}/{c['attempts']}" for c in cells)
+                     + f" | {won}/{tried} |")
+    return "\n".join(lines) + "\n\n"
 
 
 def plot(rows: list[dict], path: Path, batch_size: int) -> None:
@@ -151,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     if not rows:
         raise SystemExit(f"{out}: nothing finished to report yet")
     out.mkdir(parents=True, exist_ok=True)
-    text = table(rows, args.steps, qcfg.batch_size)
+    evaluated = [c["tasks"] for c in json.loads(rows[-1]["results"].read_text())["chains"]]
+    text = table(rows, args.steps, qcfg.batch_size) + "\n" + task_table(rows) + cap_line(rows, evaluated)
     (out / "steps_curve.md").write_text(text)
     plot(rows, out / "steps_curve.png", qcfg.batch_size)
     print(machine())

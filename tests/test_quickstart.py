@@ -172,3 +172,21 @@ def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
     y = np.stack([x @ rng.standard_normal(20), rng.standard_normal(600)], axis=1)  # linear / pure noise
     r2, alpha = mod.ridge_r2(x[:400], y[:400], x[400:], y[400:])
     assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
+
+
+def test_steps_curve_length_cap_and_rarely_solved_tasks():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("steps_curve", BENCHMARKS / "steps_curve.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    chains = [("a", "b", "c", "d", "e"), ("b", "a", "c", "d", "e"), ("c", "d", "e", "a", "b")]
+    assert mod.length_cap(chains, set()) == 5.0
+    assert mod.length_cap(chains, {"a"}) == pytest.approx((0 + 1 + 3) / 3)
+    assert mod.length_cap(chains, {"a", "b"}) == pytest.approx(3 / 3)
+    rows = [{"per_task": {"a": {"successes": 0, "attempts": 4}, "b": {"successes": 1, "attempts": 9},
+                          "c": {"successes": 0, "attempts": 2}}},
+            {"per_task": {"a": {"successes": 1, "attempts": 4}, "b": {"successes": 1, "attempts": 3}}}]
+    # a: 1 of 8 (not rare), b: 2 of 12 (not rare at 10%), c: too few attempts to judge
+    assert mod.rarely_solved(rows) == {}
+    assert mod.rarely_solved(rows, rate=0.2) == {"a": (1, 8), "b": (2, 12)}
