@@ -94,16 +94,22 @@ def length_cap(chains: list, never: set[str]) -> float:
     return total / max(1, len(chains))
 
 
-def rarely_solved(rows: list[dict], rate: float = 0.1, min_attempts: int = 5) -> dict[str, tuple[int, int]]:
+RARE_RATE, RARE_MIN_ATTEMPTS = 0.1, 5  # "rarely solved": under 1 in 10 of at least 5 attempts
+
+
+def task_totals(rows: list[dict]) -> dict[str, tuple[int, int]]:
+    """Every attempted task -> (successes, attempts) summed over all the curve's policies, sorted by name."""
+    tasks = sorted({t for r in rows for t in r["per_task"]})
+    return {t: (sum(r["per_task"].get(t, {}).get("successes", 0) for r in rows),
+                sum(r["per_task"].get(t, {}).get("attempts", 0) for r in rows)) for t in tasks}
+
+
+def rarely_solved(rows: list[dict], rate: float = RARE_RATE, min_attempts: int = RARE_MIN_ATTEMPTS
+                  ) -> dict[str, tuple[int, int]]:
     """Tasks that all the curve's policies together solved in fewer than ``rate`` of at least
     ``min_attempts`` attempts: task -> (successes, attempts)."""
-    out = {}
-    for t in sorted({t for r in rows for t in r["per_task"]}):
-        won = sum(r["per_task"].get(t, {}).get("successes", 0) for r in rows)
-        tried = sum(r["per_task"].get(t, {}).get("attempts", 0) for r in rows)
-        if tried >= min_attempts and won < rate * tried:
-            out[t] = (won, tried)
-    return out
+    return {t: (won, tried) for t, (won, tried) in task_totals(rows).items()
+            if tried >= min_attempts and won < rate * tried}
 
 
 def cap_line(rows: list[dict], evaluated: list) -> str:
@@ -113,11 +119,12 @@ def cap_line(rows: list[dict], evaluated: list) -> str:
     from robobert.evaluate.sequences import NUM_CHAINS, first_chains
 
     rare = rarely_solved(rows)
+    rule = f"in fewer than {RARE_RATE:.0%} of at least {RARE_MIN_ATTEMPTS} attempts"
     if not rare:
-        return "No task was solved in fewer than 1 in 10 of at least 5 attempts.\n"
+        return f"No task was solved {rule}.\n"
     protocol = [c.tasks for c in first_chains(NUM_CHAINS, NUM_CHAINS, playtable_protocol())]
     listed = ", ".join(f"{t} {w}/{n}" for t, (w, n) in rare.items())
-    return (f"Solved in fewer than 1 in 10 of at least 5 attempts, over all these policies: {listed}. If they "
+    return (f"Solved {rule}, over all these policies: {listed}. If they "
             f"always failed and every other task always succeeded, the average length would be "
             f"{length_cap(protocol, set(rare)):.2f} over the protocol's {NUM_CHAINS} chains "
             f"({length_cap(evaluated, set(rare)):.2f} over the {len(evaluated)} evaluated here).\n")
@@ -125,12 +132,10 @@ def cap_line(rows: list[dict], evaluated: list) -> str:
 
 def task_table(rows: list[dict]) -> str:
     """Successes / attempts of every task (anywhere in a chain) for each policy of the curve, and over all."""
-    tasks = sorted({t for r in rows for t in r["per_task"]})
     lines = ["| task | " + " | ".join(r["name"] for r in rows) + " | all |",
              "|---|" + "---:|" * (len(rows) + 1)]
-    for t in tasks:
+    for t, (won, tried) in task_totals(rows).items():
         cells = [r["per_task"].get(t, {"successes": 0, "attempts": 0}) for r in rows]
-        won, tried = sum(c["successes"] for c in cells), sum(c["attempts"] for c in cells)
         lines.append(f"| {t} | " + " | ".join(f"{c['successes']}/{c['attempts']}" for c in cells)
                      + f" | {won}/{tried} |")
     return "\n".join(lines) + "\n\n"
