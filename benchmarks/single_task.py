@@ -10,6 +10,9 @@ Trials are seeded, so two checkpoints meet the same states. Prints one row per t
 For a task that names a block (lift_red_block_table, push_blue_block_right, ...) the failed trials
 are also traced: how close the gripper came to that block (median over failures), in how many it
 closed the gripper within 3 cm of it, and in how many it came nearer to another block than to it.
+Every failed trial is also traced to where the gripper first went down (below ``DESCENT_Z``): the
+fixture or block nearest to that point in the table plane (``first_descent``), which tells a policy
+that goes to the wrong thing (e.g. to where another scene has the button) from one that misses.
 
     python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
 """
@@ -35,6 +38,31 @@ def block_approach(trace: list, target: int, grasp_radius: float = 0.03) -> tupl
             bool(others.min() < dists[:, target].min()))
 
 
+DESCENT_Z = 0.08  # m above the table: the neutral pose holds the gripper at 0.25, fixtures and blocks reach 0.06
+
+
+def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: tuple[str, ...]) -> str:
+    """Name of the fixture or block nearest (in x, y) to where the trace first goes below DESCENT_Z;
+    ``places`` are the fixtures' table positions, ``blocks`` name the trace's blocks in order;
+    "none" when the gripper never goes down."""
+    import numpy as np
+
+    for tcp, _, block_pos in trace:
+        if tcp[2] < DESCENT_Z:
+            names = list(places) + list(blocks)
+            xy = np.array([places[n] for n in places] + [b[:2] for b in block_pos], dtype=float)
+            return names[int(np.argmin(np.linalg.norm(xy - tcp[:2], axis=1)))]
+    return "none"
+
+
+def scene_places(scene) -> dict[str, tuple[float, float]]:
+    """Table positions of a SceneSpec's fixtures the gripper acts on (the shelf by its centre)."""
+    from robobert.sim.scenes import SLIDER_Y
+
+    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": scene.drawer_xy,
+            "slider": (scene.slider_x, SLIDER_Y)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", help="policy folder (config.json + model.safetensors), or 'expert' for the "
@@ -58,7 +86,7 @@ def main() -> None:
     from robobert.evaluate.rollout import run_subtask
     from robobert.sim.experts import ScriptedExpert
     from robobert.sim.recorder import prepare_state, run_expert_tasks
-    from robobert.sim.scenes import BLOCKS
+    from robobert.sim.scenes import BLOCKS, get_scene
     from robobert.sim.tasks import check_task, named_block, standard_sentence
 
     class TrialEnv(PlayTableEvalEnv):
@@ -98,12 +126,14 @@ def main() -> None:
     print(f"checkpoint: {args.checkpoint}, scene {args.scene}, {args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")
     print("| task | successes | trials | mean steps of a success | failures: closest approach to the block "
-          "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | wall time |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+          "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | "
+          "failures: first went down at | wall time |")
+    print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
+    places = scene_places(get_scene(args.scene))
     total = 0
     for k, task in enumerate(tasks):
         named = named_block(task)
-        wins, steps, misses, t0 = 0, [], [], time.perf_counter()
+        wins, steps, misses, descents, t0 = 0, [], [], [], time.perf_counter()
         for trial in range(args.trials):
             rng = np.random.default_rng([args.seed, k, trial])
             torch.manual_seed(args.seed * 100_003 + trial)
@@ -115,8 +145,10 @@ def main() -> None:
             wins += result.success
             if result.success:
                 steps.append(result.steps)
-            elif named:
-                misses.append(block_approach(env.trace, BLOCKS.index(named)))
+            else:
+                descents.append(first_descent(env.trace, places, BLOCKS))
+                if named:
+                    misses.append(block_approach(env.trace, BLOCKS.index(named)))
         total += wins
         mean_steps = f"{np.mean(steps):.0f}" if steps else "-"
         if misses:
@@ -125,7 +157,8 @@ def main() -> None:
             other = f"{sum(m[2] for m in misses)} / {len(misses)}"
         else:
             near = closed = other = "-"
-        print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | "
+        went = ", ".join(f"{n} {descents.count(n)}" for n in sorted(set(descents), key=descents.count, reverse=True))
+        print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | {went or '-'} | "
               f"{time.perf_counter() - t0:.0f} s |", flush=True)
     print(f"all tasks: {total} / {args.trials * len(tasks)}")
     env.close()

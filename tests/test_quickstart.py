@@ -65,6 +65,14 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     done = json.loads((out / "train" / "stage2" / "DONE.json").read_text())
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
+    # the mirror (not in the paper) is switched on by the quickstart's option and saved with the run
+    mirror_dir, _ = train_policy(cfg.replace(mirror=0.5, steps_stage1=2, steps_stage2=2), out / "store",
+                                 tmp_path / "mirror_run", tmp_path / "mirror_policy", progress=False)
+    saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
+    assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
+    limits = json.loads((mirror_dir / "stats.json").read_text())
+    for dim in (0, 3, 5):  # x, roll, yaw change sign in the mirror: the limits the policy learns cover both sides
+        assert limits["min"][dim] == pytest.approx(-limits["max"][dim]), (dim, limits)
     # the per-dimension error diagnostic reads the finished run
     script = BENCHMARKS / "action_error.py"
     diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
@@ -157,6 +165,17 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     assert near == pytest.approx(0.02) and not closed and other
     near, closed, other = mod.block_approach(trace, 1)
     assert near == pytest.approx(0.01) and closed and not other  # block 0 was never nearer than 1 cm
+    # where the gripper first goes down names the fixture or block it went for
+    places = {"button": (0.4, 0.3), "switch": (0.4, 0.5)}
+    high, low = mod.DESCENT_Z + 0.1, mod.DESCENT_Z - 0.01
+    path = [(np.array([0.0, 0.0, high]), 1.0, blocks), (np.array([0.38, 0.48, low]), 1.0, blocks),
+            (np.array([0.4, 0.3, low]), 1.0, blocks)]
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "switch"
+    path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
+    assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
+    from robobert.sim.scenes import get_scene
+    assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
 
 
 def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():

@@ -70,6 +70,8 @@ class QuickstartConfig(Config):
     steps_stage2: int = 1000
     batch_size: int = 32
     augment: bool = True
+    mirror: float = 0.0
+    """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
     chains: int = 20
     max_steps: int = 360
     workers: int = 2
@@ -89,6 +91,7 @@ class QuickstartConfig(Config):
         require(self.chain >= 0, "chain must be >= 0")
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
+        require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(self.workers >= 1, "workers must be >= 1")
@@ -240,7 +243,8 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     Returns ``policy_dir`` and the last stage's final validation metrics (e.g. ``val/action_mse``).
 
     ``recipe`` "two-stage" runs ``steps_stage1`` + ``steps_stage2``; "direct" one stage of their sum.
-    ``augment``: an AugmentConfig (default: the paper's, translation off).
+    ``augment``: an AugmentConfig (default: the paper's, translation off, plus the mirror when
+    ``cfg.mirror`` > 0).
     """
     from robobert.data import AugmentConfig, DataConfig
     from robobert.policy import make_preset
@@ -250,8 +254,9 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         result = train(load_run_config(run), resume=True, progress=progress)
     else:
         if augment is None:
-            augment = AugmentConfig() if cfg.augment else AugmentConfig(
-                salt_pepper=False, translate=False, color_jitter=False, mixup=False)
+            augment = AugmentConfig() if cfg.augment else AugmentConfig.none()
+            if cfg.mirror > 0:
+                augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         run_cfg = RunConfig(out=str(run), recipe=recipe, policy=make_preset("tiny"),
                             data=DataConfig(path=str(store), augment=augment))
 
@@ -327,6 +332,9 @@ def register(subparsers) -> None:
         p.add_argument(f"--{name}", type=typ, default=None, help="override the budget's plan")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
+    p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
+                   help="also train on left-right mirrored samples with probability PROB (default 0.5; not in "
+                        "the paper; the play table's layouts B and D are mirrors of A and C)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 

@@ -49,6 +49,15 @@ class AugmentConfig(Config):
     mixup_proprio: bool = True
     """Also mix ``proprio`` (it is part of the observation ``x`` of the paper's formula)."""
 
+    mirror: bool = False
+    """Not in the paper: show a training sample in a left-right mirror (``robobert.data.mirror``) with
+    probability ``mirror_prob``: images flipped, sideways action components negated, "left" and
+    "right" swapped in the task. Valid only for cameras symmetric about the robot's plane (the play
+    table's); the datasets refuse it with ``DataConfig.use_proprio`` (joint angles have no simple mirror)."""
+    mirror_prob: float = 0.5
+    mirror_action_signs: tuple[float, ...] = (-1.0, 1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
+    """Sign of each relative-action dimension in the mirror (CALVIN's dx, dy, dz, droll, dpitch, dyaw, gripper)."""
+
     def validate(self) -> None:
         require(0.0 < self.salt_pepper_snr <= 1.0, f"salt_pepper_snr must be in (0, 1], got {self.salt_pepper_snr}")
         require(0.0 <= self.salt_pepper_prob <= 1.0, f"salt_pepper_prob must be in [0, 1], got {self.salt_pepper_prob}")
@@ -59,11 +68,14 @@ class AugmentConfig(Config):
                 f"jitter_saturation must be in [0, 1), got {self.jitter_saturation}")
         require(0.0 <= self.jitter_value < 1.0, f"jitter_value must be in [0, 1), got {self.jitter_value}")
         require(self.mixup_alpha > 0.0, f"mixup_alpha must be > 0, got {self.mixup_alpha}")
+        require(0.0 <= self.mirror_prob <= 1.0, f"mirror_prob must be in [0, 1], got {self.mirror_prob}")
+        require(all(s in (-1.0, 1.0) for s in self.mirror_action_signs),
+                f"mirror_action_signs must be +-1 each, got {self.mirror_action_signs}")
 
     @classmethod
     def none(cls) -> "AugmentConfig":
         """Every augmentation switched off (images are still converted to float in [0, 1])."""
-        return cls(salt_pepper=False, translate=False, color_jitter=False, mixup=False)
+        return cls(salt_pepper=False, translate=False, color_jitter=False, mixup=False, mirror=False)
 
 
 @dataclasses.dataclass

@@ -106,7 +106,9 @@ def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude
                   window_end=cfg.window_end, use_proprio=cfg.use_proprio)
     if cfg.use_proprio and "robot_obs" not in store.keys:
         raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")
-    train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common)
+    mirror = dict(mirror_prob=cfg.augment.mirror_prob if cfg.augment.mirror else 0.0,
+                  mirror_signs=cfg.augment.mirror_action_signs)
+    train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common, **mirror)
     if len(train) == 0:
         raise DataError(f"{store.path}: no training window fits n_obs_steps={cfg.n_obs_steps}, "
                         f"horizon={cfg.horizon}, window_end='{cfg.window_end}'")

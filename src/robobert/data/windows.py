@@ -19,6 +19,8 @@ from torch.utils.data import Dataset
 
 from robobert.data.config import WindowEnd
 from robobert.data.language import LanguagePool
+from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task_map,
+                                  mirrored_stats)
 from robobert.data.store import StoredAnnotation
 
 
@@ -74,14 +76,24 @@ class WindowDataset(Dataset):
     float32`` (when ``use_proprio``), ``actions`` ``(T, A) float32``, ``action_is_pad`` ``(T,) bool``,
     ``instruction`` str (drawn uniformly from the task's pool with torch's RNG, so DataLoader
     worker seeding applies), ``task`` str. ``action_stats`` are the store's (computed at conversion).
+
+    With ``mirror_prob > 0`` a sample is shown in a left-right mirror with that probability
+    (``robobert.data.mirror``): images flipped, actions times ``mirror_signs``, ``task`` the mirrored
+    task and ``instruction`` drawn from its pool. Tasks whose mirror is not in the pool stay as they are.
     """
 
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
                  cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
-                 use_proprio: bool = True) -> None:
+                 use_proprio: bool = True, mirror_prob: float = 0.0,
+                 mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS) -> None:
         missing = [c for c in cameras if c not in frames.cameras]
         if missing:
             raise ValueError(f"cameras {missing} are not in the data (has {list(frames.cameras)})")
+        if not 0.0 <= mirror_prob <= 1.0:
+            raise ValueError(f"mirror_prob must be in [0, 1], got {mirror_prob}")
+        if mirror_prob > 0 and use_proprio:
+            raise ValueError("the mirror augmentation does not transform proprioception (joint angles have no "
+                             "simple mirror): set DataConfig.use_proprio=False or switch the mirror off")
         self.frames = frames
         self.annotations = list(annotations)
         self.pool = pool
@@ -94,9 +106,16 @@ class WindowDataset(Dataset):
         unknown = sorted({a.task for a in self.annotations} - set(pool.tasks))
         if unknown:
             raise ValueError(f"tasks {unknown} have no sentences in the language pool")
+        self.mirror_prob = float(mirror_prob)
+        self.mirror_signs = tuple(float(v) for v in mirror_signs)
+        self.mirror_tasks = mirror_task_map(pool.tasks) if mirror_prob > 0 else {}
 
     @property
     def action_stats(self) -> dict[str, np.ndarray]:
+        """The store's action statistics; with the mirror on, those of the actions and their mirror
+        images together (see :func:`robobert.data.mirror.mirrored_stats`)."""
+        if self.mirror_prob > 0:
+            return mirrored_stats(self.frames.action_stats, self.mirror_signs, self.mirror_prob)
         return self.frames.action_stats
 
     @property
@@ -121,12 +140,19 @@ class WindowDataset(Dataset):
         actions = self.frames.get("actions", o0, o0 + n_real)
         if n_real < self.horizon:
             actions = np.concatenate([actions, np.repeat(actions[-1:], self.horizon - n_real, axis=0)])
+        actions = np.ascontiguousarray(actions, dtype=np.float32)
+        images = {c: self.frames.get(c, o0, t + 1) for c in self.cameras}
+        task = a.task
+        if a.task in self.mirror_tasks and float(torch.rand(())) < self.mirror_prob:
+            task = self.mirror_tasks[a.task]
+            images = {c: mirror_images(x) for c, x in images.items()}
+            actions = mirror_actions(actions, self.mirror_signs)
         item = {
-            "images": {c: torch.from_numpy(self.frames.get(c, o0, t + 1)) for c in self.cameras},
-            "actions": torch.from_numpy(np.ascontiguousarray(actions, dtype=np.float32)),
+            "images": {c: torch.from_numpy(x) for c, x in images.items()},
+            "actions": torch.from_numpy(actions),
             "action_is_pad": torch.arange(self.horizon) >= n_real,
-            "instruction": self.pool.choose(a.task, float(torch.rand(()))),
-            "task": a.task,
+            "instruction": self.pool.choose(task, float(torch.rand(()))),
+            "task": task,
         }
         if self.use_proprio:
             item["proprio"] = torch.from_numpy(self.frames.get("robot_obs", o0, t + 1).astype(np.float32))

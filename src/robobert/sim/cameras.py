@@ -42,10 +42,14 @@ class Cameras:
         h, w = self.static_size
         return _render(self.p, self.client, w, h, self._static_view, self._static_proj, depth)
 
-    def gripper(self, hand_pos: np.ndarray, hand_rot: np.ndarray, depth: bool = False):
-        """Wrist view from the hand pose: position (3,), rotation matrix (3, 3) (z along the fingers, y the opening direction)."""
+    def gripper_view(self, hand_pos: np.ndarray, hand_rot: np.ndarray):
+        """The wrist camera's view matrix for a hand pose: position (3,), rotation matrix (3, 3) (z along
+        the fingers, y the opening direction); the camera sits 5 cm along the hand's x axis."""
         forward, up = hand_rot[:, 2], hand_rot[:, 0]
         eye = hand_pos + 0.05 * up + 0.02 * forward
-        view = self.p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist())
+        return self.p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist())
+
+    def gripper(self, hand_pos: np.ndarray, hand_rot: np.ndarray, depth: bool = False):
+        """Wrist view from the hand pose (see :meth:`gripper_view`)."""
         h, w = self.gripper_size
-        return _render(self.p, self.client, w, h, view, self._gripper_proj, depth)
+        return _render(self.p, self.client, w, h, self.gripper_view(hand_pos, hand_rot), self._gripper_proj, depth)

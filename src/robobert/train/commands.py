@@ -51,6 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     p.add_argument("--seed", type=int)
     p.add_argument("--no-augment", action="store_true", help="switch every augmentation off")
+    p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
+                   help="also show samples in a left-right mirror with probability PROB (default 0.5; not in "
+                        "the paper; only for cameras symmetric about the robot's plane, as the play table's)")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
@@ -89,6 +92,8 @@ def build_run_config(args: argparse.Namespace):
         data = data.replace(scenes=tuple(s.strip() for s in args.scenes.split(",") if s.strip()))
     if args.no_augment:
         data = data.replace(augment=AugmentConfig.none())
+    if getattr(args, "mirror", None) is not None:
+        data = data.replace(augment=data.augment.replace(mirror=args.mirror > 0, mirror_prob=args.mirror))
     if not data.path:
         raise ConfigError("no training data: pass --data STORE (a folder written by `robobert convert`)")
     stages = {}
