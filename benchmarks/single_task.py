@@ -11,10 +11,15 @@ For a task that names a block (lift_red_block_table, push_blue_block_right, ...)
 are also traced: how close the gripper came to that block (median over failures), in how many it
 closed the gripper within 3 cm of it, and in how many it came nearer to another block than to it.
 Every failed trial is also traced to where the gripper first went down (below ``DESCENT_Z``): the
-fixture or block nearest to that point in the table plane (``first_descent``), which tells a policy
-that goes to the wrong thing (e.g. to where another scene has the button) from one that misses.
+fixture or block nearest to that point in the table plane, or "nothing" when none is within
+``DESCENT_RADIUS`` (``first_descent``), which tells a policy that goes to the wrong thing from one
+that goes to an empty spot (e.g. to where another scene has the button).
 
     python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
+
+``--move button=0.40,0.29`` (repeatable; button, led, switch, lightbulb, drawer) runs the trials in a
+copy of the scene with that fixture moved (this process only), to ask whether a policy goes to a
+fixture it sees or to a place it remembers.
 """
 
 from __future__ import annotations
@@ -39,19 +44,21 @@ def block_approach(trace: list, target: int, grasp_radius: float = 0.03) -> tupl
 
 
 DESCENT_Z = 0.08  # m above the table: the neutral pose holds the gripper at 0.25, fixtures and blocks reach 0.06
+DESCENT_RADIUS = 0.08  # m in the table plane: farther from every fixture and block is "nothing"
 
 
 def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: tuple[str, ...]) -> str:
-    """Name of the fixture or block nearest (in x, y) to where the trace first goes below DESCENT_Z;
-    ``places`` are the fixtures' table positions, ``blocks`` name the trace's blocks in order;
-    "none" when the gripper never goes down."""
+    """Name of the fixture or block nearest (in x, y) to where the trace first goes below DESCENT_Z,
+    "nothing" when none is within DESCENT_RADIUS, "none" when the gripper never goes down.
+    ``places`` are the fixtures' table positions, ``blocks`` name the trace's blocks in order."""
     import numpy as np
 
     for tcp, _, block_pos in trace:
         if tcp[2] < DESCENT_Z:
             names = list(places) + list(blocks)
             xy = np.array([places[n] for n in places] + [b[:2] for b in block_pos], dtype=float)
-            return names[int(np.argmin(np.linalg.norm(xy - tcp[:2], axis=1)))]
+            dist = np.linalg.norm(xy - tcp[:2], axis=1)
+            return names[int(np.argmin(dist))] if dist.min() <= DESCENT_RADIUS else "nothing"
     return "none"
 
 
@@ -63,11 +70,41 @@ def scene_places(scene) -> dict[str, tuple[float, float]]:
             "slider": (scene.slider_x, SLIDER_Y)}
 
 
+MOVABLE = ("button", "led", "switch", "lightbulb", "drawer")
+
+
+def moved_scene(name: str, moves: list[str]) -> str:
+    """Register a copy of scene ``name`` with fixtures moved (``["switch=0.2,0.1", ...]``, x,y in m) in
+    this process's scene table and return its name; ``name`` itself when nothing moves."""
+    import dataclasses
+
+    from robobert.sim import scenes
+
+    if not moves:
+        return name
+    changes = {}
+    for move in moves:
+        key, _, xy = move.partition("=")
+        try:
+            x, y = (float(v) for v in xy.split(","))
+        except ValueError:
+            raise SystemExit(f"--move {move!r}: expected FIXTURE=X,Y with X, Y in metres") from None
+        if key not in MOVABLE:
+            raise SystemExit(f"--move {move!r}: the fixture must be one of {', '.join(MOVABLE)}")
+        changes[f"{key}_xy"] = (x, y)
+    base = scenes.get_scene(name)
+    moved = f"{base.name}MOVED"
+    scenes.SCENES[moved] = dataclasses.replace(base, name=moved, **changes)
+    return moved
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", help="policy folder (config.json + model.safetensors), or 'expert' for the "
                                       "scripted experts (a check of the harness: they should solve every trial)")
     p.add_argument("--scene", default="A")
+    p.add_argument("--move", action="append", default=[], metavar="FIXTURE=X,Y",
+                   help="move a fixture of the scene for these trials (repeatable)")
     p.add_argument("--tasks", required=True, help="comma-separated task names")
     p.add_argument("--trials", type=int, default=10, help="attempts per task")
     p.add_argument("--max-steps", type=int, default=360)
@@ -117,19 +154,21 @@ def main() -> None:
     if args.checkpoint != "expert" and not Path(args.checkpoint).is_dir():
         raise SystemExit(f"{args.checkpoint} is not a policy folder")
     torch.set_num_threads(args.threads)
-    env = TrialEnv(scene=args.scene, seed=args.seed, static_size=(args.static_size, args.static_size),
+    scene = moved_scene(args.scene, args.move)
+    env = TrialEnv(scene=scene, seed=args.seed, static_size=(args.static_size, args.static_size),
                    gripper_size=(args.gripper_size, args.gripper_size))
     policy = ExpertPolicy.for_env(env) if args.checkpoint == "expert" else CheckpointPolicy.from_pretrained(args.checkpoint)
     expert = ScriptedExpert(env.env)
 
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
-    print(f"checkpoint: {args.checkpoint}, scene {args.scene}, {args.trials} trials per task, "
+    print(f"checkpoint: {args.checkpoint}, scene {args.scene}{' with ' + ', '.join(args.move) if args.move else ''}, "
+          f"{args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")
     print("| task | successes | trials | mean steps of a success | failures: closest approach to the block "
           "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | "
           "failures: first went down at | wall time |")
     print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
-    places = scene_places(get_scene(args.scene))
+    places = scene_places(get_scene(scene))
     total = 0
     for k, task in enumerate(tasks):
         named = named_block(task)

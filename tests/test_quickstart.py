@@ -174,6 +174,8 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
     assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
+    path[1] = (np.array([0.2, 0.6, low]), 1.0, blocks)  # 20 cm from everything: an empty spot
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "nothing"
     from robobert.sim.scenes import get_scene
     assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
 
