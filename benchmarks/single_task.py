@@ -63,10 +63,13 @@ def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: t
 
 
 def scene_places(scene) -> dict[str, tuple[float, float]]:
-    """Table positions of a SceneSpec's fixtures the gripper acts on (the shelf by its centre)."""
+    """Table positions of a SceneSpec's fixtures the gripper acts on: the drawer by where the fingers
+    hook between the closed tray and its handle bar, the shelf by its centre."""
+    from robobert.sim.assets import HANDLE_GAP, TRAY_HALF
     from robobert.sim.scenes import SLIDER_Y
 
-    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": scene.drawer_xy,
+    handle = (scene.drawer_xy[0], scene.drawer_xy[1] - TRAY_HALF - HANDLE_GAP / 2)
+    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": handle,
             "slider": (scene.slider_x, SLIDER_Y)}
 
 

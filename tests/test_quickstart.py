@@ -178,6 +178,13 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "nothing"
     from robobert.sim.scenes import get_scene
     assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
+    from robobert.sim.env import PlayTableEnv
+    from robobert.sim.experts import ScriptedExpert
+    with PlayTableEnv("B", seed=0, render=False) as env:  # the drawer is named by where the expert hooks it
+        env.reset()
+        expert = ScriptedExpert(env, "open_drawer")
+        hook = next(w.pos for w in expert._plan if w.pos[2] < mod.DESCENT_Z)
+    assert np.linalg.norm(np.array(mod.scene_places(get_scene("B"))["drawer"]) - hook[:2]) < 0.01
 
 
 def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
