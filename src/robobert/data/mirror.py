@@ -34,6 +34,7 @@ import numpy as np
 MIRROR_ACTION_SIGNS = (-1.0, 1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
 """Sign of each dimension of a CALVIN relative action (dx, dy, dz, droll, dpitch, dyaw, gripper) in the mirror."""
 
+
 def mirror_task(task: str) -> str:
     """The task a mirrored demonstration of ``task`` shows: ``left`` and ``right`` swapped in its name.
 
