@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections import Counter
 import platform
 import time
 from pathlib import Path
@@ -65,11 +66,10 @@ def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: t
 def scene_places(scene) -> dict[str, tuple[float, float]]:
     """Table positions of a SceneSpec's fixtures the gripper acts on: the drawer by where the fingers
     hook between the closed tray and its handle bar, the shelf by its centre."""
-    from robobert.sim.assets import HANDLE_GAP, TRAY_HALF
+    from robobert.sim.experts import drawer_hook
     from robobert.sim.scenes import SLIDER_Y
 
-    handle = (scene.drawer_xy[0], scene.drawer_xy[1] - TRAY_HALF - HANDLE_GAP / 2)
-    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": handle,
+    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": drawer_hook(scene.drawer_xy),
             "slider": (scene.slider_x, SLIDER_Y)}
 
 
@@ -199,7 +199,7 @@ def main() -> None:
             other = f"{sum(m[2] for m in misses)} / {len(misses)}"
         else:
             near = closed = other = "-"
-        went = ", ".join(f"{n} {descents.count(n)}" for n in sorted(set(descents), key=descents.count, reverse=True))
+        went = ", ".join(f"{n} {c}" for n, c in Counter(descents).most_common())
         print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | {went or '-'} | "
               f"{time.perf_counter() - t0:.0f} s |", flush=True)
     print(f"all tasks: {total} / {args.trials * len(tasks)}")

@@ -44,6 +44,12 @@ class TaskNotFeasible(RuntimeError):
     """The expert cannot attempt this task from the current state (its precondition does not hold)."""
 
 
+def drawer_hook(tray_xy) -> tuple[float, float]:
+    """Table position (x, y) where the closed fingers hook a drawer whose tray is centred at ``tray_xy``:
+    in the gap between the tray's front face and its handle bar."""
+    return float(tray_xy[0]), float(tray_xy[1] - TRAY_HALF - (HANDLE_GAP - 0.006) / 2)
+
+
 @dataclasses.dataclass
 class Waypoint:
     """Target TCP position (3,), yaw (rad), gripper command; ``hold`` extra steps once reached."""
@@ -249,9 +255,7 @@ class ScriptedExpert:
     def _drawer(self, info: dict, sign: int) -> list[Waypoint]:
         """sign +1: pull the drawer open (towards -y)."""
         q = info["scene"]["drawer"]
-        tray = self._link_pos(self.env.handles.drawer)
-        gap_y = tray[1] - TRAY_HALF - (HANDLE_GAP - 0.006) / 2
-        start = np.array([tray[0], gap_y, HANDLE_Z + 0.004])
+        start = np.array([*drawer_hook(self._link_pos(self.env.handles.drawer)), HANDLE_Z + 0.004])
         travel = (min(DRAWER_RANGE - 0.01, 0.21) - q if sign > 0 else q + 0.01)
         end = start + np.array([0, -sign * travel, 0])
         yaw = NOMINAL_YAW

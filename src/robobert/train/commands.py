@@ -92,7 +92,7 @@ def build_run_config(args: argparse.Namespace):
         data = data.replace(scenes=tuple(s.strip() for s in args.scenes.split(",") if s.strip()))
     if args.no_augment:
         data = data.replace(augment=AugmentConfig.none())
-    if getattr(args, "mirror", None) is not None:
+    if args.mirror is not None:
         data = data.replace(augment=data.augment.replace(mirror=args.mirror > 0, mirror_prob=args.mirror))
     if not data.path:
         raise ConfigError("no training data: pass --data STORE (a folder written by `robobert convert`)")
