@@ -48,19 +48,25 @@ DESCENT_Z = 0.08  # m above the table: the neutral pose holds the gripper at 0.2
 DESCENT_RADIUS = 0.08  # m in the table plane: farther from every fixture and block is "nothing"
 
 
+def descent_step(trace: list) -> int | None:
+    """Index of the first step of ``trace`` whose tcp is below DESCENT_Z, None when it never goes down."""
+    return next((i for i, (tcp, _, _) in enumerate(trace) if tcp[2] < DESCENT_Z), None)
+
+
 def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: tuple[str, ...]) -> str:
     """Name of the fixture or block nearest (in x, y) to where the trace first goes below DESCENT_Z,
     "nothing" when none is within DESCENT_RADIUS, "none" when the gripper never goes down.
     ``places`` are the fixtures' table positions, ``blocks`` name the trace's blocks in order."""
     import numpy as np
 
-    for tcp, _, block_pos in trace:
-        if tcp[2] < DESCENT_Z:
-            names = list(places) + list(blocks)
-            xy = np.array([places[n] for n in places] + [b[:2] for b in block_pos], dtype=float)
-            dist = np.linalg.norm(xy - tcp[:2], axis=1)
-            return names[int(np.argmin(dist))] if dist.min() <= DESCENT_RADIUS else "nothing"
-    return "none"
+    i = descent_step(trace)
+    if i is None:
+        return "none"
+    tcp, _, block_pos = trace[i]
+    names = list(places) + list(blocks)
+    xy = np.array([places[n] for n in places] + [b[:2] for b in block_pos], dtype=float)
+    dist = np.linalg.norm(xy - tcp[:2], axis=1)
+    return names[int(np.argmin(dist))] if dist.min() <= DESCENT_RADIUS else "nothing"
 
 
 def scene_places(scene) -> dict[str, tuple[float, float]]:
@@ -116,6 +122,8 @@ def main() -> None:
     p.add_argument("--gripper-size", type=int, default=84)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--points", action="store_true",
+                   help="after the table, list where each failed trial first went down (x, y in m)")
     args = p.parse_args()
 
     import numpy as np
@@ -172,7 +180,7 @@ def main() -> None:
           "failures: first went down at | wall time |")
     print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
     places = scene_places(get_scene(scene))
-    total = 0
+    total, points = 0, {}
     for k, task in enumerate(tasks):
         named = named_block(task)
         wins, steps, misses, descents, t0 = 0, [], [], [], time.perf_counter()
@@ -189,6 +197,9 @@ def main() -> None:
                 steps.append(result.steps)
             else:
                 descents.append(first_descent(env.trace, places, BLOCKS))
+                i = descent_step(env.trace)
+                points.setdefault(task, []).append("never" if i is None else
+                                                   "({:.2f}, {:.2f})".format(*env.trace[i][0][:2]))
                 if named:
                     misses.append(block_approach(env.trace, BLOCKS.index(named)))
         total += wins
@@ -203,6 +214,10 @@ def main() -> None:
         print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | {went or '-'} | "
               f"{time.perf_counter() - t0:.0f} s |", flush=True)
     print(f"all tasks: {total} / {args.trials * len(tasks)}")
+    if args.points:
+        print("fixtures (x, y): " + ", ".join(f"{n} ({x:.2f}, {y:.2f})" for n, (x, y) in places.items()))
+        for task, where in points.items():
+            print(f"{task}: failures first went down at {', '.join(where)}")
     env.close()
 
 

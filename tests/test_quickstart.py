@@ -171,6 +171,7 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     path = [(np.array([0.0, 0.0, high]), 1.0, blocks), (np.array([0.38, 0.48, low]), 1.0, blocks),
             (np.array([0.4, 0.3, low]), 1.0, blocks)]
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "switch"
+    assert mod.descent_step(path) == 1 and mod.descent_step(path[:1]) is None
     path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
     assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"

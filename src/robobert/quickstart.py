@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
+from robobert.sim.scenes import MAX_JITTER
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
 QUICKSTART_CONFIG = "quickstart_config.json"
@@ -72,6 +73,11 @@ class QuickstartConfig(Config):
     augment: bool = True
     mirror: float = 0.0
     """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
+    fixture_jitter: float = 0.0
+    """Metres each demonstration moves the drawer, button and switch by (``robobert.sim.scenes.random_layout``;
+    not in CALVIN); 0: the scenes' own layouts."""
+    fixture_swap: float = 0.0
+    """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
     chains: int = 20
     max_steps: int = 360
     workers: int = 2
@@ -92,6 +98,9 @@ class QuickstartConfig(Config):
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
+        require(0.0 <= self.fixture_jitter <= MAX_JITTER,
+                f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
+        require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(self.workers >= 1, "workers must be >= 1")
@@ -211,7 +220,8 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
 
     ccfg = CollectConfig(out=str(data), split="training", scenes=list(cfg.train_scenes),
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
-                         workers=cfg.workers, seed=cfg.seed, **cfg.camera_sizes)
+                         workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
+                         fixture_swap=cfg.fixture_swap, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
     return {"frames": len(list(split.glob("episode_*.npz")))}
 
@@ -335,6 +345,12 @@ def register(subparsers) -> None:
     p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
                    help="also train on left-right mirrored samples with probability PROB (default 0.5; not in "
                         "the paper; the play table's layouts B and D are mirrors of A and C)")
+    p.add_argument("--fixture-jitter", type=float, default=None, metavar="METRES",
+                   help="record each demonstration with the drawer, button and switch moved by up to this much "
+                        "in x and y (not in CALVIN; default 0)")
+    p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
+                   help="record each demonstration with the button and the switch trading places with probability "
+                        "PROB (not in CALVIN; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 

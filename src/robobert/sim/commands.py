@@ -40,6 +40,12 @@ def register(subparsers) -> None:
     p.add_argument("--depth", action="store_true", help="also store depth_static / depth_gripper")
     p.add_argument("--lang-emb", choices=("zeros", "minilm"), default="zeros",
                    help="language.emb of auto_lang_ann.npy: zeros or real MiniLM embeddings")
+    p.add_argument("--fixture-jitter", type=float, default=0.0, metavar="METRES",
+                   help="move the drawer, button and switch of each demonstration by up to this much in x and y "
+                        "(not in CALVIN; default 0)")
+    p.add_argument("--fixture-swap", type=float, default=0.0, metavar="PROB",
+                   help="let the button and the switch of a demonstration trade places with probability PROB "
+                        "(not in CALVIN; default 0)")
     p.set_defaults(func=_collect)
 
     q = subparsers.add_parser("sim-preview", help="PNGs of both cameras for each play-table scene variant")
@@ -67,7 +73,8 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
     cfg = CollectConfig(out=args.out, split=args.split, scenes=parse_scenes(args.scenes), tasks=parse_tasks(args.tasks),
                         episodes_per_task=args.episodes_per_task, chain=args.chain, workers=args.workers,
                         seed=args.seed, noise=args.noise, static_size=args.static_size,
-                        gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb)
+                        gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb,
+                        fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap)
     root = collect(cfg)
     print(f"wrote {root}")
     return 0

@@ -25,7 +25,7 @@ from robobert.sim import symbolic
 from robobert.sim.assets import (BULB_OFF, BULB_ON, LED_OFF, LED_ON, SceneHandles, build_scene)
 from robobert.sim.cameras import Cameras
 from robobert.sim.robot import DOWN_EULER, FINGER_OPEN, PandaArm
-from robobert.sim.scenes import BLOCKS, BUTTON_TRAVEL, SWITCH_RANGE, SceneSpec, get_scene
+from robobert.sim.scenes import BLOCKS, BUTTON_TRAVEL, SWITCH_RANGE, SceneSpec, get_scene, same_look
 
 POS_SCALE = 0.02  # metres per unit of relative action
 ORN_SCALE = 0.05  # radians per unit of relative action
@@ -146,6 +146,20 @@ class PlayTableEnv:
     @property
     def scene(self) -> str:
         return self.spec.name
+
+    def set_layout(self, spec: SceneSpec) -> None:
+        """Move the drawer, button, LED, switch and lightbulb to where ``spec`` (this scene with another
+        fixture layout, see :func:`robobert.sim.scenes.random_layout`) puts them. Fixture joints keep their
+        values; call ``reset`` (or impose a state) afterwards."""
+        self._check_open()
+        if not same_look(self.spec, spec):
+            raise ValueError(f"set_layout: {spec.name!r} is not scene {self.spec.name} with its fixtures moved")
+        p, c, h = self.p, self.client, self.handles
+        for uid, xy in ((h.drawer, spec.drawer_xy), (h.button, spec.button_xy), (h.led, spec.led_xy),
+                        (h.switch, spec.switch_xy), (h.lightbulb, spec.lightbulb_xy)):
+            _, orn = p.getBasePositionAndOrientation(uid, physicsClientId=c)
+            p.resetBasePositionAndOrientation(uid, (xy[0], xy[1], 0.0), orn, physicsClientId=c)
+        self.spec = spec
 
     # -- CALVIN's interface -----------------------------------------------------------------
     def reset(self, robot_obs: np.ndarray | None = None, scene_obs: np.ndarray | None = None) -> dict:

@@ -32,7 +32,7 @@ import numpy as np
 
 from robobert.config import Config, require
 from robobert.sim.calvin_format import save_unit, write_split
-from robobert.sim.scenes import BLOCKS, get_scene
+from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, random_layout
 from robobert.sim.tasks import TASKS, check_task, task_precondition, train_sentences
 
 STATE_TRIES = 500
@@ -57,6 +57,8 @@ class CollectConfig(Config):
     gripper_size: tuple[int, int] = (84, 84)
     depth: bool = False
     lang_emb: str = "zeros"  # "zeros" | "minilm"
+    fixture_jitter: float = 0.0  # metres; > 0: each unit moves drawer, button and switch (scenes.random_layout)
+    fixture_swap: float = 0.0  # probability that a unit's button and switch trade places (scenes.random_layout)
 
     def validate(self) -> None:
         require(self.split in ("training", "validation"), f"split must be training or validation, got {self.split!r}")
@@ -72,6 +74,9 @@ class CollectConfig(Config):
         require(self.noise >= 0, "noise must be >= 0")
         require(self.max_steps >= 10, "max_steps must be >= 10")
         require(self.attempts >= 1, "attempts must be >= 1")
+        require(0 <= self.fixture_jitter <= MAX_JITTER,
+                f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
+        require(0 <= self.fixture_swap <= 1, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(self.lang_emb in ("zeros", "minilm"), f"lang_emb must be zeros or minilm, got {self.lang_emb!r}")
 
 
@@ -163,6 +168,11 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
     from robobert.sim.experts import ScriptedExpert, run_expert
 
     rng = np.random.default_rng(unit.seed(cfg.seed))
+    # Its own stream, so that the states drawn below are those of a recording without these options.
+    layout = random_layout(get_scene(unit.scene), np.random.default_rng([unit.seed(cfg.seed), 1]),
+                           cfg.fixture_jitter, cfg.fixture_swap)
+    if env.spec != layout:
+        env.set_layout(layout)
     for _attempt in range(cfg.attempts):
         expert = ScriptedExpert(env, noise=cfg.noise, seed=int(rng.integers(2**31)))
         frames: dict[str, list[np.ndarray]] = {}
@@ -231,7 +241,8 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
 
 
 # Fields that change what a unit records: a resumed collection must keep them.
-RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth", "chain")
+RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth", "chain",
+                    "fixture_jitter", "fixture_swap")
 
 
 def _check_resume(cfg: CollectConfig, path: Path) -> None:

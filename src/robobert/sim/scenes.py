@@ -13,6 +13,9 @@ faces ``+y``; ``+x`` is the robot's right (CALVIN's "right"), ``-x`` its left.
 from __future__ import annotations
 
 import dataclasses
+import math
+
+import numpy as np
 
 BLOCKS = ("red_block", "blue_block", "pink_block")
 BLOCK_RGBA = {
@@ -127,6 +130,50 @@ SCENES: dict[str, SceneSpec] = {
         table_slots=tuple(_mirror(s) for s in _SLOTS),
     ),
 }
+
+
+# Fixtures that ``random_layout`` moves, each with what moves along with it (the light a fixture drives).
+JITTER_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy", "led_xy"), "switch": ("switch_xy", "lightbulb_xy")}
+JITTER_CLEARANCE = 0.10  # metres kept between fixtures of different groups (or their original distance if less)
+JITTER_TRIES = 1000
+MAX_JITTER = 0.15  # metres: more would carry fixtures off the table's sides or into the blocks' slots
+
+
+def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0, swap: float = 0.0) -> SceneSpec:
+    """A copy of ``spec`` (same name and look) with its fixtures rearranged at random.
+
+    With probability ``swap`` the button and the switch trade places (the LED and the lightbulb, which
+    only show their state and collide with nothing, stay). Then the drawer, the button (with its LED)
+    and the switch (with its lightbulb) each shift by their own offset, drawn uniformly from
+    [-jitter, jitter]^2 metres; offsets that bring two groups closer than ``JITTER_CLEARANCE`` (or than
+    they stood, if nearer) are drawn again. The sliding door's shelf and the blocks' table slots stay.
+    Not part of CALVIN: collection options of the built-in table (``robobert collect --fixture-jitter
+    --fixture-swap``)."""
+    if not (math.isfinite(jitter) and 0 <= jitter <= MAX_JITTER):
+        raise ValueError(f"fixture jitter must be between 0 and {MAX_JITTER} m, got {jitter}")
+    if not (math.isfinite(swap) and 0 <= swap <= 1):
+        raise ValueError(f"fixture swap is a probability in [0, 1], got {swap}")
+    if swap > 0 and rng.random() < swap:
+        spec = dataclasses.replace(spec, button_xy=spec.switch_xy, switch_xy=spec.button_xy)
+    if jitter == 0:
+        return spec
+    base = {f: getattr(spec, f) for fields in JITTER_GROUPS.values() for f in fields}
+    pairs = [(a, b, max(0.0, min(JITTER_CLEARANCE, math.dist(base[a], base[b]) - 1e-9)))
+             for ga, fa in JITTER_GROUPS.items() for gb, fb in JITTER_GROUPS.items() if ga < gb
+             for a in fa for b in fb]
+    for _ in range(JITTER_TRIES):
+        moved = {}
+        for fields in JITTER_GROUPS.values():
+            dx, dy = rng.uniform(-jitter, jitter, size=2)
+            moved.update({f: (base[f][0] + float(dx), base[f][1] + float(dy)) for f in fields})
+        if all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
+            return dataclasses.replace(spec, **moved)
+    raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart")
+
+
+def same_look(a: SceneSpec, b: SceneSpec) -> bool:
+    """Whether ``a`` and ``b`` differ at most in where the jittered fixtures stand."""
+    return dataclasses.replace(a, **{f: getattr(b, f) for fields in JITTER_GROUPS.values() for f in fields}) == b
 
 
 def get_scene(name: str) -> SceneSpec:

@@ -1,0 +1,142 @@
+"""Random fixture layouts: ``scenes.random_layout``, ``PlayTableEnv.set_layout`` and ``robobert collect
+--fixture-jitter / --fixture-swap``."""
+
+import math
+
+import numpy as np
+import pytest
+
+from robobert.sim.env import PlayTableEnv
+from robobert.sim.experts import ScriptedExpert, run_expert
+from robobert.sim.recorder import CollectConfig, collect
+from robobert.sim.scenes import JITTER_CLEARANCE, get_scene, random_layout, same_look
+
+
+def _offset(a, b):
+    return (a[0] - b[0], a[1] - b[1])
+
+
+@pytest.mark.parametrize("scene", ["A", "B", "C", "D"])
+def test_jitter_moves_each_fixture_group_within_the_radius(scene):
+    base = get_scene(scene)
+    radius = 0.08
+    offsets = []
+    for seed in range(40):
+        moved = random_layout(base, np.random.default_rng(seed), radius)
+        assert moved.name == base.name and same_look(moved, base)
+        button = _offset(moved.button_xy, base.button_xy)
+        switch = _offset(moved.switch_xy, base.switch_xy)
+        drawer = _offset(moved.drawer_xy, base.drawer_xy)
+        assert np.allclose(_offset(moved.led_xy, base.led_xy), button)  # the LED goes with its button
+        assert np.allclose(_offset(moved.lightbulb_xy, base.lightbulb_xy), switch)
+        for d in (button, switch, drawer):
+            assert max(abs(d[0]), abs(d[1])) <= radius
+        apart = min(JITTER_CLEARANCE, math.dist(base.button_xy, base.switch_xy))
+        assert math.dist(moved.button_xy, moved.switch_xy) >= apart
+        kept = ("slider_x", "table_slots", "table_texture", "table_rgb", "block_size")
+        assert [getattr(moved, f) for f in kept] == [getattr(base, f) for f in kept]
+        offsets.append(button + switch + drawer)
+    offsets = np.array(offsets)
+    assert np.all(offsets.std(axis=0) > radius / 4)  # every group really moves, independently of the others
+    assert abs(np.corrcoef(offsets[:, 0], offsets[:, 2])[0, 1]) < 0.5
+    again = random_layout(base, np.random.default_rng(7), radius)
+    assert again == random_layout(base, np.random.default_rng(7), radius)
+    assert random_layout(base, np.random.default_rng(0), 0.0) == base
+
+
+@pytest.mark.parametrize("scene", ["A", "B", "C", "D"])
+def test_swap_trades_the_button_and_the_switch_and_leaves_the_lights(scene):
+    base = get_scene(scene)
+    swapped = random_layout(base, np.random.default_rng(0), swap=1.0)
+    assert (swapped.button_xy, swapped.switch_xy) == (base.switch_xy, base.button_xy)
+    assert (swapped.led_xy, swapped.lightbulb_xy, swapped.drawer_xy) == (base.led_xy, base.lightbulb_xy, base.drawer_xy)
+    outcomes = {random_layout(base, np.random.default_rng(seed), swap=0.5).button_xy for seed in range(40)}
+    assert outcomes == {base.button_xy, base.switch_xy}
+    both = random_layout(base, np.random.default_rng(1), jitter=0.05, swap=1.0)
+    assert math.dist(both.button_xy, base.switch_xy) <= 0.05 * math.sqrt(2)
+
+
+def test_bad_layout_options_are_refused():
+    for bad in (-0.01, 0.5, float("nan")):
+        with pytest.raises(ValueError, match="fixture jitter"):
+            random_layout(get_scene("A"), np.random.default_rng(0), bad)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="fixture swap"):
+            random_layout(get_scene("A"), np.random.default_rng(0), swap=bad)
+    with pytest.raises(ValueError, match="fixture_jitter"):
+        CollectConfig(fixture_jitter=0.3)
+    with pytest.raises(ValueError, match="fixture_swap"):
+        CollectConfig(fixture_swap=2.0)
+
+
+def test_set_layout_moves_the_bodies_and_the_expert_follows():
+    base = get_scene("C")
+    moved = random_layout(base, np.random.default_rng(3), 0.08, swap=1.0)
+    with PlayTableEnv("C", seed=0, static_size=(64, 64), gripper_size=(32, 32)) as env:
+        before = env.render()["rgb_static"]
+        env.set_layout(moved)
+        env.reset()
+        p, c, h = env.p, env.client, env.handles
+        for uid, xy in ((h.button, moved.button_xy), (h.led, moved.led_xy), (h.switch, moved.switch_xy),
+                        (h.lightbulb, moved.lightbulb_xy), (h.drawer, moved.drawer_xy)):
+            assert np.allclose(p.getBasePositionAndOrientation(uid, physicsClientId=c)[0][:2], xy, atol=1e-6)
+        assert np.abs(env.render()["rgb_static"].astype(int) - before).sum() > 0
+        drawer_open = env.get_info()["scene"]["drawer"] >= 0.1
+        for task in ("turn_off_led" if env.led else "turn_on_led", "close_drawer" if drawer_open else "open_drawer"):
+            ok, _ = run_expert(env, ScriptedExpert(env, noise=0.0, seed=0), task, 360)
+            assert ok, task
+        with pytest.raises(ValueError, match="not scene C"):
+            env.set_layout(get_scene("D"))
+
+
+def test_collect_with_fixture_jitter_keeps_the_states_and_moves_the_fixtures(tmp_path):
+    common = dict(scenes=["A"], tasks=["turn_on_lightbulb"], episodes_per_task=2, static_size=(48, 48),
+                  gripper_size=(16, 16), max_steps=200)
+    plain = collect(CollectConfig(out=str(tmp_path / "plain"), **common), progress=False)
+    moved = collect(CollectConfig(out=str(tmp_path / "moved"), fixture_jitter=0.08, **common), progress=False)
+    swapped = collect(CollectConfig(out=str(tmp_path / "swapped"), fixture_swap=1.0, **common), progress=False)
+    starts = [np.load(d / "ep_start_end_ids.npy")[:, 0] for d in (plain, moved, swapped)]
+    for i in range(2):
+        with np.load(plain / f"episode_{starts[0][i]:07d}.npz") as a:
+            for other, start in ((moved, starts[1]), (swapped, starts[2])):
+                with np.load(other / f"episode_{start[i]:07d}.npz") as b:
+                    # the same drawn state (the layout has its own random stream) in another fixture layout: same
+                    # fixture joints and robot (a block in the drawer would move with it)
+                    assert np.array_equal(a["scene_obs"][:6], b["scene_obs"][:6])
+                    assert np.array_equal(a["robot_obs"], b["robot_obs"])
+                    assert not np.array_equal(a["rgb_static"], b["rgb_static"])
+    ann = np.load(swapped / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    assert ann["language"]["task"][-1] == "turn_on_lightbulb"  # the expert found the switch at the button's place
+    with pytest.raises(ValueError, match="fixture_jitter"):
+        collect(CollectConfig(out=str(tmp_path / "moved"), fixture_jitter=0.05, **common), progress=False)
+
+
+def test_quickstart_and_collect_options_reach_the_recording(tmp_path):
+    import argparse
+    import json
+
+    from robobert.quickstart import _collect, config_from_args, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "qs"), "--fixture-jitter", "0.05",
+                              "--fixture-swap", "0.5", "--tasks",
+                              "turn_on_led", "--episodes-per-task", "1", "--chain", "0", "--static-size", "32",
+                              "--gripper-size", "16", "--workers", "1"])
+    cfg = config_from_args(args)
+    assert (cfg.fixture_jitter, cfg.fixture_swap) == (0.05, 0.5)
+    default = config_from_args(parser.parse_args(["quickstart"]))
+    assert (default.fixture_jitter, default.fixture_swap) == (0.0, 0.0)
+    _collect(cfg, tmp_path / "qs" / "data", progress=False)
+    saved = json.loads((tmp_path / "qs" / "data" / "collect_config_training.json").read_text())
+    assert (saved["fixture_jitter"], saved["fixture_swap"]) == (0.05, 0.5)
+
+
+def test_collect_cli_refuses_a_jitter_too_large(tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "robobert.cli", "collect", str(tmp_path / "d"), "--fixture-jitter", "0.4"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "fixture_jitter must be between 0 and 0.15 m" in proc.stderr
+    assert not (tmp_path / "d" / "training").exists()
