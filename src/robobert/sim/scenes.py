@@ -136,7 +136,7 @@ SCENES: dict[str, SceneSpec] = {
 JITTER_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy", "led_xy"), "switch": ("switch_xy", "lightbulb_xy")}
 JITTER_CLEARANCE = 0.10  # metres kept between fixtures of different groups (or their original distance if less)
 JITTER_TRIES = 1000
-MAX_JITTER = 0.15  # metres: more would carry fixtures off the table's sides or into the blocks' slots
+MAX_JITTER = 0.15  # metres: keeps the side fixtures (|x| >= 0.38) clear of the blocks' slots (|x| <= 0.16)
 
 
 def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0, swap: float = 0.0) -> SceneSpec:
