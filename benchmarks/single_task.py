@@ -17,9 +17,9 @@ that goes to an empty spot (e.g. to where another scene has the button).
 
     python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
 
-``--move button=0.40,0.29`` (repeatable; button, led, switch, lightbulb, drawer) runs the trials in a
-copy of the scene with that fixture moved (this process only), to ask whether a policy goes to a
-fixture it sees or to a place it remembers.
+``--move button=0.40,0.29`` (repeatable; button, led, switch, lightbulb, drawer) runs the trials with
+that fixture moved (``PlayTableEnv.set_layout``), to ask whether a policy goes to a fixture it sees
+or to a place it remembers.
 """
 
 from __future__ import annotations
@@ -82,15 +82,11 @@ def scene_places(scene) -> dict[str, tuple[float, float]]:
 MOVABLE = ("button", "led", "switch", "lightbulb", "drawer")
 
 
-def moved_scene(name: str, moves: list[str]) -> str:
-    """Register a copy of scene ``name`` with fixtures moved (``["switch=0.2,0.1", ...]``, x,y in m) in
-    this process's scene table and return its name; ``name`` itself when nothing moves."""
+def moved_layout(scene, moves: list[str]):
+    """SceneSpec ``scene`` with fixtures moved (``["switch=0.2,0.1", ...]``, x,y in m), for
+    ``PlayTableEnv.set_layout``; ``scene`` itself when nothing moves."""
     import dataclasses
 
-    from robobert.sim import scenes
-
-    if not moves:
-        return name
     changes = {}
     for move in moves:
         key, _, xy = move.partition("=")
@@ -101,10 +97,7 @@ def moved_scene(name: str, moves: list[str]) -> str:
         if key not in MOVABLE:
             raise SystemExit(f"--move {move!r}: the fixture must be one of {', '.join(MOVABLE)}")
         changes[f"{key}_xy"] = (x, y)
-    base = scenes.get_scene(name)
-    moved = f"{base.name}MOVED"
-    scenes.SCENES[moved] = dataclasses.replace(base, name=moved, **changes)
-    return moved
+    return dataclasses.replace(scene, **changes) if changes else scene
 
 
 def main() -> None:
@@ -165,9 +158,11 @@ def main() -> None:
     if args.checkpoint != "expert" and not Path(args.checkpoint).is_dir():
         raise SystemExit(f"{args.checkpoint} is not a policy folder")
     torch.set_num_threads(args.threads)
-    scene = moved_scene(args.scene, args.move)
-    env = TrialEnv(scene=scene, seed=args.seed, static_size=(args.static_size, args.static_size),
+    layout = moved_layout(get_scene(args.scene), args.move)
+    env = TrialEnv(scene=args.scene, seed=args.seed, static_size=(args.static_size, args.static_size),
                    gripper_size=(args.gripper_size, args.gripper_size))
+    if layout != env.env.spec:
+        env.env.set_layout(layout)
     policy = ExpertPolicy.for_env(env) if args.checkpoint == "expert" else CheckpointPolicy.from_pretrained(args.checkpoint)
     expert = ScriptedExpert(env.env)
 
@@ -179,7 +174,7 @@ def main() -> None:
           "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | "
           "failures: first went down at | wall time |")
     print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
-    places = scene_places(get_scene(scene))
+    places = scene_places(layout)
     total, points = 0, {}
     for k, task in enumerate(tasks):
         named = named_block(task)
@@ -197,9 +192,10 @@ def main() -> None:
                 steps.append(result.steps)
             else:
                 descents.append(first_descent(env.trace, places, BLOCKS))
-                i = descent_step(env.trace)
-                points.setdefault(task, []).append("never" if i is None else
-                                                   "({:.2f}, {:.2f})".format(*env.trace[i][0][:2]))
+                if args.points:
+                    i = descent_step(env.trace)
+                    points.setdefault(task, []).append("never" if i is None else
+                                                       "({:.2f}, {:.2f})".format(*env.trace[i][0][:2]))
                 if named:
                     misses.append(block_approach(env.trace, BLOCKS.index(named)))
         total += wins
