@@ -10,6 +10,7 @@ import dataclasses
 from typing import Literal
 
 from robobert.config import Config, require
+from robobert.data.mirror import MIRROR_ACTION_SIGNS
 
 LanguageMode = Literal["standard", "natural", "natural+standard"]
 WindowEnd = Literal["pad", "drop"]
@@ -55,7 +56,7 @@ class AugmentConfig(Config):
     "right" swapped in the task. Valid only for cameras symmetric about the robot's plane (the play
     table's); the datasets refuse it with ``DataConfig.use_proprio`` (joint angles have no simple mirror)."""
     mirror_prob: float = 0.5
-    mirror_action_signs: tuple[float, ...] = (-1.0, 1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
+    mirror_action_signs: tuple[float, ...] = MIRROR_ACTION_SIGNS
     """Sign of each relative-action dimension in the mirror (CALVIN's dx, dy, dz, droll, dpitch, dyaw, gripper)."""
 
     def validate(self) -> None:
