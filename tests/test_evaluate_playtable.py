@@ -1,4 +1,5 @@
-"""The long-horizon evaluation on the real built-in play table (PyBullet), the CLI, the calvin guard."""
+"""The long-horizon evaluation on the real built-in play table (PyBullet) and the CLI (``--env calvin``:
+test_evaluate_calvin.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ import numpy as np
 import pytest
 import torch
 
-from robobert._optional import MissingDependency
 from robobert.evaluate import EvalConfig, evaluate
 from robobert.evaluate.envs import PlayTableEvalEnv, playtable_protocol
 from robobert.evaluate.policies import CheckpointPolicy, env_obs_to_policy_obs
@@ -112,37 +112,6 @@ def test_cli_rejects_bad_input(tmp_path):
     assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e2"), "--no-progress"]) == 1
     assert main(["eval", "--policy", "noop", "--scene", "Q", "--out", str(tmp_path / "q")]) == 2
     assert main(["eval", "--policy", "noop", "--chains", "0", "--out", str(tmp_path / "z")]) == 2
-
-
-def test_calvin_guard_names_how_to_install(tmp_path):
-    try:
-        import calvin_env  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("calvin_env is installed here; the guard cannot be exercised")
-    from robobert.evaluate.calvin import CalvinEvalEnv
-
-    with pytest.raises(MissingDependency) as err:
-        CalvinEvalEnv(tmp_path)
-    msg = str(err.value)
-    assert "calvin_env" in msg and "git clone" in msg and "pip install -e" in msg and "calvin_models" in msg
-    cfg = EvalConfig(env="calvin", policy="noop", calvin_dataset=str(tmp_path), chains=1)
-    with pytest.raises(MissingDependency, match="calvin_env"):
-        evaluate(cfg, tmp_path / "out", progress=False)
-    from robobert.cli import main
-
-    assert main(["eval", "--env", "calvin", "--policy", "noop", "--calvin-dataset", str(tmp_path),
-                 "--out", str(tmp_path / "cli")]) == 1
-
-
-def test_fnv1_matches_the_reference_values():
-    from robobert.evaluate.calvin import fnv1_32
-
-    # FNV-1 32-bit test vectors (offset basis for the empty input)
-    assert fnv1_32(b"") == 0x811C9DC5
-    assert fnv1_32(b"a") == 0x050C5D7E
-    assert fnv1_32("foobar") == 0x31F0B262
 
 
 def test_checkpoint_policy_on_the_table(tmp_path):

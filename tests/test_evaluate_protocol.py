@@ -150,8 +150,15 @@ def test_bad_requests():
 
 
 def test_same_chains_as_calvin_models_when_installed():
-    mod = pytest.importorskip("calvin_agent.evaluation.multistep_sequences")
+    """Where calvin_models imports (with robobert's pyhash stand-in when pyhash is missing), ``--env calvin``
+    runs calvin_models' own generator; robobert's must give the same 1000 chains, in the same order."""
+    from robobert.evaluate.calvin import calvin_models
+
+    mod, why = calvin_models("calvin_agent.evaluation.multistep_sequences")
+    if mod is None:
+        pytest.skip(f"calvin_models' generator is not importable here ({why}); --env calvin would use robobert's")
     theirs = mod.get_sequences(1000)
+    assert len(theirs) == 1000
     ours = generate_chains(1000)
     for (state, seq), chain in zip(theirs, ours):
         assert dict(state) == dict(chain.initial_state) and tuple(seq) == chain.tasks

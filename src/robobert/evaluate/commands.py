@@ -39,9 +39,10 @@ def register(subparsers) -> None:
     p.add_argument("--calvin-dataset", help="--env calvin: a CALVIN split folder (e.g. task_D_D/validation)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval-ENV-SCENE, or runs/eval-POLICY-ENV-SCENE)")
     p.add_argument("--static-size", type=parse_image_size, default=(200, 200),
-                   help="play table: static camera HxW, as the training demonstrations (default 200x200)")
+                   help="static camera HxW the policy was trained on: the play table renders at it, "
+                        "--env calvin checks it against the split's camera (default 200x200)")
     p.add_argument("--gripper-size", type=parse_image_size, default=(84, 84),
-                   help="play table: gripper camera HxW (default 84x84)")
+                   help="gripper camera HxW the policy was trained on (default 84x84)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     from robobert.config import ConfigError
     from robobert.evaluate.report import markdown_table
-    from robobert.evaluate.runner import EvalConfig, evaluate
+    from robobert.evaluate.runner import EvalConfig, evaluate, report_title
 
     if args.policy == "checkpoint":
         if not args.checkpoint:
@@ -100,6 +101,6 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"robobert eval: {e}", file=sys.stderr)
         return 1
-    print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
+    print(markdown_table(summary, report_title(cfg)))
     print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
     return 0

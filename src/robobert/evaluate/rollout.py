@@ -83,12 +83,13 @@ class ChainResult:
 
 
 def check_action(action: np.ndarray, task: str) -> np.ndarray:
-    """Validate a policy's action: finite, 1-D; the gripper (last value) is snapped to -1/+1 by sign."""
+    """Validate a policy's action: finite, 1-D; the gripper (last value) becomes +1 (open) when it is
+    above 0 and -1 (close) otherwise, 0 included, as CALVIN's own env wrapper maps it."""
     action = np.asarray(action, dtype=np.float32).reshape(-1)
     if action.size == 0 or not np.all(np.isfinite(action)):
         raise FloatingPointError(f"policy returned an invalid action {action!r} during {task!r}")
     action = action.copy()
-    action[-1] = 1.0 if action[-1] >= 0 else -1.0
+    action[-1] = 1.0 if action[-1] > 0 else -1.0
     return action
 
 

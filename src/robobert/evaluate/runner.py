@@ -53,8 +53,9 @@ class EvalConfig(Config):
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
-    static_size, gripper_size: play-table camera sizes (height, width); render at the sizes the
-    training demonstrations were recorded at (CALVIN's are 200x200 and 84x84).
+    static_size, gripper_size: camera sizes (height, width) the policy was trained on: the play
+    table renders at them; with ``env="calvin"`` they are checked against the split's cameras
+    (CALVIN's are 200x200 and 84x84).
     """
 
     env: Literal["playtable", "calvin"] = "playtable"
@@ -104,9 +105,9 @@ def build_env(cfg: EvalConfig) -> EvalEnv:
 
         return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
                                 gripper_size=tuple(cfg.gripper_size))
-    from robobert.evaluate.calvin import CalvinEvalEnv
+    from robobert.evaluate.calvin import build_calvin_env
 
-    return CalvinEvalEnv(cfg.calvin_dataset or "")
+    return build_calvin_env(cfg)
 
 
 def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
@@ -251,14 +252,15 @@ def evaluate(
             ``cfg.workers > 1`` they must be picklable (module-level functions).
         chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
     """
-    if cfg.env == "calvin" and env_factory is build_env:
-        from robobert.evaluate.calvin import require_calvin_env
-
-        require_calvin_env()  # fail here, with the install hint, rather than inside a worker
     if cfg.policy == "checkpoint" and policy_factory is build_policy:
         ckpt = Path(cfg.checkpoint or "")
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
+    calvin_setup = None
+    if cfg.env == "calvin" and env_factory is build_env:
+        from robobert.evaluate.calvin import check_setup
+
+        calvin_setup = check_setup(cfg)  # fail here, with the reason, rather than inside a worker
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, cfg)
@@ -296,7 +298,18 @@ def evaluate(
         "wall_seconds_this_run": round(time.perf_counter() - t0, 2),
         "chains_run_this_run": len(todo),
     }
-    return write_report(out, done.values(), meta, title=f"{cfg.env} {cfg.scene} ({cfg.policy})")
+    if calvin_setup is not None:
+        meta["calvin"] = calvin_setup
+    return write_report(out, done.values(), meta, title=report_title(cfg))
+
+
+def report_title(cfg: EvalConfig) -> str:
+    """The results table's title: environment and scene (play table) or split (CALVIN), and the policy."""
+    if cfg.env == "calvin":
+        from robobert.evaluate.calvin import split_name
+
+        return f"calvin {split_name(cfg.calvin_dataset or '')} ({cfg.policy})"
+    return f"{cfg.env} {cfg.scene} ({cfg.policy})"
 
 
 def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
