@@ -268,8 +268,7 @@ class CalvinEvalEnv:
         calvin_env = require_calvin_env()
         split = Path(split_folder)
         self.cameras, self.dropped_cameras = select_cameras(split_cameras(split), cameras)
-        install_pyhash_stand_in()  # before the first import of calvin_models (it imports pyhash at module level)
-        self._utils, why = calvin_models("calvin_agent.evaluation.utils")
+        self._utils, why = calvin_models("calvin_agent.evaluation.utils")  # pyhash (or the stand-in) first
         if self._utils is None:
             raise MissingDependency(f"CALVIN's scene builder (calvin_models) cannot be imported ({why}).\n{INSTALL_HINT}")
         import hydra

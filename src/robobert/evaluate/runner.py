@@ -299,7 +299,7 @@ def evaluate(
         "chains_run_this_run": len(todo),
     }
     if calvin_setup is not None:
-        meta["calvin"] = calvin_setup
+        meta["calvin"] = calvin_setup if chains is None else {**calvin_setup, "chains": "given by the caller"}
     return write_report(out, done.values(), meta, title=report_title(cfg))
 
 
