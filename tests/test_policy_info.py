@@ -23,13 +23,15 @@ def test_paper_preset_counts():
     text = _run("--preset", "paper")
     total, stage1, stage2, direct = _row(text, "total")
     without_text = _row(text, "without text")[0]
-    assert 200e6 < without_text < 207e6  # DESIGN.md: about 203M (paper: 208M)
+    assert without_text == 203_050_503  # the authors' count (paper: 208M)
+    assert stage2 == direct == without_text  # stage 2 trains everything but BERT
     bert = _row(text, "text_encoder")
     assert 105e6 < bert[0] < 112e6 and bert[1:] == [0, 0, 0]  # bert-base, frozen in every stage
     vision = _row(text, "vision")
     assert 85e6 < vision[0] < 90e6
     assert 6e6 < vision[1] < 8e6  # stage 1: only the last ViT block (7.1M) trains
-    assert stage1 < stage2 == direct
+    assert stage1 == 122_682_375 < stage2
+    assert _row(text, "fusion") == [15_755_776] * 4  # the authors' block: no projection, no learnt codes
     head = _row(text, "head")
     assert head[0] == head[1] == head[2]
 

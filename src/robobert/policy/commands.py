@@ -41,8 +41,11 @@ def _info(args: argparse.Namespace) -> int:
     if args.checkpoint:
         policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
     else:
-        # Built from configurations with random weights: nothing is downloaded.
-        policy = RoboBERTPolicy(make_preset(args.preset), pretrained=False)
+        import torch
+
+        # Built from configurations without weights (meta tensors): nothing is downloaded or initialised.
+        with torch.device("meta"):
+            policy = RoboBERTPolicy(make_preset(args.preset), pretrained=False)
     print(describe(policy))
     return 0
 

@@ -51,13 +51,16 @@ class VisionConfig(Config):
     """Image encoder producing patch tokens, shared by all cameras.
 
     ``backbone="clip"``: a ``transformers`` ``CLIPVisionModel`` (patch tokens, no CLS, no projection),
-    loaded with ``from_pretrained(model)`` when ``pretrained`` else built from ``vit`` overrides of
-    ``CLIPVisionConfig`` (defaults = ViT-B/32). ``backbone="conv"``: a small from-scratch CNN.
+    loaded with ``from_pretrained(model)`` when ``pretrained`` (and the policy is built with
+    ``pretrained=True``), else built with random weights from ``model``'s folder configuration or from
+    ``vit`` overrides of ``CLIPVisionConfig`` (defaults = ViT-B/32), without touching the hub.
+    ``backbone="conv"``: a small from-scratch CNN.
     """
 
     backbone: Literal["clip", "conv"] = "clip"
     model: str = "openai/clip-vit-base-patch32"
     pretrained: bool = True
+    post_layernorm: bool = False  # clip: the ViT's final LayerNorm on the patch tokens too (the authors' open_clip >= 2.23)
     vit: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig overrides for random init
     image_size: int | None = 224  # every camera resized to this square size; None: native resolution
     camera_sizes: dict[str, int] = field(default_factory=dict)  # per-camera override of image_size
@@ -90,7 +93,13 @@ class VisionConfig(Config):
 
 @dataclasses.dataclass
 class FusionConfig(Config):
-    """Transformer decoder without causal mask: language queries, image tokens as keys/values."""
+    """Transformer decoder without causal mask: language queries, image tokens as keys/values.
+
+    The defaults are this project's variant (kept so that older checkpoints load unchanged): pre-norm
+    GELU layers with a final LayerNorm, a linear projection of the image tokens and learnt camera and
+    frame embeddings. The ``paper`` preset sets the authors' block: post-norm ReLU layers, no final
+    norm, no projection (tokens already ``d_model`` wide) and one fixed 1-D sinusoidal code over the
+    concatenated tokens of all cameras (docs/policy.md, "The paper preset against the paper")."""
 
     d_model: int = 768
     layers: int = 2
@@ -98,8 +107,18 @@ class FusionConfig(Config):
     ff_dim: int = 2048
     dropout: float = 0.1
     keypoints: int = 0  # K soft-argmax image coordinates per camera beside the pooled vector (not in the paper)
+    norm_first: bool = True  # pre-norm layers; False: post-norm (nn.TransformerDecoderLayer's default, the authors')
+    activation: Literal["gelu", "relu"] = "gelu"  # feed-forward activation (the authors': relu)
+    final_norm: bool = True  # a LayerNorm after the last layer (the authors': none)
+    project_memory: bool = True  # a Linear(D_vis, d_model) on the image tokens; False needs D_vis == d_model
+    position: Literal["learnt", "sinusoidal"] = "learnt"
+    """How image tokens are tagged: "learnt" camera + frame embeddings, or "sinusoidal": a fixed 1-D
+    sine-cosine code over the position in the concatenation of all cameras' tokens (the authors')."""
 
     def validate(self) -> None:
+        require(self.activation in ("gelu", "relu"), f"fusion.activation must be gelu or relu, got {self.activation!r}")
+        require(self.position in ("learnt", "sinusoidal"),
+                f"fusion.position must be learnt or sinusoidal, got {self.position!r}")
         require(self.keypoints >= 0, f"fusion.keypoints must be >= 0, got {self.keypoints}")
         require(self.layers >= 1 and self.heads >= 1, "fusion.layers and fusion.heads must be >= 1")
         require(self.d_model % self.heads == 0, f"fusion.d_model {self.d_model} not divisible by heads {self.heads}")
@@ -197,12 +216,16 @@ class PolicyConfig(Config):
 
 
 def _paper() -> PolicyConfig:
+    """The paper's model as the authors built it wherever the paper is silent (docs/policy.md): their
+    fusion block, the ViT's final LayerNorm on the patch tokens, raw actions (no rescaling)."""
     return PolicyConfig(
         name="paper",
+        normalization="none",
         text=TextConfig(encoder="bert-base-uncased", trainable=False, max_length=16),
         vision=VisionConfig(backbone="clip", model="openai/clip-vit-base-patch32", image_size=224,
-                            cpu_inference_bf16=True),
-        fusion=FusionConfig(d_model=768, layers=2, heads=8, ff_dim=2048, dropout=0.1),
+                            post_layernorm=True, cpu_inference_bf16=True),
+        fusion=FusionConfig(d_model=768, layers=2, heads=8, ff_dim=2048, dropout=0.1, norm_first=False,
+                            activation="relu", final_norm=False, project_memory=False, position="sinusoidal"),
         unet=UnetConfig(down_dims=(256, 512, 1024), kernel_size=5, n_groups=8, step_embed_dim=256,
                         cpu_inference_bf16=True),
         diffusion=DiffusionConfig(scheduler="ddpm", train_timesteps=10, inference_steps=10),

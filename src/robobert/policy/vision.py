@@ -4,7 +4,9 @@ Two backbones behind one interface (``forward(pixels (N, 3, H, W)) -> tokens (N,
 ``dim``, ``num_blocks``, ``freeze_leading(n)``):
 
 - :class:`ClipPatchEncoder`: a ``transformers`` ``CLIPVisionModel``; the patch tokens of its last
-  hidden state (no CLS token, no projection), position embeddings interpolated for any input size.
+  hidden state (no CLS token, no projection), position embeddings interpolated for any input size;
+  with ``VisionConfig.post_layernorm`` the ViT's final LayerNorm is applied to them (as open_clip
+  >= 2.23 does for the tokens it returns, the authors' path).
 - :class:`ConvPatchEncoder`: a small from-scratch CNN for CPU presets; its final feature map's cells
   are the tokens, with fixed 2-D sine-cosine positions (any input size). With
   ``VisionConfig.language_film`` every block's output is modulated by the instruction,
@@ -23,6 +25,7 @@ from einops import rearrange
 from torch import nn
 
 from robobert.policy.configuration import CLIP_MEAN, CLIP_STD, VisionConfig
+from robobert.policy.hub import load_pretrained
 
 
 class ImagePreprocessor(nn.Module):
@@ -47,22 +50,23 @@ class ImagePreprocessor(nn.Module):
 class ClipPatchEncoder(nn.Module):
     """CLIP ViT patch tokens: ``(N, 3, H, W) -> (N, (H//p)*(W//p), hidden)``.
 
-    Blocks for freezing: the patch/position embeddings and pre-norm go with block 0; the post-norm
-    only acts on the CLS token, which is not used, so it is always frozen.
+    Blocks for freezing: the patch/position embeddings and pre-norm go with block 0. The post-norm
+    goes with the last block when ``post_layernorm`` applies it to the tokens, and stage 1 freezes it
+    (the authors train only the last transformer block there); otherwise it acts only on the unused
+    CLS token and is always frozen. ``pretrained`` is ANDed with ``cfg.pretrained``; without it nothing
+    is downloaded (a folder's ``config.json``, or ``cfg.vit`` overrides of ViT-B/32, with random weights).
     """
 
     def __init__(self, cfg: VisionConfig, pretrained: bool = True, arch: dict | None = None):
         super().__init__()
         from transformers import CLIPVisionConfig, CLIPVisionModel
 
+        self.post_layernorm = bool(cfg.post_layernorm)
         if arch is not None:
             self.model = CLIPVisionModel(CLIPVisionConfig(**arch))
-        elif pretrained:
-            try:
-                self.model = CLIPVisionModel.from_pretrained(cfg.model)
-            except (OSError, ValueError) as e:
-                raise OSError(f"could not load the vision encoder {cfg.model!r} with from_pretrained ({e}); "
-                              f"give a local folder or a reachable hub id") from e
+        elif pretrained and cfg.pretrained:
+            self.model = load_pretrained(CLIPVisionModel.from_pretrained, cfg.model, "vision encoder",
+                                         "--vision-model (policy.vision.model)")
         elif Path(cfg.model).is_dir():
             self.model = CLIPVisionModel(CLIPVisionConfig.from_pretrained(cfg.model))
         else:
@@ -93,7 +97,8 @@ class ClipPatchEncoder(nn.Module):
         if n > 0:
             for mod in (self.core.embeddings, self.core.pre_layrnorm, *self.core.encoder.layers[:n]):
                 mod.requires_grad_(False)
-        self.core.post_layernorm.requires_grad_(False)
+        if not self.post_layernorm or n > 0:
+            self.core.post_layernorm.requires_grad_(False)
 
     def frozen_modules(self) -> list[nn.Module]:
         mods = [self.core.embeddings, self.core.pre_layrnorm, *self.core.encoder.layers, self.core.post_layernorm]
@@ -105,8 +110,8 @@ class ClipPatchEncoder(nn.Module):
         h, w = pixels.shape[-2:]
         if h < self.patch_size or w < self.patch_size:
             raise ValueError(f"image {h}x{w} is smaller than the ViT patch size {self.patch_size}")
-        out = self.model(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state
-        return out[:, 1:]
+        out = self.model(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state[:, 1:]
+        return self.core.post_layernorm(out) if self.post_layernorm else out
 
 
 def sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
