@@ -274,7 +274,7 @@ def test_epochs_resolve_to_steps_and_paper_stages_follow_the_official_settings()
     assert tc.resolve_steps(100, world_size=2).steps == math.ceil(2.5 * (100 // 16) / 2)
     assert TrainConfig(steps=7).resolve_steps(100).steps == 7
     stages = paper_stages()
-    assert stages["stage1"].language == "standard" and stages["stage2"].language == "natural"
+    assert stages["stage1"].language == "standard" and stages["stage2"].language == "natural+standard"
     assert stages["stage1"].train.epochs == 10 and stages["stage2"].train.epochs == 5
     assert stages["stage1"].train.lr == 2e-5 and stages["stage1"].train.batch_size == 64
     assert stages["stage1"].train.warmup_steps == 500

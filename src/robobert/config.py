@@ -17,6 +17,9 @@ from typing import Any, TypeVar
 
 T = TypeVar("T", bound="Config")
 
+#: The training stages of the recipe (docs/train.md): the paper's two stages and the one-stage ablation.
+STAGES = ("stage1", "stage2", "direct")
+
 
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of range."""

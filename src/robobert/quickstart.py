@@ -5,7 +5,8 @@ Five phases, each resumable, each recorded in ``OUT/phases.json`` once finished:
 1. ``collect``   scripted-expert demonstrations in scenes A, B, C (CALVIN's on-disk format);
 2. ``convert``   into the fast store;
 3. ``train``     the ``tiny`` preset through both stages (standard language with the vision encoder
-                 frozen but for its last block, then natural language with everything unfrozen),
+                 frozen but for its last block, then the standard and natural sentences with
+                 everything unfrozen),
                  with the paper's augmentations;
 4. ``evaluate``  CALVIN's long-horizon protocol in the unseen scene D with the held-out evaluation
                  sentences, plus a rollout video of the first chain;

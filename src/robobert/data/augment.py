@@ -4,6 +4,10 @@
   sample with probability ``prob`` (pixels drawn independently per frame and camera);
 - affine translation: an integer pixel shift of up to ``amplitude`` x the image size, one per sample
   and camera, the same for every frame of the window;
+- random resized crop (the authors' stage 1): a square crop of area fraction ``U(scale, 1)`` at a
+  random place, resized back (bilinear), for each frame and camera with probability ``prob``;
+- rotation (the authors' stage 1 of ABCD): an angle ``U(-deg, deg)`` about the centre,
+  nearest-neighbour, black outside, for each frame and camera with probability ``prob``;
 - HSV colour jitter: one (hue shift, saturation gain, value gain) per sample, the same for every
   frame and camera;
 - robotic mixup: one ``lam ~ Beta(alpha, alpha)`` per batch and a permuted partner;
@@ -17,8 +21,11 @@ differ from the batch's.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from robobert.data.config import AugmentConfig
 
@@ -100,6 +107,49 @@ def translate(x: torch.Tensor, shift: torch.Tensor, padding: str = "zeros") -> t
             elif dx < 0:
                 out[i, :, :, w + dx:] = out[i, :, :, w + dx - 1:w + dx]
     return out
+
+
+def warp(x: torch.Tensor, theta: torch.Tensor, apply: torch.Tensor, mode: str) -> torch.Tensor:
+    """Resample the selected frames of ``x`` ``(B, To, H, W, 3)`` through affine maps (a new tensor).
+
+    ``theta`` ``(B, To, 2, 3)`` maps output to input coordinates in ``affine_grid``'s normalised
+    [-1, 1] frame; ``apply`` ``(B, To)`` bool selects the frames warped, the others are copied
+    unchanged. Pixels that map outside the image become 0; ``mode`` is "bilinear" or "nearest".
+    """
+    out = _new_like(x)
+    planes, out_planes = x.movedim(-1, -3), out.movedim(-1, -3)  # (B, To, 3, H, W) views
+    out_planes.copy_(planes)
+    sel = apply.nonzero(as_tuple=True)
+    if sel[0].numel():
+        frames = planes[sel]  # (n, 3, H, W)
+        grid = F.affine_grid(theta[sel].to(frames.dtype), list(frames.shape), align_corners=False)
+        out_planes[sel] = F.grid_sample(frames, grid, mode=mode, padding_mode="zeros", align_corners=False)
+    return out
+
+
+def crop_theta(area: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Affine maps of square crops: ``area`` ``(...)`` fraction of the image, ``u`` ``(..., 2)`` uniform
+    place of the crop -> ``(..., 2, 3)``. The crop's side is ``sqrt(area)`` of each image side."""
+    k = area.sqrt()
+    centre = (u * 2.0 - 1.0) * (1.0 - k)[..., None]
+    theta = torch.zeros(*area.shape, 2, 3, dtype=torch.float32, device=area.device)
+    theta[..., 0, 0] = k
+    theta[..., 1, 1] = k
+    theta[..., :, 2] = centre
+    return theta
+
+
+def rotation_theta(degrees: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Affine maps of rotations about the image centre by ``degrees`` ``(...)`` -> ``(..., 2, 3)``,
+    corrected for the aspect ratio (normalised coordinates scale rows and columns differently)."""
+    a = degrees * (math.pi / 180.0)
+    c, s = a.cos(), a.sin()
+    theta = torch.zeros(*degrees.shape, 2, 3, dtype=torch.float32, device=degrees.device)
+    theta[..., 0, 0] = c
+    theta[..., 0, 1] = -s * height / width
+    theta[..., 1, 0] = s * width / height
+    theta[..., 1, 1] = c
+    return theta
 
 
 def rgb_to_hsv(rgb: torch.Tensor) -> torch.Tensor:
@@ -184,7 +234,8 @@ class Augmenter:
     def images(self, batch: dict, generator: torch.Generator | None = None) -> dict:
         """A new batch whose ``images`` are float32 in [0, 1], translated, jittered and noised.
 
-        Order: translation, colour jitter, salt-and-pepper (so impulses stay pure black/white).
+        Order: translation, resized crop, rotation, colour jitter, salt-and-pepper (so impulses stay
+        pure black/white).
         Other keys are passed through untouched.
         """
         cfg = self.cfg
@@ -202,6 +253,18 @@ class Augmenter:
                 size = torch.tensor([h, w], device=dev, dtype=torch.float32)
                 shift = torch.round(u * cfg.translate_amplitude * size).long()
                 images[c] = translate(x, shift, cfg.translate_padding)
+        if cfg.resized_crop and cfg.resized_crop_scale < 1.0:
+            for c, x in images.items():
+                lead = tuple(x.shape[:2])
+                apply = _rand(lead, generator, dev) < cfg.resized_crop_prob
+                area = cfg.resized_crop_scale + (1.0 - cfg.resized_crop_scale) * _rand(lead, generator, dev)
+                images[c] = warp(x, crop_theta(area, _rand(lead + (2,), generator, dev)), apply, "bilinear")
+        if cfg.rotate and cfg.rotate_degrees > 0:
+            for c, x in images.items():
+                lead = tuple(x.shape[:2])
+                apply = _rand(lead, generator, dev) < cfg.rotate_prob
+                degrees = (_rand(lead, generator, dev) * 2.0 - 1.0) * cfg.rotate_degrees
+                images[c] = warp(x, rotation_theta(degrees, x.shape[2], x.shape[3]), apply, "nearest")
         if cfg.color_jitter:
             u = _rand((bsz, 3), generator, dev) * 2.0 - 1.0
             hue, sat, val = u[:, 0] * cfg.jitter_hue, 1.0 + u[:, 1] * cfg.jitter_saturation, \

@@ -1,7 +1,11 @@
 """Configs of the data area: where the store is, how windows are cut, which augmentations run.
 
 ``DataConfig`` describes the training/validation datasets (``build_datasets``), ``AugmentConfig``
-the four augmentations of the paper (``Augmenter``), with the paper's values as defaults.
+the augmentations (``Augmenter``): the paper's four, the authors' random resized crop and rotation,
+and in which training stages each one runs. Its defaults are this project's general-purpose
+choices, not a copy of the paper: where they differ from the paper or the authors' code is listed in
+docs/train.md ("The paper recipe against the paper and the authors' code"); the ``paper`` recipe sets
+the authors' scope (``robobert.train.config.paper_augment``).
 """
 
 from __future__ import annotations
@@ -9,21 +13,29 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from robobert.config import Config, require
+from robobert.config import STAGES, Config, require
 from robobert.data.mirror import MIRROR_ACTION_SIGNS
 
 LanguageMode = Literal["standard", "natural", "natural+standard"]
+#: Names of the batched augmentations that ``AugmentConfig.scope`` can restrict to some training stages
+#: (the mirror is drawn per sample by the dataset and is not scoped).
+AUGMENTATIONS = ("salt_pepper", "translate", "resized_crop", "rotate", "color_jitter", "mixup")
 WindowEnd = Literal["pad", "drop"]
 
 
 @dataclasses.dataclass
 class AugmentConfig(Config):
-    """The paper's four augmentations (section "Data Augmentation"), each switchable.
+    """The augmentations, each switchable, and the stages each runs in (``scope``).
 
-    Defaults are the values of the paper's ablation: salt-and-pepper SNR 0.95 applied with
-    probability 0.8, random translation of amplitude 15 % of the image size, HSV colour jitter 0.4,
-    robotic mixup with ``lambda ~ Beta(0.4, 0.4)``. Translation is off by default because the paper
-    found it harmful on CALVIN (Table 3); the other three are on.
+    The paper's four (section "Data Augmentation", values of its ablation where it gives them):
+    salt-and-pepper SNR 0.95 (probability 0.8 per sample, the authors' value), random translation of
+    amplitude 15 % (off: the paper found it harmful on CALVIN, Table 3, and the authors never call it),
+    HSV colour jitter (saturation and value 0.4 as the paper's "HSV = 0.4", but hue only 0.02: the
+    authors' hue 0.4 is followed by restoring the red, pink and blue block pixels, which this project
+    does not do, and a large hue shift would swap the colours the instructions name), robotic mixup
+    with ``lambda ~ Beta(0.4, 0.4)``. The authors' stage 1 adds a random resized crop (``resized_crop``)
+    and, for ABCD, a rotation (``rotate``); both are off by default. ``scope`` maps an augmentation's
+    name (:data:`AUGMENTATIONS`) to the training stages it runs in; one not named runs in every stage.
     """
 
     salt_pepper: bool = True
@@ -45,10 +57,27 @@ class AugmentConfig(Config):
     jitter_value: float = 0.4
     """Value (brightness) gain drawn in ``[1 - v, 1 + v]``."""
 
+    resized_crop: bool = False
+    """The authors' stage-1 random resized crop: a square crop of a random fraction in
+    ``[resized_crop_scale, 1]`` of the image area, at a random place, resized back to the image size
+    (bilinear); drawn independently for every frame and camera, as theirs."""
+    resized_crop_scale: float = 0.85
+    resized_crop_prob: float = 0.9
+
+    rotate: bool = False
+    """The authors' stage-1 rotation (ABCD): a random angle in ``[-rotate_degrees, rotate_degrees]``
+    about the image centre, nearest-neighbour, uncovered pixels black; independent per frame and camera."""
+    rotate_degrees: float = 15.0
+    rotate_prob: float = 0.9
+
     mixup: bool = True
     mixup_alpha: float = 0.4
     mixup_proprio: bool = True
     """Also mix ``proprio`` (it is part of the observation ``x`` of the paper's formula)."""
+
+    scope: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
+    """Training stages each augmentation runs in, e.g. ``{"mixup": ("stage2",)}``; an augmentation not
+    named runs in every stage. Keys: :data:`AUGMENTATIONS`; values: ``stage1``, ``stage2``, ``direct``."""
 
     mirror: bool = False
     """Not in the paper: show a training sample in a left-right mirror (``robobert.data.mirror``) with
@@ -69,6 +98,15 @@ class AugmentConfig(Config):
                 f"jitter_saturation must be in [0, 1), got {self.jitter_saturation}")
         require(0.0 <= self.jitter_value < 1.0, f"jitter_value must be in [0, 1), got {self.jitter_value}")
         require(self.mixup_alpha > 0.0, f"mixup_alpha must be > 0, got {self.mixup_alpha}")
+        require(0.0 < self.resized_crop_scale <= 1.0,
+                f"resized_crop_scale must be in (0, 1], got {self.resized_crop_scale}")
+        require(0.0 <= self.resized_crop_prob <= 1.0, f"resized_crop_prob must be in [0, 1], got {self.resized_crop_prob}")
+        require(0.0 <= self.rotate_degrees <= 180.0, f"rotate_degrees must be in [0, 180], got {self.rotate_degrees}")
+        require(0.0 <= self.rotate_prob <= 1.0, f"rotate_prob must be in [0, 1], got {self.rotate_prob}")
+        for name, stages in self.scope.items():
+            require(name in AUGMENTATIONS, f"augment.scope names unknown augmentation {name!r}; known: {list(AUGMENTATIONS)}")
+            unknown = [s for s in stages if s not in STAGES]
+            require(not unknown, f"augment.scope[{name!r}] names unknown stage(s) {unknown}; known: {list(STAGES)}")
         require(0.0 <= self.mirror_prob <= 1.0, f"mirror_prob must be in [0, 1], got {self.mirror_prob}")
         require(all(s in (-1.0, 1.0) for s in self.mirror_action_signs),
                 f"mirror_action_signs must be +-1 each, got {self.mirror_action_signs}")
@@ -76,7 +114,18 @@ class AugmentConfig(Config):
     @classmethod
     def none(cls) -> "AugmentConfig":
         """Every augmentation switched off (images are still converted to float in [0, 1])."""
-        return cls(salt_pepper=False, translate=False, color_jitter=False, mixup=False, mirror=False)
+        return cls(salt_pepper=False, translate=False, color_jitter=False, resized_crop=False, rotate=False,
+                   mixup=False, mirror=False)
+
+    def for_stage(self, stage: str) -> "AugmentConfig":
+        """This config with every augmentation whose ``scope`` leaves out ``stage`` switched off."""
+        require(stage in STAGES, f"unknown training stage {stage!r}; known: {list(STAGES)}")
+        off = {name: False for name, stages in self.scope.items() if stage not in stages}
+        return self.replace(**off) if off else self
+
+    def active(self) -> tuple[str, ...]:
+        """Names of the augmentations switched on (before ``scope``)."""
+        return tuple(name for name in AUGMENTATIONS if getattr(self, name))
 
 
 @dataclasses.dataclass

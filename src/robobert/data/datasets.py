@@ -22,7 +22,7 @@ from robobert.data.language import LanguagePool
 from robobert.data.sources import DataError, Source, match_scenes
 from robobert.data.stats import action_stats, proprio_stats
 from robobert.data.store import Store, StoredAnnotation, is_store
-from robobert.data.windows import WindowDataset, split_by_episode
+from robobert.data.windows import WindowDataset, split_by_episode, window_index
 
 
 class SourceFrames:
@@ -79,6 +79,63 @@ def make_pool(annotations: Iterable[StoredAnnotation], language: LanguageMode, e
     return LanguagePool([(a.task, a.sentence) for a in annotations], language, exclude)
 
 
+def _open_store(path: str | Path) -> Store:
+    path = Path(path)
+    if path.exists() and not is_store(path) and not (path / "manifest.json").exists():
+        raise DataError(f"{path} is not a converted store; run `robobert convert {path} STORE` first")
+    return Store(path)
+
+
+def _split(cfg: DataConfig) -> tuple[Store, list[StoredAnnotation], Store, list[StoredAnnotation]]:
+    """``(store, training annotations, validation store, validation annotations)`` of ``cfg``."""
+    if not cfg.path:
+        raise DataError("DataConfig.path is empty: point it to a store written by `robobert convert`")
+    store = _open_store(cfg.path)
+    anns = _select_scenes(store, store.annotations, tuple(cfg.scenes))
+    if cfg.val_path:
+        # a separate validation store (e.g. CALVIN's validation/ split of scene D) is used whole:
+        # ``scenes`` selects the training scenes only
+        val_store = _open_store(cfg.val_path)
+        return store, anns, val_store, list(val_store.annotations)
+    tr, va = split_by_episode(anns, cfg.val_fraction, cfg.seed)
+    return store, [anns[i] for i in tr], store, [anns[i] for i in va]
+
+
+def _frames(annotations: Iterable[StoredAnnotation]) -> int:
+    """Distinct store rows covered by the annotation windows (overlapping windows counted once)."""
+    covered, end = 0, -1
+    for a in sorted(annotations, key=lambda a: a.start):
+        if a.end > end:
+            covered += a.end - max(a.start, end + 1) + 1
+            end = a.end
+    return covered
+
+
+def describe_data(cfg: DataConfig) -> str:
+    """Two lines naming where training and validation samples come from: annotated frames,
+    annotations and windows of each (what ``robobert train`` prints before it starts)."""
+    store, train_anns, val_store, val_anns = _split(cfg)
+
+    def part(anns: list[StoredAnnotation]) -> str:
+        windows = len(window_index(anns, cfg.n_obs_steps, cfg.horizon, cfg.window_end))
+        return f"{_frames(anns):,} frames ({len(anns):,} annotations, {windows:,} windows)"
+
+    lines = [f"training data: {part(train_anns)} of {store.path}"
+             + (f", scenes {list(cfg.scenes)}" if cfg.scenes else "")]
+    calvin = (store.manifest.get("source") or {}).get("format") == "calvin"
+    if cfg.val_path:
+        lines.append(f"validation data: {part(val_anns)} of {val_store.path}")
+    elif val_anns:
+        lines.append(f"validation data: {part(val_anns)} held out of the training store (val_fraction "
+                     f"{cfg.val_fraction})" + ("; for CALVIN the documented choice is the dataset's own "
+                                               "validation/ folder, converted and passed as --val-data"
+                                               if calvin else ""))
+    else:
+        lines.append("validation data: none" + (" (for CALVIN: convert the dataset's validation/ folder and "
+                                                 "pass it as --val-data)" if calvin else ""))
+    return "\n".join(lines)
+
+
 def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude: Iterable[str] = ()
                    ) -> tuple[WindowDataset, WindowDataset | None]:
     """``(train, val)`` datasets of the store at ``cfg.path`` (``val`` is None when nothing is held out).
@@ -86,22 +143,8 @@ def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude
     ``exclude`` adds sentences (e.g. evaluation sentences) to ``cfg.exclude_sentences``; excluded
     sentences never appear as instructions, in training or validation.
     """
-    if not cfg.path:
-        raise DataError("DataConfig.path is empty: point it to a store written by `robobert convert`")
-    path = Path(cfg.path)
-    if path.exists() and not is_store(path) and not (path / "manifest.json").exists():
-        raise DataError(f"{path} is not a converted store; run `robobert convert {path} STORE` first")
-    store = Store(path)
+    store, train_anns, val_store, val_anns = _split(cfg)
     excluded = tuple(cfg.exclude_sentences) + tuple(exclude)
-    anns = _select_scenes(store, store.annotations, tuple(cfg.scenes))
-    if cfg.val_path:
-        # a separate validation store (e.g. CALVIN's validation/ split of scene D) is used whole:
-        # ``scenes`` selects the training scenes only
-        train_anns, val_store = anns, Store(cfg.val_path)
-        val_anns = val_store.annotations
-    else:
-        tr, va = split_by_episode(anns, cfg.val_fraction, cfg.seed)
-        train_anns, val_anns, val_store = [anns[i] for i in tr], [anns[i] for i in va], store
     common = dict(cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
                   window_end=cfg.window_end, use_proprio=cfg.use_proprio)
     if cfg.use_proprio and "robot_obs" not in store.keys:

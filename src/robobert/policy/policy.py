@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from robobert.config import STAGES
 from robobert.policy.configuration import PolicyConfig
 from robobert.policy.diffusion import ActionDiffusion
 from robobert.policy.fusion import FusionDecoder
@@ -33,7 +34,6 @@ from robobert.policy.precision import Bfloat16Shadow, use_cpu_bf16
 from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
                                     default_normalization)
 
-STAGES = ("stage1", "stage2", "direct")
 COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
 _NO_DECAY = ("norm", "embed", "latents", "bias")
 

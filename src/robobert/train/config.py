@@ -9,9 +9,12 @@
                  ``robobert train --resume --out RUN`` needs nothing else.
 
 The paper's recipe: stage 1 trains on the "standard" language with the vision encoder frozen but for
-its last block; stage 2 starts from stage 1's (EMA) weights with a fresh optimiser and warm-up, unfreezes
-everything the policy config unfreezes and trains on natural language. ``direct`` is the "NL. directly"
-ablation: one stage on natural language from the start, everything unfrozen.
+its last block; stage 2 starts from stage 1's weights with a fresh optimiser and warm-up, unfreezes
+everything the policy config unfreezes and trains on the standard *and* the natural sentences (the
+paper's L in {standard, natural}; the authors' code samples both too). ``direct`` is the "NL.
+directly" ablation: one stage on natural language from the start, everything unfrozen.
+:func:`paper_recipe` is the whole ``--preset paper`` run: the paper where it speaks, the authors' code
+where it is silent (every difference: docs/train.md).
 """
 
 from __future__ import annotations
@@ -20,13 +23,13 @@ import dataclasses
 import math
 from typing import Literal
 
-from robobert.config import Config, require
-from robobert.data.config import DataConfig
+from robobert.config import STAGES, Config, require
+from robobert.data.config import AugmentConfig, DataConfig
 from robobert.policy.configuration import PolicyConfig
 from robobert.train.ema import EMAConfig
 
 RECIPES = ("stage1", "stage2", "two-stage", "direct")
-STAGE_NAMES = ("stage1", "stage2", "direct")
+STAGE_NAMES = STAGES
 
 
 @dataclasses.dataclass
@@ -35,6 +38,7 @@ class TrainConfig(Config):
 
     steps: int = 1000
     epochs: float | None = None              # when set, steps = ceil(epochs * batches per epoch / grad_accum)
+    max_steps: int | None = None             # cap on the (resolved) steps, e.g. for a dry run of a long recipe
     batch_size: int = 32                     # per process and micro-batch
     grad_accum: int = 1
     lr: float = 1e-4
@@ -63,6 +67,7 @@ class TrainConfig(Config):
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
         require(self.epochs is None or self.epochs > 0, f"train.epochs must be positive, got {self.epochs}")
+        require(self.max_steps is None or self.max_steps >= 1, f"train.max_steps must be >= 1, got {self.max_steps}")
         require(self.batch_size >= 1, f"train.batch_size must be >= 1, got {self.batch_size}")
         require(self.grad_accum >= 1, f"train.grad_accum must be >= 1, got {self.grad_accum}")
         require(self.lr > 0, f"train.lr must be positive, got {self.lr}")
@@ -81,12 +86,15 @@ class TrainConfig(Config):
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows
-        (unchanged when ``epochs`` is None). An epoch is ``num_samples // (batch_size * world_size)``
-        micro-batches."""
-        if self.epochs is None:
-            return self
-        per_epoch = max(1, num_samples // (self.batch_size * world_size))
-        return self.replace(steps=max(1, math.ceil(self.epochs * per_epoch / self.grad_accum)))
+        (kept when ``epochs`` is None), then capped at ``max_steps``. An epoch is
+        ``num_samples // (batch_size * world_size)`` micro-batches."""
+        steps = self.steps
+        if self.epochs is not None:
+            per_epoch = max(1, num_samples // (self.batch_size * world_size))
+            steps = max(1, math.ceil(self.epochs * per_epoch / self.grad_accum))
+        if self.max_steps is not None:
+            steps = min(steps, self.max_steps)
+        return self if steps == self.steps else self.replace(steps=steps)
 
     @property
     def samples_per_step(self) -> int:
@@ -109,23 +117,62 @@ def _default_stage1() -> StageConfig:
 
 
 def _default_stage2() -> StageConfig:
-    return StageConfig(freeze="stage2", language="natural")
+    return StageConfig(freeze="stage2", language="natural+standard")
 
 
 def _default_direct() -> StageConfig:
     return StageConfig(freeze="direct", language="natural")
 
 
-def paper_stages(stage2_epochs: float = 5.0) -> dict[str, StageConfig]:
+PaperSplit = Literal["ABCD", "ABC"]
+#: The authors' stage-2 length per CALVIN split (epochs): 5 for ABCD->D, 15 for ABC->D.
+PAPER_STAGE2_EPOCHS = {"ABCD": 5.0, "ABC": 15.0}
+
+
+def paper_stages(split: PaperSplit = "ABCD") -> dict[str, StageConfig]:
     """The official RoboBERT optimisation: AdamW lr 2e-5, weight decay 1e-6, cosine schedule with 500
-    warm-up steps, batch 64 per process; stage 1 for 10 epochs, stage 2 for 5 (ABCD->D; the authors
-    used 15 for ABC->D). ``direct`` gets stage 1 + stage 2's epochs. Keys: stage1, stage2, direct."""
+    warm-up steps, batch 64 per process, fp32, no gradient clipping, no EMA (the authors create one
+    and never step it, so their checkpoints hold the raw weights); stage 1 for 10 epochs on the
+    standard sentences, stage 2 for 5 (ABCD->D) or 15 (ABC->D) on the standard and natural ones.
+    ``direct`` gets stage 1 + stage 2's epochs on natural sentences. Keys: stage1, stage2, direct."""
+    require(split in PAPER_STAGE2_EPOCHS, f"unknown CALVIN split {split!r}; known: {list(PAPER_STAGE2_EPOCHS)}")
+    stage2_epochs = PAPER_STAGE2_EPOCHS[split]
+
     def tc(epochs: float) -> TrainConfig:
-        return TrainConfig(epochs=epochs, batch_size=64, lr=2e-5, weight_decay=1e-6, warmup_steps=500)
+        return TrainConfig(epochs=epochs, batch_size=64, lr=2e-5, weight_decay=1e-6, warmup_steps=500,
+                           grad_clip=None, precision="fp32", ema=EMAConfig(enabled=False))
 
     return {"stage1": StageConfig(freeze="stage1", language="standard", train=tc(10.0)),
-            "stage2": StageConfig(freeze="stage2", language="natural", train=tc(stage2_epochs)),
+            "stage2": StageConfig(freeze="stage2", language="natural+standard", train=tc(stage2_epochs)),
             "direct": StageConfig(freeze="direct", language="natural", train=tc(10.0 + stage2_epochs))}
+
+
+def paper_augment(split: PaperSplit = "ABCD") -> AugmentConfig:
+    """The authors' augmentation scope per split. Every stage: colour jitter. ABCD: stage 1 adds a
+    random resized crop (area 0.85-1, p 0.9), a rotation (up to 15 degrees, p 0.9) and salt-and-pepper;
+    stage 2 salt-and-pepper; no mixup. ABC: stage 1 only the crop; stage 2 salt-and-pepper and robotic
+    mixup (which the paper credits on ABC and the authors' code means to apply there, although as
+    written it returns the batch unchanged). ``direct`` gets what either stage gets."""
+    require(split in PAPER_STAGE2_EPOCHS, f"unknown CALVIN split {split!r}; known: {list(PAPER_STAGE2_EPOCHS)}")
+    everywhere = ("stage1", "stage2", "direct")
+    if split == "ABCD":
+        scope = {"resized_crop": ("stage1", "direct"), "rotate": ("stage1", "direct"), "salt_pepper": everywhere}
+    else:
+        scope = {"resized_crop": ("stage1", "direct"), "salt_pepper": ("stage2", "direct"),
+                 "mixup": ("stage2", "direct")}
+    return AugmentConfig(salt_pepper=True, translate=False, color_jitter=True, resized_crop=True,
+                         rotate=split == "ABCD", mixup=split == "ABC", scope=scope)
+
+
+def paper_recipe(split: PaperSplit = "ABCD", **run_fields) -> "RunConfig":
+    """The whole ``--preset paper`` run: the ``paper`` policy, :func:`paper_stages`, and the data as the
+    authors cut it: windows whose 16 actions all lie inside the annotation (``window_end="drop"``),
+    :func:`paper_augment`, and the whole training split for training (``val_fraction=0``: validation
+    comes from ``data.val_path``, CALVIN's own ``validation/`` folder converted to a store)."""
+    from robobert.policy.configuration import make_preset
+
+    data = DataConfig(window_end="drop", val_fraction=0.0, augment=paper_augment(split))
+    return RunConfig(policy=make_preset("paper"), data=data, **paper_stages(split), **run_fields)
 
 
 @dataclasses.dataclass

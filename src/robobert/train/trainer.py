@@ -163,7 +163,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     policy.to(device)
     optimizer = build_optimizer(groups, tc)
     scheduler = build_scheduler(optimizer, tc)
-    augmenter, aug_gen = make_augmenter(run_cfg.data.augment, device, tc.seed * 1000 + rank + 1)
+    augmenter, aug_gen = make_augmenter(run_cfg.data.augment.for_stage(name), device, tc.seed * 1000 + rank + 1)
     generators = {"augment": aug_gen}
     step_module = TrainStep(policy, augmenter, aug_gen)
     step_module, optimizer = accelerator.prepare(step_module, optimizer)
