@@ -22,10 +22,11 @@ def test_crop_theta_identity_and_a_corner_crop():
     torch.testing.assert_close(warp(x, full, torch.ones(4, 2, dtype=torch.bool), "bilinear"), x)
     # a quarter of the area at the top-left corner: the top-left 8x8 pixels blown up 2x
     corner = crop_theta(torch.full((4, 2), 0.25), torch.zeros(4, 2, 2))
-    out = warp(x, corner, torch.ones(4, 2, dtype=torch.bool), "bilinear")
+    out = warp(x, corner, torch.ones(4, 2, dtype=torch.bool), "bilinear", "border")
     up = torch.nn.functional.interpolate(x[:, :, :8, :8].flatten(0, 1).movedim(-1, 1), scale_factor=2,
                                          mode="bilinear", align_corners=False).movedim(1, -1).view_as(x)
-    torch.testing.assert_close(out, up, atol=1e-5, rtol=0)
+    # the last output row / column interpolates towards pixel 8, just outside the crop; the rest is exact
+    torch.testing.assert_close(out[:, :, :15, :15], up[:, :, :15, :15], atol=1e-5, rtol=0)
 
 
 def test_rotation_by_90_degrees_is_an_exact_turn_and_unselected_frames_stay():

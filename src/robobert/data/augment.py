@@ -1,4 +1,5 @@
-"""The paper's four augmentations, applied to whole batches on the training device (pure torch).
+"""The augmentations (the paper's four and the authors' stage-1 geometry), applied to whole batches on the
+training device (pure torch).
 
 - salt-and-pepper noise: ``1 - snr`` of a window's pixels become black or white (half each), for a
   sample with probability ``prob`` (pixels drawn independently per frame and camera);
@@ -109,12 +110,14 @@ def translate(x: torch.Tensor, shift: torch.Tensor, padding: str = "zeros") -> t
     return out
 
 
-def warp(x: torch.Tensor, theta: torch.Tensor, apply: torch.Tensor, mode: str) -> torch.Tensor:
+def warp(x: torch.Tensor, theta: torch.Tensor, apply: torch.Tensor, mode: str, padding: str = "zeros"
+         ) -> torch.Tensor:
     """Resample the selected frames of ``x`` ``(B, To, H, W, 3)`` through affine maps (a new tensor).
 
     ``theta`` ``(B, To, 2, 3)`` maps output to input coordinates in ``affine_grid``'s normalised
     [-1, 1] frame; ``apply`` ``(B, To)`` bool selects the frames warped, the others are copied
-    unchanged. Pixels that map outside the image become 0; ``mode`` is "bilinear" or "nearest".
+    unchanged. ``mode`` is "bilinear" or "nearest"; pixels that map outside the image become 0
+    (``padding="zeros"``) or copy the nearest edge pixel (``"border"``).
     """
     out = _new_like(x)
     planes, out_planes = x.movedim(-1, -3), out.movedim(-1, -3)  # (B, To, 3, H, W) views
@@ -123,7 +126,7 @@ def warp(x: torch.Tensor, theta: torch.Tensor, apply: torch.Tensor, mode: str) -
     if sel[0].numel():
         frames = planes[sel]  # (n, 3, H, W)
         grid = F.affine_grid(theta[sel].to(frames.dtype), list(frames.shape), align_corners=False)
-        out_planes[sel] = F.grid_sample(frames, grid, mode=mode, padding_mode="zeros", align_corners=False)
+        out_planes[sel] = F.grid_sample(frames, grid, mode=mode, padding_mode=padding, align_corners=False)
     return out
 
 
@@ -258,7 +261,7 @@ class Augmenter:
                 lead = tuple(x.shape[:2])
                 apply = _rand(lead, generator, dev) < cfg.resized_crop_prob
                 area = cfg.resized_crop_scale + (1.0 - cfg.resized_crop_scale) * _rand(lead, generator, dev)
-                images[c] = warp(x, crop_theta(area, _rand(lead + (2,), generator, dev)), apply, "bilinear")
+                images[c] = warp(x, crop_theta(area, _rand(lead + (2,), generator, dev)), apply, "bilinear", "border")
         if cfg.rotate and cfg.rotate_degrees > 0:
             for c, x in images.items():
                 lead = tuple(x.shape[:2])

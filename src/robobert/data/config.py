@@ -154,7 +154,9 @@ class DataConfig(Config):
     """Keep only training annotations recorded in these scenes (``"A"`` matches ``calvin_scene_A``);
     empty: all. A separate ``val_path`` store is used whole."""
     val_fraction: float = 0.1
-    """Fraction of recording episodes held out for validation (0 disables the split)."""
+    """Fraction of recording episodes held out for validation (0 disables the split). For CALVIN the
+    documented choice is 0 with ``val_path`` a store of the dataset's own ``validation/`` folder, so that
+    training sees the whole training split (the paper recipe does this)."""
     seed: int = 0
     """Seed of the episode split (the split is a deterministic function of the seed)."""
     exclude_sentences: tuple[str, ...] = ()
