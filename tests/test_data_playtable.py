@@ -5,9 +5,8 @@ import pytest
 
 from robobert.data import DataConfig, build_datasets, convert
 from robobert.data.calvin import frame_path
-
-recorder = pytest.importorskip("robobert.sim.recorder")
-tasks_mod = pytest.importorskip("robobert.sim.tasks")
+from robobert.sim import recorder
+from robobert.sim import tasks as tasks_mod
 
 
 @pytest.fixture(scope="module")

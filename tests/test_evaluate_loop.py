@@ -19,7 +19,7 @@ from robobert.evaluate.report import markdown_table, summarize, write_report
 from robobert.evaluate.rollout import ChainResult, SubtaskResult, run_chain
 from robobert.evaluate.runner import RESULTS_FILE, EvalConfig, evaluate, load_finished
 from robobert.evaluate.sequences import EvalChain
-from robobert.evaluate.symbolic import CALVIN_TASK_ORDER
+from robobert.task_model import CALVIN_TASK_ORDER
 
 CODES = {t: i + 1 for i, t in enumerate(CALVIN_TASK_ORDER)}
 
@@ -89,8 +89,20 @@ TASKS = ("open_drawer", "push_into_drawer", "turn_on_led", "move_slider_right", 
 
 
 def test_protocol_types():
-    assert isinstance(CountingEnv(), EvalEnv)
-    assert isinstance(SolverPolicy(), EvalPolicy) and isinstance(NoopPolicy(), EvalPolicy)
+    """The real environments and policies satisfy the protocols the loop is written against."""
+    from robobert.evaluate.calvin import CalvinEvalEnv
+    from robobert.evaluate.envs import PlayTableEvalEnv
+    from robobert.evaluate.policies import CheckpointPolicy, ExpertPolicy
+
+    for env in (PlayTableEvalEnv, CalvinEvalEnv):
+        assert issubclass(env, EvalEnv), env
+    for policy in (CheckpointPolicy, ExpertPolicy, NoopPolicy):
+        assert issubclass(policy, EvalPolicy), policy
+
+    class Incomplete:  # a policy without reset/act is refused
+        def step(self, obs, instruction): ...
+
+    assert not issubclass(Incomplete, EvalPolicy)
 
 
 def test_full_chain_resets_policy_before_every_subtask():

@@ -24,15 +24,17 @@ torch.set_num_threads(1)
 
 
 def test_playtable_protocol_chains_are_feasible():
-    from robobert.sim.tasks import TASKS, task_precondition
+    from robobert.sim.tasks import TASKS
+    from robobert.task_model import PLAYTABLE
 
     model = playtable_protocol()
-    assert set(model.task_order) == set(TASKS) and "push_into_drawer" not in model.task_order
+    assert model is PLAYTABLE  # the experts and the recorder ask the same model
+    assert model.task_order == TASKS and "push_into_drawer" not in model.task_order
     chains = first_chains(200, model=model)
     for chain in chains:
         state = dict(chain.initial_state)
         for task in chain.tasks:
-            assert task_precondition(task, dict(state, stacked=int("stacked_top" in state.values()))), (chain, task)
+            assert model.can_attempt(state, task), (chain, task)
             state = model.apply(state, task)
     # the table's physics: a block placed in the slider lands on the uncovered half
     held = dict(led=0, lightbulb=0, slider="right", drawer="closed", red_block="grasped", blue_block="table",
@@ -56,7 +58,7 @@ def test_scripted_experts_reach_average_length_near_5(tmp_path):
 
 def test_eval_env_renders_at_the_configured_camera_sizes():
     from robobert.evaluate.runner import build_env
-    from robobert.evaluate.symbolic import calvin_initial_states
+    from robobert.task_model import calvin_initial_states
 
     env = build_env(EvalConfig(policy="noop", scene="D", static_size=(96, 96), gripper_size=(64, 48)))
     try:

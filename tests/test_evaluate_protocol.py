@@ -9,7 +9,7 @@ import pytest
 
 from robobert.evaluate import sequences
 from robobert.evaluate.sequences import chains_per_state, generate_chains, sample_chains_for_state
-from robobert.evaluate.symbolic import BLOCKS, CALVIN, CALVIN_TASK_ORDER, calvin_initial_states
+from robobert.task_model import BLOCKS, CALVIN, CALVIN_TASK_ORDER, calvin_initial_states
 
 
 def test_192_valid_initial_states():
@@ -121,7 +121,7 @@ def test_the_1000_chains():
 
 
 def _small_model():
-    from robobert.evaluate.symbolic import SymbolicModel
+    from robobert.task_model import SymbolicModel
 
     return SymbolicModel(CALVIN.task_order, CALVIN.categories, CALVIN.alternatives, CALVIN.initial_states[:6])
 

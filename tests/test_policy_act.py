@@ -13,8 +13,7 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def policy(tmp_path_factory):
-    bert = make_tiny_bert(tmp_path_factory.mktemp("bert"))
+def policy(bert):
     p = RoboBERTPolicy(micro_config(text_encoder_path=bert, gripper_index=None, proprio_dim=2))
     a = p.config.action_dim
     p.set_action_stats({"min": -2 * np.ones(a), "max": 2 * np.ones(a)})

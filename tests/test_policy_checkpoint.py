@@ -12,15 +12,14 @@ from safetensors import safe_open
 from robobert.policy import RoboBERTPolicy, make_preset
 from robobert.policy.checkpoint import CheckpointError
 from robobert.policy.configuration import TextConfig
-from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
+from robobert.policy.testing import micro_config
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def folders(tmp_path_factory):
-    root = tmp_path_factory.mktemp("enc")
-    return make_tiny_bert(root / "bert"), make_tiny_clip(root / "clip")
+def folders(bert, clip):
+    return bert, clip
 
 
 def _obs(seed):

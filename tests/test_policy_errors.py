@@ -14,8 +14,7 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def policy(tmp_path_factory):
-    bert = make_tiny_bert(tmp_path_factory.mktemp("bert"))
+def policy(bert):
     p = RoboBERTPolicy(micro_config(text_encoder_path=bert, proprio_dim=3))
     p.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
     return p

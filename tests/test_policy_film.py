@@ -10,7 +10,7 @@ import torch
 from robobert.config import ConfigError
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import VisionConfig
-from robobert.policy.testing import make_tiny_bert, micro_config
+from robobert.policy.testing import micro_config
 
 torch.set_num_threads(1)
 
@@ -20,11 +20,6 @@ SENTENCES = ("lift the red block", "push the blue block left")
 def _vision(film: bool) -> VisionConfig:
     return VisionConfig(backbone="conv", pretrained=False, image_size=32, conv_channels=(8, 16), conv_dim=16,
                         language_film=film)
-
-
-@pytest.fixture(scope="module")
-def bert(tmp_path_factory):
-    return make_tiny_bert(tmp_path_factory.mktemp("bert"))
 
 
 def _policy(bert, film: bool, seed: int = 0) -> RoboBERTPolicy:

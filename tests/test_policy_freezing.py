@@ -8,15 +8,14 @@ import torch
 
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import VisionConfig
-from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
+from robobert.policy.testing import make_tiny_clip, micro_config
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def folders(tmp_path_factory):
-    root = tmp_path_factory.mktemp("enc")
-    return make_tiny_bert(root / "bert"), make_tiny_clip(root / "clip", layers=3)
+def folders(bert, tmp_path_factory):
+    return bert, make_tiny_clip(tmp_path_factory.mktemp("clip3"), layers=3)
 
 
 def _batch(cfg, b=4):

@@ -11,14 +11,9 @@ from robobert.config import ConfigError
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import FusionConfig, VisionConfig
 from robobert.policy.keypoints import SpatialKeypoints, cell_centres
-from robobert.policy.testing import make_tiny_bert, micro_config
+from robobert.policy.testing import micro_config
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def bert(tmp_path_factory):
-    return make_tiny_bert(tmp_path_factory.mktemp("bert"))
 
 
 def _policy(bert, k: int, film: bool = False, seed: int = 0, image_size: int | None = 32) -> RoboBERTPolicy:

@@ -10,20 +10,10 @@ from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import FusionConfig, TextConfig, UnetConfig
 from robobert.policy.fusion import FusionDecoder
 from robobert.policy.normalize import Normalizer
-from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
+from robobert.policy.testing import micro_config
 from robobert.policy.unet import ConditionalUnet1D
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def bert(tmp_path_factory):
-    return make_tiny_bert(tmp_path_factory.mktemp("bert"))
-
-
-@pytest.fixture(scope="module")
-def clip(tmp_path_factory):
-    return make_tiny_clip(tmp_path_factory.mktemp("clip"))
 
 
 def _images(cameras, b, to, sizes, seed=0):

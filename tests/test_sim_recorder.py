@@ -147,8 +147,7 @@ def test_interrupted_collect_resumes(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     done = sorted(units.glob("C_*.npz"))
-    if proc.returncode == 0:  # it finished before the signal arrived: nothing to resume
-        pytest.skip("collection finished before it could be interrupted")
+    assert proc.returncode != 0, "collection finished before the signal: the units are too short to interrupt"
     assert proc.returncode == 130 and "resume" in err
     assert 1 <= len(done) < len(tasks) and not (tmp_path / "training" / "ep_start_end_ids.npy").exists()
     stamps = {u: u.stat().st_mtime_ns for u in done}

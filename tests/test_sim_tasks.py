@@ -1,14 +1,14 @@
-"""Task names, categories and instruction sentences of the play table."""
+"""Task names, categories and preconditions (the one task model) and the play table's sentences."""
 
 import pytest
 
-from robobert.sim.tasks import (CALVIN_TASKS, CATEGORIES, TASKS, UnknownTaskError, eval_sentence, parse_tasks,
-                                standard_sentence, task_category, task_precondition, train_sentences)
+from robobert.sim.tasks import TASKS, UnknownTaskError, eval_sentence, parse_tasks, standard_sentence, train_sentences
+from robobert.task_model import CALVIN, CALVIN_TASK_ORDER, PLAYTABLE
 
 
 def test_calvin_names():
-    assert len(CALVIN_TASKS) == 34 and len(set(CALVIN_TASKS)) == 34
-    assert set(CALVIN_TASKS) - set(TASKS) == {"push_into_drawer"}
+    assert len(CALVIN_TASK_ORDER) == 34 and len(set(CALVIN_TASK_ORDER)) == 34
+    assert set(CALVIN_TASK_ORDER) - set(TASKS) == {"push_into_drawer"}
     required = {"open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led", "turn_off_led",
                 "turn_on_lightbulb", "turn_off_lightbulb", "place_in_slider", "place_in_drawer", "stack_block",
                 "unstack_block"}
@@ -18,13 +18,15 @@ def test_calvin_names():
 
 
 def test_categories():
-    assert {task_category(t) for t in CALVIN_TASKS} == set(CATEGORIES)
-    assert task_category("rotate_red_block_left") == task_category("rotate_pink_block_right") == "rotation"
-    assert task_category("stack_block") == task_category("unstack_block") == "stack"
-    assert task_category("open_drawer") == "drawer" and task_category("move_slider_left") == "slider"
-    assert task_category("turn_on_led") == "led" != task_category("turn_on_lightbulb")
-    with pytest.raises(UnknownTaskError, match="unknown task"):
-        task_category("fly_away")
+    cats = CALVIN.categories
+    assert set(cats.values()) == set(range(1, 12))  # CALVIN's 11 categories
+    assert cats["rotate_red_block_left"] == cats["push_pink_block_right"] == 1
+    assert cats["open_drawer"] == cats["close_drawer"] == 3 != cats["move_slider_left"]
+    assert cats["turn_on_led"] == cats["turn_off_lightbulb"] == 8
+    assert cats["stack_block"] != cats["unstack_block"]
+    assert PLAYTABLE.categories == {t: cats[t] for t in TASKS}  # the play table asks the same model
+    with pytest.raises(KeyError, match="unknown task"):
+        PLAYTABLE.can_attempt({}, "fly_away")
 
 
 def test_sentences():
@@ -51,14 +53,23 @@ def test_parse_and_preconditions():
         parse_tasks("push_into_drawer")
     state = {"led": 0, "lightbulb": 1, "slider": "left", "drawer": "closed", "red_block": "table",
              "blue_block": "slider_right", "pink_block": "slider_left", "grasped": 0}
-    assert task_precondition("open_drawer", state) and not task_precondition("close_drawer", state)
-    assert task_precondition("turn_on_led", state) and not task_precondition("turn_on_lightbulb", state)
-    assert task_precondition("lift_blue_block_slider", state)  # right half uncovered (door left)
-    assert not task_precondition("lift_pink_block_slider", state)  # behind the door
-    assert not task_precondition("place_in_slider", state)  # nothing held
+    can = PLAYTABLE.can_attempt
+    assert can(state, "open_drawer") and not can(state, "close_drawer")
+    assert can(state, "turn_on_led") and not can(state, "turn_on_lightbulb")
+    assert can(state, "lift_blue_block_slider")  # right half uncovered (door left)
+    assert not can(state, "lift_pink_block_slider")  # behind the door
+    assert not can(state, "place_in_slider")  # nothing held
     held = dict(state, red_block="grasped", grasped=1, blue_block="table")
-    assert not task_precondition("place_in_slider", dict(held, blue_block="slider_right"))
-    assert task_precondition("stack_block", held) and not task_precondition("open_drawer", held)
+    assert not can(dict(held, blue_block="slider_right"), "place_in_slider")
+    assert can(held, "stack_block") and not can(held, "open_drawer")
+    # the play table's drawer tray holds one block (CALVIN's own model does not ask)
+    full = dict(held, drawer="open", pink_block="drawer")
+    assert not can(full, "place_in_drawer") and CALVIN.can_attempt(full, "place_in_drawer")
+    assert can(dict(full, pink_block="table"), "place_in_drawer")
+    # a stack: it can be taken apart; neither of its blocks can be rotated or pushed
+    stacked = dict(state, red_block="stacked_top", blue_block="stacked_bottom")
+    assert can(stacked, "unstack_block") and not can(state, "unstack_block")
+    assert not can(stacked, "rotate_red_block_left") and not can(stacked, "push_blue_block_right")
 
 
 def test_named_block():

@@ -6,23 +6,19 @@
     stats = train_ds.action_stats
 """
 
-from robobert.data.augment import Augmenter
-from robobert.data.calvin import CalvinSource, read_annotations
-from robobert.data.config import AugmentConfig, DataConfig
-from robobert.data.convert import convert, plan_conversion
-from robobert.data.datasets import SourceFrames, build_datasets
-from robobert.data.language import LanguagePool, standard_sentence
-from robobert.data.sources import (Annotation, DataError, FrameSpec, Source, detect_source, open_source,
-                                   register_source, source_formats)
-from robobert.data.stats import action_stats
-from robobert.data.store import Store, StoredAnnotation, is_store
-from robobert.data.synthetic import SyntheticSpec, make_calvin_dataset
-from robobert.data.windows import WindowDataset, split_by_episode, window_index
+from robobert._lazy import lazy_exports
 
-__all__ = [
-    "Annotation", "AugmentConfig", "Augmenter", "CalvinSource", "DataConfig", "DataError", "FrameSpec",
-    "LanguagePool", "Source", "SourceFrames", "Store", "StoredAnnotation", "SyntheticSpec", "WindowDataset",
-    "action_stats", "build_datasets", "convert", "detect_source", "is_store", "make_calvin_dataset",
-    "open_source", "plan_conversion", "read_annotations", "register_source", "source_formats",
-    "split_by_episode", "standard_sentence", "window_index",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".augment": ["Augmenter"],
+    ".calvin": ["CalvinSource", "read_annotations"],
+    ".config": ["AugmentConfig", "DataConfig"],
+    ".convert": ["convert", "plan_conversion"],
+    ".datasets": ["SourceFrames", "build_datasets"],
+    ".language": ["LanguagePool", "standard_sentence"],
+    ".sources": ["Annotation", "DataError", "FrameSpec", "Source", "detect_source", "open_source",
+        "register_source", "source_formats"],
+    ".stats": ["action_stats"],
+    ".store": ["Store", "StoredAnnotation", "is_store"],
+    ".synthetic": ["SyntheticSpec", "make_calvin_dataset"],
+    ".windows": ["WindowDataset", "split_by_episode", "window_index"],
+})

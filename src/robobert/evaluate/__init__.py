@@ -7,16 +7,14 @@ parallel resumable runner, the built-in play table's adapter and one for the rea
     summary["avg_len"], summary["success_rates"]        # mean successes (0..5), rates at length 1..5
 """
 
-from robobert.evaluate.envs import EvalEnv, PlayTableEvalEnv
-from robobert.evaluate.policies import CheckpointPolicy, EvalPolicy, ExpertPolicy, NoopPolicy
-from robobert.evaluate.report import markdown_table, summarize, write_report
-from robobert.evaluate.rollout import EP_LEN, ChainResult, SubtaskResult, run_chain, run_subtask
-from robobert.evaluate.runner import EvalConfig, evaluate
-from robobert.evaluate.sequences import EvalChain, first_chains, generate_chains
-from robobert.evaluate.symbolic import CALVIN, SymbolicModel
+from robobert._lazy import lazy_exports
 
-__all__ = [
-    "CALVIN", "SymbolicModel", "EvalChain", "generate_chains", "first_chains", "EvalEnv", "PlayTableEvalEnv",
-    "EvalPolicy", "CheckpointPolicy", "ExpertPolicy", "NoopPolicy", "EP_LEN", "ChainResult", "SubtaskResult",
-    "run_chain", "run_subtask", "summarize", "markdown_table", "write_report", "EvalConfig", "evaluate",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".envs": ["EvalEnv", "PlayTableEvalEnv"],
+    ".policies": ["CheckpointPolicy", "EvalPolicy", "ExpertPolicy", "NoopPolicy"],
+    ".report": ["markdown_table", "summarize", "write_report"],
+    ".rollout": ["EP_LEN", "ChainResult", "SubtaskResult", "run_chain", "run_subtask"],
+    ".runner": ["EvalConfig", "evaluate"],
+    ".sequences": ["EvalChain", "first_chains", "generate_chains"],
+    "robobert.task_model": ["CALVIN", "SymbolicModel"],
+})

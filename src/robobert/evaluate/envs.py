@@ -17,12 +17,11 @@ Observations follow CALVIN: ``{"rgb_obs": {"rgb_static": (200, 200, 3) uint8, "r
 
 from __future__ import annotations
 
-import functools
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from robobert.evaluate.symbolic import SymbolicModel, playtable_model
+from robobert.task_model import PLAYTABLE, SymbolicModel
 
 Obs = dict[str, Any]
 Info = dict[str, Any]
@@ -49,12 +48,10 @@ class EvalEnv(Protocol):
     def close(self) -> None: ...
 
 
-@functools.lru_cache(maxsize=1)
 def playtable_protocol() -> SymbolicModel:
-    """The symbolic protocol of the built-in table: CALVIN's restricted to the tasks it supports."""
-    from robobert.sim.tasks import TASKS
-
-    return playtable_model(tuple(TASKS))
+    """The symbolic protocol of the built-in table: CALVIN's restricted to the tasks it supports (the
+    model its experts and recorder ask too)."""
+    return PLAYTABLE
 
 
 class PlayTableEvalEnv:

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from robobert.evaluate.symbolic import CALVIN, SymbolicModel
+from robobert.task_model import CALVIN, SymbolicModel
 
 CHAIN_LENGTH = 5
 NUM_CHAINS = 1000

@@ -5,10 +5,11 @@ a transformer-decoder fusion with masked max-pooling, and a ConditionalUnet1D di
     policy = RoboBERTPolicy(make_preset("tiny"))
 """
 
-from robobert.policy.configuration import (PRESETS, DiffusionConfig, FusionConfig, PolicyConfig, TextConfig,
-                                           UnetConfig, VisionConfig, make_preset)
-from robobert.policy.policy import RoboBERTPolicy
-from robobert.policy.session import Session
+from robobert._lazy import lazy_exports
 
-__all__ = ["PRESETS", "PolicyConfig", "TextConfig", "VisionConfig", "FusionConfig", "UnetConfig",
-           "DiffusionConfig", "make_preset", "RoboBERTPolicy", "Session"]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".configuration": ["PRESETS", "DiffusionConfig", "FusionConfig", "PolicyConfig", "TextConfig",
+        "UnetConfig", "VisionConfig", "make_preset"],
+    ".policy": ["RoboBERTPolicy"],
+    ".session": ["Session"],
+})

@@ -5,28 +5,12 @@ per connected robot) and the thin latency-aware client.
 the server side (``server``, ``engine``) imports torch when it is used.
 """
 
-from __future__ import annotations
+from robobert._lazy import lazy_exports
 
-from typing import Any
-
-_LAZY = {
-    "PolicyServer": "robobert.serve.server",
-    "BackgroundServer": "robobert.serve.server",
-    "InferenceEngine": "robobert.serve.engine",
-    "ServeConfig": "robobert.serve.config",
-    "PolicySpec": "robobert.serve.session",
-    "RobotSession": "robobert.serve.session",
-    "PolicyClient": "robobert.serve.client",
-    "ChunkedController": "robobert.serve.client",
-    "ServerError": "robobert.serve.client",
-}
-
-__all__ = sorted(_LAZY)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'robobert.serve' has no attribute {name!r}")
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".server": ["PolicyServer", "BackgroundServer"],
+    ".engine": ["InferenceEngine"],
+    ".config": ["ServeConfig"],
+    ".session": ["PolicySpec", "RobotSession"],
+    ".client": ["PolicyClient", "ChunkedController", "ServerError"],
+})

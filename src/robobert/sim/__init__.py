@@ -2,10 +2,11 @@
 switch + lightbulb, three blocks) with four variants A-D, a task oracle with CALVIN's semantics,
 scripted experts and a recorder writing CALVIN's on-disk format (see docs/sim.md)."""
 
-from robobert.sim.env import ActionError, EnvConfig, PlayTableEnv
-from robobert.sim.experts import ScriptedExpert, TaskNotFeasible
-from robobert.sim.oracle import TaskOracle
-from robobert.sim.tasks import TASKS, task_category
+from robobert._lazy import lazy_exports
 
-__all__ = ["PlayTableEnv", "EnvConfig", "ActionError", "ScriptedExpert", "TaskNotFeasible", "TaskOracle", "TASKS",
-           "task_category"]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".env": ["ActionError", "EnvConfig", "PlayTableEnv"],
+    ".experts": ["ScriptedExpert", "TaskNotFeasible"],
+    ".oracle": ["TaskOracle"],
+    ".tasks": ["TASKS"],
+})

@@ -26,8 +26,9 @@ from robobert.sim.env import ORN_SCALE, POS_SCALE
 from robobert.sim.robot import DOWN_EULER
 from robobert.sim.scenes import (BLOCKS, BUTTON_TRAVEL, DRAWER_RANGE, SHELF_LENGTH, SHELF_TOP, SLIDER_RANGE,
                                  SLIDER_Y, SWITCH_RANGE)
-from robobert.sim.symbolic import place_position, symbolic_from_info
-from robobert.sim.tasks import check_task, task_precondition
+from robobert.sim.symbolic import place_position, task_state
+from robobert.sim.tasks import check_task
+from robobert.task_model import PLAYTABLE
 
 if TYPE_CHECKING:
     from robobert.sim.env import PlayTableEnv
@@ -100,11 +101,8 @@ class ScriptedExpert:
         return self._i >= len(self._plan)
 
     def feasible(self, task: str) -> bool:
-        """Whether the current state allows ``task`` (its symbolic precondition, and a stack for unstacking)."""
-        info = self.env.get_info()
-        state = symbolic_from_info(info)
-        state["stacked"] = int(any(info["blocks"][b]["support"] in BLOCKS for b in BLOCKS))
-        return task_precondition(task, state)
+        """Whether the current state allows ``task`` (its precondition in the play table's task model)."""
+        return PLAYTABLE.can_attempt(task_state(self.env.get_info()), task)
 
     def start(self, task: str) -> None:
         """Plan ``task`` from the current physics state (raises TaskNotFeasible or UnknownTaskError)."""

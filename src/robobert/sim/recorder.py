@@ -33,7 +33,8 @@ import numpy as np
 from robobert.config import Config, require
 from robobert.sim.calvin_format import save_unit, write_split
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, random_layout
-from robobert.sim.tasks import TASKS, check_task, task_precondition, train_sentences
+from robobert.sim.tasks import TASKS, check_task, train_sentences
+from robobert.task_model import PLAYTABLE
 
 STATE_TRIES = 500
 
@@ -111,9 +112,9 @@ def prerequisites(task: str, state: dict, rng: np.random.Generator) -> list[str]
         probe = dict(state, **{lifted: "grasped", "grasped": 1})
         pre = [f"lift_{lifted.split('_')[0]}_block_table"]
         if task == "unstack_block":
-            return pre + ["stack_block"] if task_precondition("stack_block", probe) else None
-        return pre if task_precondition(task, probe) else None
-    return [] if task_precondition(task, state) else None
+            return pre + ["stack_block"] if PLAYTABLE.can_attempt(probe, "stack_block") else None
+        return pre if PLAYTABLE.can_attempt(probe, task) else None
+    return [] if PLAYTABLE.can_attempt(state, task) else None
 
 
 def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:

@@ -244,3 +244,14 @@ def symbolic_from_info(info: dict) -> dict:
         state[block] = info["blocks"][block]["location"]
     state["grasped"] = int(bool(info["robot"]["holding"]))
     return state
+
+
+def task_state(info: dict) -> dict:
+    """The state :mod:`robobert.task_model` reasons with: :func:`symbolic_from_info` with the blocks of a
+    stack named ``stacked_top`` (standing on another block) and ``stacked_bottom`` (carrying one)."""
+    state = symbolic_from_info(info)
+    for block in BLOCKS:
+        support = info["blocks"][block]["support"]
+        if support in BLOCKS and state[block] != "grasped":
+            state[block], state[support] = "stacked_top", "stacked_bottom"
+    return state

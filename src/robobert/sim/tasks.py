@@ -1,37 +1,18 @@
-"""Task names (CALVIN's), categories, the project's own instruction sentences and symbolic preconditions.
+"""The play table's task vocabulary: which of CALVIN's tasks it supports and the project's own sentences.
 
-- ``CALVIN_TASKS``: CALVIN's 34 task names; ``TASKS``: the 33 the play table supports (all but
-  ``push_into_drawer``: our drawer stands on the table, so no block can be pushed into it).
-- ``task_category(name)``: the group a task belongs to (rotation, pushing, slider, drawer, lift, place,
-  stack, led, lightbulb), for the evaluation's "5 distinct categories" rule.
+- ``TASKS``: the 33 of CALVIN's 34 tasks the play table supports (all but ``push_into_drawer``: our
+  drawer stands on the table, so no block can be pushed into it), in CALVIN's order. What a task is
+  (category, precondition, effect) lives in :mod:`robobert.task_model`.
 - ``train_sentences(name)``: at least 8 training instructions; ``eval_sentence(name)``: one evaluation
   instruction, never among the training ones; ``standard_sentence(name)``: the name with spaces.
-- ``task_precondition(name, state)``: whether a task can be attempted from a symbolic state
-  (see :mod:`robobert.sim.symbolic`; "grasped" 1 means the robot holds a block).
 """
 
 from __future__ import annotations
 
+from robobert.task_model import CALVIN_TASK_ORDER, PLAYTABLE
+
 COLOURS = ("red", "blue", "pink")
-
-CALVIN_TASKS: tuple[str, ...] = tuple(
-    [f"rotate_{c}_block_{d}" for c in COLOURS for d in ("right", "left")]
-    + [f"push_{c}_block_{d}" for c in COLOURS for d in ("right", "left")]
-    + ["move_slider_left", "move_slider_right", "open_drawer", "close_drawer"]
-    + [f"lift_{c}_block_{s}" for c in COLOURS for s in ("table", "slider", "drawer")]
-    + ["place_in_slider", "place_in_drawer", "push_into_drawer", "stack_block", "unstack_block",
-       "turn_on_lightbulb", "turn_off_lightbulb", "turn_on_led", "turn_off_led"]
-)
-UNSUPPORTED = ("push_into_drawer",)
-TASKS: tuple[str, ...] = tuple(t for t in CALVIN_TASKS if t not in UNSUPPORTED)
-
-_CATEGORY_PREFIX = (
-    ("rotate_", "rotation"), ("push_into", "pushing"), ("push_", "pushing"), ("move_slider", "slider"),
-    ("open_drawer", "drawer"), ("close_drawer", "drawer"), ("lift_", "lift"), ("place_", "place"),
-    ("stack_", "stack"), ("unstack_", "stack"), ("turn_on_led", "led"), ("turn_off_led", "led"),
-    ("turn_on_lightbulb", "lightbulb"), ("turn_off_lightbulb", "lightbulb"),
-)
-CATEGORIES = ("rotation", "pushing", "slider", "drawer", "lift", "place", "stack", "led", "lightbulb")
+TASKS: tuple[str, ...] = PLAYTABLE.task_order
 
 
 class UnknownTaskError(ValueError):
@@ -39,9 +20,9 @@ class UnknownTaskError(ValueError):
 
 
 def check_task(name: str, supported_only: bool = True) -> str:
-    pool = TASKS if supported_only else CALVIN_TASKS
+    pool = TASKS if supported_only else CALVIN_TASK_ORDER
     if name not in pool:
-        hint = " (CALVIN's, but not supported by the play table)" if name in CALVIN_TASKS else ""
+        hint = " (CALVIN's, but not supported by the play table)" if name in CALVIN_TASK_ORDER else ""
         raise UnknownTaskError(f"unknown task {name!r}{hint}; known tasks: {', '.join(pool)}")
     return name
 
@@ -60,14 +41,6 @@ def named_block(task: str) -> str | None:
     """The block a task names (``"lift_red_block_table"`` -> ``"red_block"``), None for a task that
     names none (fixtures, ``stack_block``, ``unstack_block``)."""
     return next((f"{c}_block" for c in COLOURS if f"{c}_block" in task), None)
-
-
-def task_category(name: str) -> str:
-    check_task(name, supported_only=False)
-    for prefix, category in _CATEGORY_PREFIX:
-        if name.startswith(prefix):
-            return category
-    raise AssertionError(name)  # every CALVIN name has a prefix above
 
 
 def standard_sentence(name: str) -> str:
@@ -184,48 +157,3 @@ def train_sentences(name: str) -> list[str]:
 def eval_sentence(name: str) -> str:
     """The one evaluation instruction of a task (held out from training)."""
     return _sentences(name)[-1]
-
-
-def task_precondition(name: str, state: dict) -> bool:
-    """Whether ``name`` can be attempted from the symbolic ``state`` (CALVIN's conditions, play-table places).
-
-    Lifting from the shelf needs the block's half uncovered (door on the other side); placing on the
-    shelf needs the uncovered half free; the drawer holds one block; stacking needs a second block on
-    the table; unstacking needs ``state["stacked"] == 1`` (only known from the physics)."""
-    check_task(name)
-    grasped = int(state.get("grasped", 0))
-    blocks = [f"{c}_block" for c in COLOURS]
-    if name in ("place_in_slider", "place_in_drawer", "stack_block"):
-        if not grasped:
-            return False
-        if name == "place_in_slider":
-            free = "slider_left" if state["slider"] == "right" else "slider_right"
-            return all(state[b] != free for b in blocks)
-        if name == "place_in_drawer":
-            return state["drawer"] == "open" and all(state[b] != "drawer" for b in blocks)
-        return any(state[b] == "table" for b in blocks)
-    if grasped:
-        return False
-    if name == "unstack_block":
-        return int(state.get("stacked", 0)) == 1
-    parts = name.split("_")
-    if name.startswith(("rotate_", "push_")):
-        return state[f"{parts[1]}_block"] == "table"
-    if name.startswith("lift_"):
-        loc, where = state[f"{parts[1]}_block"], parts[3]
-        if where == "table":
-            return loc == "table"
-        if where == "drawer":
-            return loc == "drawer" and state["drawer"] == "open"
-        return (loc == "slider_left" and state["slider"] == "right") or (loc == "slider_right" and state["slider"] == "left")
-    if name == "move_slider_left":
-        return state["slider"] == "right"
-    if name == "move_slider_right":
-        return state["slider"] == "left"
-    if name == "open_drawer":
-        return state["drawer"] == "closed"
-    if name == "close_drawer":
-        return state["drawer"] == "open"
-    if name.endswith("_led"):
-        return int(state["led"]) == (0 if "_on_" in name else 1)
-    return int(state["lightbulb"]) == (0 if "_on_" in name else 1)

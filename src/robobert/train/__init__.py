@@ -13,15 +13,13 @@ weights with a fresh optimizer and warm-up, everything unfrozen, natural languag
 natural-language stage with everything unfrozen. See docs/train.md.
 """
 
-from robobert.train.checkpoint import CheckpointError, latest_checkpoint
-from robobert.train.config import RunConfig, StageConfig, TrainConfig
-from robobert.train.ema import EMA, EMAConfig, ema_decay
-from robobert.train.recipe import (RUN_CONFIG, TrainResult, align_data_with_policy, check_run_config,
-                                   load_run_config, train)
-from robobert.train.trainer import NonFiniteLossError, StageResult, run_stage
+from robobert._lazy import lazy_exports
 
-__all__ = [
-    "EMA", "EMAConfig", "RUN_CONFIG", "CheckpointError", "NonFiniteLossError", "RunConfig", "StageConfig",
-    "StageResult", "TrainConfig", "TrainResult", "align_data_with_policy", "check_run_config", "ema_decay",
-    "latest_checkpoint", "load_run_config", "run_stage", "train",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    ".checkpoint": ["CheckpointError", "latest_checkpoint"],
+    ".config": ["RunConfig", "StageConfig", "TrainConfig"],
+    ".ema": ["EMA", "EMAConfig", "ema_decay"],
+    ".recipe": ["RUN_CONFIG", "TrainResult", "align_data_with_policy", "check_run_config", "load_run_config",
+        "train"],
+    ".trainer": ["NonFiniteLossError", "StageResult", "run_stage"],
+})

@@ -1,17 +1,21 @@
-"""CALVIN's symbolic world model: initial states, task categories, preconditions and effects.
+"""CALVIN's task model, the one home of what a task is: names, order, categories, preconditions, effects.
 
-The long-horizon protocol reasons about the scene through a small symbolic state (CALVIN's):
+The play table's experts and recorder and the long-horizon evaluation all query it. A scene is reasoned
+about through a small symbolic state (CALVIN's):
 
     {"led": 0|1, "lightbulb": 0|1, "slider": "left"|"right", "drawer": "open"|"closed",
      "red_block": LOCATION, "blue_block": LOCATION, "pink_block": LOCATION, "grasped": 0|1}
 
 where LOCATION is one of ``table``, ``slider_left``, ``slider_right`` or ``drawer`` (reachable in an
 initial state: the first three), plus ``grasped``, ``stacked_top``, ``stacked_bottom`` in the states
-that tasks produce. Each task is a list of *alternatives* ``(condition, effect)``; a task is applicable
-in a state when exactly one alternative's condition holds (a condition value may be a tuple of allowed
-values), and its effect overwrites the named keys. The 34 task names, their order, their 11
-categories, the alternatives and the 192 valid initial states follow CALVIN's evaluation code, so the
-sequence generator built on top (``robobert.evaluate.sequences``) reproduces CALVIN's chains.
+that tasks produce (a block held in the fingers; the upper and the lower block of a stack). Each task
+is a list of *alternatives* ``(condition, effect)``; a task can be attempted in a state when an
+alternative's condition holds (a condition value may be a tuple of allowed values), it is applicable
+in a chain when exactly one holds, and its effect overwrites the named keys. The 34 task names, their
+order, their 11 categories, the alternatives and the 192 valid initial states follow CALVIN's
+evaluation code, so the sequence generator built on top (``robobert.evaluate.sequences``) reproduces
+CALVIN's chains. :func:`playtable_model` is the built-in table's variant (its physics differs in two
+places).
 
 A different benchmark plugs in by building its own :class:`SymbolicModel`.
 """
@@ -182,6 +186,12 @@ class SymbolicModel:
         if task not in self.alternatives:
             raise KeyError(f"unknown task {task!r}; known tasks: {', '.join(self.task_order)}")
 
+    def can_attempt(self, state: Mapping[str, Any], task: str) -> bool:
+        """Whether some alternative of ``task`` holds in ``state`` (what a scripted expert or the recorder
+        needs; a chain needs exactly one, see :meth:`apply`)."""
+        self.check_task(task)
+        return any(_holds(state, condition) for condition, _ in self.alternatives[task])
+
     def next_states(self, state: Mapping[str, Any], task: str) -> list[State]:
         """All states that ``task`` can produce from ``state`` (one per alternative whose condition holds)."""
         self.check_task(task)
@@ -229,28 +239,42 @@ LOCATIONS = ("table", "slider_left", "slider_right", "drawer", "grasped", "stack
 
 def playtable_model(supported: tuple[str, ...] | list[str]) -> SymbolicModel:
     """CALVIN's protocol on the built-in play table: the same states, order, categories and sampling,
-    restricted to the tasks the table supports, with the table's physics for ``place_in_slider``.
+    restricted to the tasks the table supports, with the table's physics in two places.
 
-    CALVIN's tables say a block placed in the slider while the door is on the right ends on the
-    *right* half, which the door covers; on the play table the block goes where it can go, on the
-    uncovered half (door right -> ``slider_left``), and that half must be free.
+    - ``place_in_slider``: CALVIN's tables say a block placed in the slider while the door is on the
+      right ends on the *right* half, which the door covers; on the play table the block goes where it
+      can go, on the uncovered half (door right -> ``slider_left``), and that half must be free.
+    - ``place_in_drawer``: the table's drawer tray holds one block, so it must be empty. (From CALVIN's
+      initial states a chain places at most one block, so this never changes which chains are valid.)
     """
     unknown = sorted(set(supported) - set(CALVIN_TASK_ORDER))
     if unknown:
         raise ValueError(f"not CALVIN tasks: {unknown}")
     order = tuple(t for t in CALVIN_TASK_ORDER if t in set(supported))
     alts = {t: a for t, a in _calvin_alternatives().items() if t in order}
+
+    def elsewhere(block: str, place: str) -> dict[str, tuple[str, ...]]:
+        return {o: tuple(v for v in LOCATIONS if v != place) for o in BLOCKS if o != block}
+
     if "place_in_slider" in alts:
-        alts["place_in_slider"] = []
-        for block in BLOCKS:
-            for door, free in (("right", "slider_left"), ("left", "slider_right")):
-                others = {o: tuple(v for v in LOCATIONS if v != free) for o in BLOCKS if o != block}
-                alts["place_in_slider"].append(
-                    ({block: "grasped", "slider": door, **others, "grasped": 1}, {block: free, "grasped": 0})
-                )
+        alts["place_in_slider"] = [
+            ({block: "grasped", "slider": door, **elsewhere(block, free), "grasped": 1}, {block: free, "grasped": 0})
+            for block in BLOCKS
+            for door, free in (("right", "slider_left"), ("left", "slider_right"))
+        ]
+    if "place_in_drawer" in alts:
+        alts["place_in_drawer"] = [
+            ({block: "grasped", "drawer": "open", **elsewhere(block, "drawer"), "grasped": 1},
+             {block: "drawer", "grasped": 0})
+            for block in BLOCKS
+        ]
     return SymbolicModel(
         task_order=order,
         categories={t: calvin_task_category(t) for t in order},
         alternatives=alts,
         initial_states=tuple(calvin_initial_states()),
     )
+
+
+UNSUPPORTED_ON_PLAYTABLE = ("push_into_drawer",)
+PLAYTABLE = playtable_model(tuple(t for t in CALVIN_TASK_ORDER if t not in UNSUPPORTED_ON_PLAYTABLE))
