@@ -13,7 +13,7 @@ from torch import nn
 from robobert.policy import RoboBERTPolicy, make_preset
 from robobert.policy.configuration import FusionConfig, VisionConfig
 from robobert.policy.fusion import FusionDecoder
-from robobert.policy.testing import make_tiny_bert, micro_config
+from robobert.policy.testing import micro_config
 from robobert.policy.vision import ClipPatchEncoder
 
 torch.set_num_threads(1)
@@ -116,7 +116,7 @@ def test_pretrained_false_builds_without_touching_the_hub(monkeypatch):
         ClipPatchEncoder(_tiny_vit_cfg().replace(pretrained=True), pretrained=True)
 
 
-def test_post_layernorm_on_patch_tokens_and_its_freezing(tmp_path):
+def test_post_layernorm_on_patch_tokens_and_its_freezing():
     torch.manual_seed(0)
     on = ClipPatchEncoder(_tiny_vit_cfg(post_layernorm=True))
     off = ClipPatchEncoder(_tiny_vit_cfg(post_layernorm=False))
@@ -135,9 +135,9 @@ def test_post_layernorm_on_patch_tokens_and_its_freezing(tmp_path):
     assert not any(p.requires_grad for p in off.core.post_layernorm.parameters())
 
 
-def test_paper_style_micro_policy_trains_a_step(tmp_path):
+def test_paper_style_micro_policy_trains_a_step(bert):
     """The authors' block inside a whole (micro) policy: a loss, gradients on every trainable weight."""
-    cfg = micro_config(text_encoder_path=make_tiny_bert(tmp_path / "bert"), vision=_tiny_vit_cfg(post_layernorm=True))
+    cfg = micro_config(text_encoder_path=bert, vision=_tiny_vit_cfg(post_layernorm=True))
     cfg = cfg.replace(normalization="none", fusion=make_preset("paper").fusion.replace(
         d_model=32, heads=2, ff_dim=64, layers=1, dropout=0.0))
     policy = RoboBERTPolicy(cfg)

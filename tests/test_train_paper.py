@@ -15,7 +15,6 @@ from robobert.cli import main
 from robobert.data import DataConfig, SyntheticSpec, build_datasets, convert, make_calvin_dataset
 from robobert.data.datasets import describe_data
 from robobert.data.language import standard_sentence
-from robobert.policy.testing import make_tiny_bert
 from robobert.train import load_run_config
 from robobert.train.config import RunConfig, paper_recipe
 
@@ -135,13 +134,12 @@ def _offline_train(tmp_path, store, *extra):
     return proc.returncode, errors
 
 
-def test_offline_paper_training_is_a_one_line_error_with_exit_code_2(calvin, tmp_path):
+def test_offline_paper_training_is_a_one_line_error_with_exit_code_2(calvin, bert, tmp_path):
     rc, errors = _offline_train(tmp_path, calvin / "train_store")
     assert rc == 2 and len(errors) == 1, errors
     assert errors[0].startswith("error: could not load the text encoder 'bert-base-uncased'")
     assert "huggingface-cli download bert-base-uncased" in errors[0] and "--text-encoder" in errors[0]
-    rc, errors = _offline_train(tmp_path, calvin / "train_store", "--text-encoder",
-                                str(make_tiny_bert(tmp_path / "bert")))
+    rc, errors = _offline_train(tmp_path, calvin / "train_store", "--text-encoder", str(bert))
     assert rc == 2 and len(errors) == 1, errors
     assert errors[0].startswith("error: could not load the vision encoder 'openai/clip-vit-base-patch32'")
     assert "--vision-model" in errors[0]
