@@ -143,3 +143,17 @@ def test_offline_paper_training_is_a_one_line_error_with_exit_code_2(calvin, ber
     assert rc == 2 and len(errors) == 1, errors
     assert errors[0].startswith("error: could not load the vision encoder 'openai/clip-vit-base-patch32'")
     assert "--vision-model" in errors[0]
+
+
+def test_raw_actions_must_fit_the_diffusion_clip_range():
+    import numpy as np
+
+    from robobert.policy.normalize import check_raw_action_range
+
+    calvin_like = {"min": np.full(7, -1.0), "max": np.full(7, 1.0)}  # CALVIN's rel_actions
+    check_raw_action_range("none", calvin_like, 1.0)
+    wide = {"min": np.array([-0.3, -2.5]), "max": np.array([0.2, 0.4])}
+    with pytest.raises(ValueError, match="normalization='limits'"):
+        check_raw_action_range("none", wide, 1.0)
+    check_raw_action_range("limits", wide, 1.0)  # rescaled to [-1, 1] anyway
+    check_raw_action_range("none", wide, None)  # no clipping

@@ -113,3 +113,16 @@ class Normalizer(nn.Module):
 
     def normalize_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
         return (proprio - self.proprio_mean) / self.proprio_std
+
+
+def check_raw_action_range(mode: str, stats: Mapping, clip_range: float | None) -> None:
+    """Raise ``ValueError`` when actions are passed through raw (``mode="none"``, the paper preset's
+    choice for CALVIN's relative actions, which lie in [-1, 1]) but exceed the range the diffusion
+    schedule clips sampled chunks to (``clip_range``; None: no clipping): every plan would be cut off."""
+    if mode != "none" or clip_range is None:
+        return
+    lo, hi = float(np.min(stats["min"])), float(np.max(stats["max"]))
+    if lo < -clip_range - 1e-4 or hi > clip_range + 1e-4:
+        raise ValueError(f"the data's actions span [{lo:.3g}, {hi:.3g}] but policy.normalization='none' passes them "
+                         f"raw to a diffusion that clips samples to +-{clip_range:g}: set policy.normalization="
+                         f"'limits' (or diffusion.clip_sample=false)")

@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from robobert.config import ConfigError
+from robobert.policy.normalize import check_raw_action_range
 from robobert.train.batches import TrainStep, check_batch, to_device
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from robobert.train.config import RunConfig, StageConfig
@@ -154,6 +155,8 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
                           f"{policy.config.action_dim}; set policy.action_dim to {action_dim}")
     stats = dict(train_ds.action_stats)
+    check_raw_action_range(policy.config.normalization, stats,
+                           policy.config.diffusion.clip_sample_range if policy.config.diffusion.clip_sample else None)
     if policy.config.proprio_dim:  # the policy standardises its proprioception with the data's statistics
         p = policy.config.proprio_dim
         stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
