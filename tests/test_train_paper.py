@@ -138,7 +138,7 @@ def test_offline_paper_training_is_a_one_line_error_with_exit_code_2(calvin, ber
     rc, errors = _offline_train(tmp_path, calvin / "train_store")
     assert rc == 2 and len(errors) == 1, errors
     assert errors[0].startswith("error: could not load the text encoder 'bert-base-uncased'")
-    assert "huggingface-cli download bert-base-uncased" in errors[0] and "--text-encoder" in errors[0]
+    assert "hf download bert-base-uncased" in errors[0] and "--text-encoder" in errors[0]
     rc, errors = _offline_train(tmp_path, calvin / "train_store", "--text-encoder", str(bert))
     assert rc == 2 and len(errors) == 1, errors
     assert errors[0].startswith("error: could not load the vision encoder 'openai/clip-vit-base-patch32'")

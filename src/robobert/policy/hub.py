@@ -28,4 +28,4 @@ def load_pretrained(load: Callable[[str], Any], reference: str, what: str, optio
     except (OSError, ValueError) as e:
         raise EncoderUnavailable(
             f"could not load the {what} {reference!r} ({_first_line(e)}): download it while online "
-            f"(huggingface-cli download {reference}) or point {option} at a local folder") from e
+            f"(hf download {reference}) or point {option} at a local folder") from e
