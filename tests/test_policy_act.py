@@ -91,3 +91,18 @@ def test_default_session_and_gripper_binarised(tmp_path):
     assert p._session.plans == 2
     p.reset()
     assert not p._session.queue and not p._session.frames
+
+
+def test_executed_slice_and_postprocess_are_the_policy_configs():
+    from robobert.policy import make_preset
+
+    cfg = make_preset("paper")  # To 2, T 16, Ta 9: executed from the newest observed frame on
+    assert cfg.executed_slice() == slice(1, 10) and cfg.executed_slice(whole_horizon=True) == slice(1, 16)
+    raw = np.array([[0.3, -0.2, 0.0, 0.1, 0.0, 0.0, -0.4], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.5]], dtype=np.float32)
+    out = cfg.postprocess_chunk(raw)
+    assert out[:, -1].tolist() == [-1.0, 1.0, 1.0]  # by sign; an exact 0 counts as open
+    np.testing.assert_array_equal(out[:, :-1], raw[:, :-1]) and raw[0, -1] == np.float32(-0.4)  # a copy
+    assert raw[0, -1] == np.float32(-0.4)
+    cfg.gripper_index = None
+    np.testing.assert_array_equal(cfg.postprocess_chunk(raw), raw)

@@ -14,10 +14,17 @@ from websockets.exceptions import InvalidMessage
 from robobert.client import ChunkedController, PolicyClient, ServerError
 from robobert.serve import protocol as P
 from robobert.serve.config import ServeConfig
-from robobert.serve.engine import InferenceEngine, _Job, binarize_gripper
+from robobert.serve.engine import InferenceEngine, _Job
 from robobert.serve.server import BackgroundServer
 
 torch.set_num_threads(1)
+
+
+def _binarized(actions: np.ndarray) -> np.ndarray:
+    """The last (gripper) dimension set to -1 / +1 by its sign, 0 counting as open."""
+    out = actions.copy()
+    out[..., -1] = np.where(out[..., -1] < 0, -1.0, 1.0)
+    return out
 
 
 def make_checkpoint(folder: Path) -> Path:
@@ -55,7 +62,7 @@ def test_chunk_is_the_policys_receding_horizon_with_timestamps(policy):
     window = {c: torch.from_numpy(np.stack([f[c], f[c]]))[None] for c in f}  # start padded with the first frame
     ref = policy.predict_chunk(window, "open the drawer", generator=torch.Generator().manual_seed(123))
     To, Ta = policy.config.n_obs_steps, policy.config.n_action_steps
-    expected = binarize_gripper(ref[0, To - 1:To - 1 + Ta].numpy(), -1)
+    expected = _binarized(ref[0, To - 1:To - 1 + Ta].numpy())
     np.testing.assert_allclose(chunk.actions, expected, atol=1e-5)
     assert set(np.unique(chunk.actions[:, -1])) <= {-1.0, 1.0}
     np.testing.assert_allclose(chunk.timestamps, 10.0 + 0.05 * np.arange(Ta))
@@ -151,7 +158,7 @@ def test_engine_batches_different_robots_in_order(policy):
     got = engine._run(jobs)
     batch = {c: torch.from_numpy(np.stack([w[c] for w in windows])) for c in windows[0]}
     ref = policy.predict_chunk(batch, sentences, generator=torch.Generator().manual_seed(7))[:, 1:5].numpy()
-    for g, r in zip(got, binarize_gripper(ref, -1)):
+    for g, r in zip(got, _binarized(ref)):
         np.testing.assert_allclose(g, r, atol=1e-5)
 
 

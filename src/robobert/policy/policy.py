@@ -289,12 +289,7 @@ class RoboBERTPolicy(nn.Module):
         tokens = {c: torch.cat([f.tokens[c] for f in frames], dim=1) for c in cfg.cameras}
         prop = torch.stack([f.proprio for f in frames])[None] if cfg.proprio_dim else None
         chunk = self._sample(self.fuse(tokens, *session.queries, prop), session.generator)
-        start = cfg.n_obs_steps - 1
-        actions = chunk[0, start: start + cfg.n_action_steps].float().cpu().numpy()
-        if cfg.gripper_index is not None:
-            g = actions[:, cfg.gripper_index]
-            actions[:, cfg.gripper_index] = np.where(g >= 0, 1.0, -1.0)
-        session.queue.extend(actions)
+        session.queue.extend(cfg.postprocess_chunk(chunk[0, cfg.executed_slice()].float().cpu().numpy()))
         session.plans += 1
 
     def act(self, obs: Mapping[str, Any], instruction: str, session: Session | None = None) -> np.ndarray:

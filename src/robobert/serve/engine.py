@@ -38,22 +38,6 @@ class _Job:
         return shapes, self.proprio is None
 
 
-def chunk_slice(spec: PolicySpec, chunk_actions: str) -> slice:
-    """The part of a ``(T, A)`` prediction that a robot executes (see the module docstring)."""
-    start = spec.n_obs_steps - 1
-    stop = spec.horizon if chunk_actions == "horizon" else start + spec.n_action_steps
-    return slice(start, min(stop, spec.horizon))
-
-
-def binarize_gripper(actions: np.ndarray, index: int | None) -> np.ndarray:
-    """``(..., A)``: the gripper dimension set to -1 / +1 by its sign (0 counts as open, +1)."""
-    if index is None:
-        return actions
-    out = actions.copy()
-    out[..., index] = np.where(out[..., index] < 0, -1.0, 1.0)
-    return out
-
-
 class InferenceEngine:
     """Thread-safe front of one policy. ``submit`` returns a future of the ``(n, A)`` float32 chunk."""
 
@@ -72,7 +56,7 @@ class InferenceEngine:
         self._generator = None
         if self.cfg.seed is not None:
             self._generator = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
-        self._slice = chunk_slice(self.spec, self.cfg.chunk_actions)
+        self._slice = policy.config.executed_slice(whole_horizon=self.cfg.chunk_actions == "horizon")
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self.batches_run = 0
@@ -160,7 +144,7 @@ class InferenceEngine:
                                             generator=self._generator)
         actions = out.detach().float().cpu().numpy()[:, self._slice]
         if self.cfg.binarize_gripper:
-            actions = binarize_gripper(actions, self.spec.gripper_index)
+            actions = self.policy.config.postprocess_chunk(actions)
         self.batches_run += 1
         self.requests_run += len(jobs)
         return [np.ascontiguousarray(a, dtype=np.float32) for a in actions]
