@@ -14,7 +14,7 @@ from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summ
 from robobert.config import ConfigError
 from robobert.quickstart import PHASES, QuickstartConfig, estimate_seconds, plan, run_quickstart, train_policy
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 
 def _tiny(out) -> QuickstartConfig:
@@ -74,7 +74,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     for dim in (0, 3, 5):  # x, roll, yaw change sign in the mirror: the limits the policy learns cover both sides
         assert limits["min"][dim] == pytest.approx(-limits["max"][dim]), (dim, limits)
     # the per-dimension error diagnostic reads the finished run
-    script = BENCHMARKS / "action_error.py"
+    script = EXPERIMENTS / "action_error.py"
     diag = subprocess.run([sys.executable, str(script), str(out), "--batches", "1", "--batch-size", "4",
                            "--threads", "1"], capture_output=True, text=True, timeout=300)
     assert diag.returncode == 0, diag.stderr[-2000:]
@@ -84,7 +84,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                               "--threads", "1", "--language", "other"], capture_output=True, text=True, timeout=300)
     assert swapped.returncode == 0 and "another task sentence" in swapped.stdout, swapped.stderr[-2000:]
     # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
-    trials = BENCHMARKS / "single_task.py"
+    trials = EXPERIMENTS / "single_task.py"
     for who, steps, tasks in (("expert", 360, "turn_on_led"), (str(out / "policy"), 6, "turn_on_led,lift_red_block_table")):
         run = subprocess.run([sys.executable, str(trials), who, "--tasks", tasks, "--trials", "1",
                               "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)
@@ -94,10 +94,10 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
         if who == "expert":
             assert row.split("|")[2].strip() == "1", run.stdout
     # the block-position probe reads the run, and says plainly that this run has no block task
-    probe = subprocess.run([sys.executable, str(BENCHMARKS / "block_probe.py"), str(out), "--threads", "1"],
+    probe = subprocess.run([sys.executable, str(EXPERIMENTS / "block_probe.py"), str(out), "--threads", "1"],
                            capture_output=True, text=True, timeout=300)
     assert probe.returncode != 0 and "no window of a task that names a block" in probe.stderr, probe.stderr[-2000:]
-    overlay = subprocess.run([sys.executable, str(BENCHMARKS / "keypoint_overlay.py"), str(out), "--threads", "1",
+    overlay = subprocess.run([sys.executable, str(EXPERIMENTS / "keypoint_overlay.py"), str(out), "--threads", "1",
                               "--out", str(tmp_path / "kp.png")], capture_output=True, text=True, timeout=300)
     assert overlay.returncode != 0 and "no held-out window of a task that names a block" in overlay.stderr, \
         overlay.stderr[-2000:]
@@ -105,7 +105,7 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     lift = next(line for line in run.stdout.splitlines() if line.startswith("| lift_red_block_table |")).split("|")
     assert lift[2].strip() == "0" and lift[5].strip().endswith(" cm") and lift[6].strip().endswith("/ 1"), run.stdout
     # more steps: one continuation cycle, trained and evaluated; a second call only reads it back
-    curve = [sys.executable, str(BENCHMARKS / "steps_curve.py"), str(out), "--cycles", "1", "--steps", "2",
+    curve = [sys.executable, str(EXPERIMENTS / "steps_curve.py"), str(out), "--cycles", "1", "--steps", "2",
              "--chains", "1", "--workers", "1", "--threads", "1", "--no-progress"]
     first = subprocess.run(curve, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr[-2000:]
@@ -147,75 +147,3 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "0.150 +- 0.050" in text
     assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
-
-
-def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
-    import importlib.util
-
-    import numpy as np
-
-    spec = importlib.util.spec_from_file_location("single_task", BENCHMARKS / "single_task.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    blocks = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]])
-    # the gripper passes 2 cm from block 0 with the gripper open, then closes 1 cm from block 1
-    trace = [(np.array([0.1, 0.0, 0.0]), 1.0, blocks), (np.array([0.02, 0.0, 0.0]), 1.0, blocks),
-             (np.array([0.29, 0.0, 0.0]), -1.0, blocks)]
-    near, closed, other = mod.block_approach(trace, 0)
-    assert near == pytest.approx(0.02) and not closed and other
-    near, closed, other = mod.block_approach(trace, 1)
-    assert near == pytest.approx(0.01) and closed and not other  # block 0 was never nearer than 1 cm
-    # where the gripper first goes down names the fixture or block it went for
-    places = {"button": (0.4, 0.3), "switch": (0.4, 0.5)}
-    high, low = mod.DESCENT_Z + 0.1, mod.DESCENT_Z - 0.01
-    path = [(np.array([0.0, 0.0, high]), 1.0, blocks), (np.array([0.38, 0.48, low]), 1.0, blocks),
-            (np.array([0.4, 0.3, low]), 1.0, blocks)]
-    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "switch"
-    assert mod.descent_step(path) == 1 and mod.descent_step(path[:1]) is None
-    path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
-    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
-    assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
-    path[1] = (np.array([0.2, 0.6, low]), 1.0, blocks)  # 20 cm from everything: an empty spot
-    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "nothing"
-    from robobert.sim.scenes import get_scene
-    assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
-    from robobert.sim.env import PlayTableEnv
-    from robobert.sim.experts import ScriptedExpert
-    with PlayTableEnv("B", seed=0, render=False) as env:  # the drawer is named by where the expert hooks it
-        env.reset()
-        expert = ScriptedExpert(env, "open_drawer")
-        hook = next(w.pos for w in expert._plan if w.pos[2] < mod.DESCENT_Z)
-    assert np.linalg.norm(np.array(mod.scene_places(get_scene("B"))["drawer"]) - hook[:2]) < 0.01
-
-
-def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
-    import importlib.util
-
-    import numpy as np
-
-    spec = importlib.util.spec_from_file_location("block_probe", BENCHMARKS / "block_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    rng = np.random.default_rng(0)
-    x = rng.standard_normal((600, 20))
-    y = np.stack([x @ rng.standard_normal(20), rng.standard_normal(600)], axis=1)  # linear / pure noise
-    r2, alpha = mod.ridge_r2(x[:400], y[:400], x[400:], y[400:])
-    assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
-
-
-def test_steps_curve_length_cap_and_rarely_solved_tasks():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("steps_curve", BENCHMARKS / "steps_curve.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    chains = [("a", "b", "c", "d", "e"), ("b", "a", "c", "d", "e"), ("c", "d", "e", "a", "b")]
-    assert mod.length_cap(chains, set()) == 5.0
-    assert mod.length_cap(chains, {"a"}) == pytest.approx((0 + 1 + 3) / 3)
-    assert mod.length_cap(chains, {"a", "b"}) == pytest.approx(3 / 3)
-    rows = [{"per_task": {"a": {"successes": 0, "attempts": 4}, "b": {"successes": 1, "attempts": 9},
-                          "c": {"successes": 0, "attempts": 2}}},
-            {"per_task": {"a": {"successes": 1, "attempts": 4}, "b": {"successes": 1, "attempts": 3}}}]
-    # a: 1 of 8 (not rare), b: 2 of 12 (not rare at 10%), c: too few attempts to judge
-    assert mod.rarely_solved(rows) == {}
-    assert mod.rarely_solved(rows, rate=0.2) == {"a": (1, 8), "b": (2, 12)}

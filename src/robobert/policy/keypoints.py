@@ -2,7 +2,7 @@
 
 Not part of the paper (``fusion.keypoints``, 0 = off). The fusion decoder's max-pooled vector hardly
 carries *where* in the image something is: attention averages the tokens' position codes away
-(``benchmarks/block_probe.py`` measures this). The readout gives the action head image coordinates
+(``experiments/block_probe.py`` measures this). The readout gives the action head image coordinates
 directly. Per camera, a linear map scores every grid cell for K keypoints; a softmax over the cells
 (with a learnt temperature) turns each score map into a distribution, and its expected cell centre is
 the keypoint, ``(x, y)`` in ``[-1, 1]`` (x: image column, left to right; y: image row, top to bottom).

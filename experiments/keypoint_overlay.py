@@ -9,7 +9,7 @@ instruction shows the three colours apart, near the blocks they name; with a vis
 is not conditioned on language (no ``vision.language_film``) they coincide. Prints, per camera, how
 far the keypoints move on average when only the block's name changes (pixels of the policy's input).
 
-    python benchmarks/keypoint_overlay.py runs/x --out keypoints.png
+    python experiments/keypoint_overlay.py runs/x --out keypoints.png
 """
 
 from __future__ import annotations

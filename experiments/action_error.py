@@ -10,8 +10,8 @@ read the instruction. Reads a finished quickstart (or any run folder with
 ``train/run_config.json`` and ``policy/``), samples chunks for ``--batches`` held-out batches with a
 fixed seed and prints the table with the machine it ran on.
 
-    python benchmarks/action_error.py runs/quickstart --batches 6
-    python benchmarks/action_error.py runs/quickstart --batches 6 --language other
+    python experiments/action_error.py runs/quickstart --batches 6
+    python experiments/action_error.py runs/quickstart --batches 6 --language other
 """
 
 from __future__ import annotations

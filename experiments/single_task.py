@@ -15,7 +15,7 @@ fixture or block nearest to that point in the table plane, or "nothing" when non
 ``DESCENT_RADIUS`` (``first_descent``), which tells a policy that goes to the wrong thing from one
 that goes to an empty spot (e.g. to where another scene has the button).
 
-    python benchmarks/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
+    python experiments/single_task.py runs/quickstart/policy --scene A --tasks open_drawer --trials 20
 
 ``--move button=0.40,0.29`` (repeatable; button, led, switch, lightbulb, drawer) runs the trials with
 that fixture moved (``PlayTableEnv.set_layout``), to ask whether a policy goes to a fixture it sees

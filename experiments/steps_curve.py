@@ -9,7 +9,7 @@ Finished cycles and evaluated chains are kept, so an interrupted curve resumes. 
 table (total steps, held-out action error, average length, first-subtask rate, seconds per step) and
 writes it with a plot of average length against steps:
 
-    python benchmarks/steps_curve.py runs/quickstart --cycles 3 --steps 3000
+    python experiments/steps_curve.py runs/quickstart --cycles 3 --steps 3000
     # -> runs/quickstart/steps_curve/{cycle_1,...}/{train,eval}, steps_curve.md, steps_curve.png
 
 ``--report`` only reads what is there (no training, no evaluation).

@@ -16,7 +16,7 @@ plane: there the gripper's position says little, and a condition that still loca
 the table also gives each coordinate's held-out spread and the probe's error in centimetres. The
 ridge strength is chosen by 5-fold cross-validation on the training windows only.
 
-    python benchmarks/block_probe.py runs/x     # a run folder: run_config.json (or train/run_config.json), policy/
+    python experiments/block_probe.py runs/x     # a run folder: run_config.json (or train/run_config.json), policy/
 """
 
 from __future__ import annotations

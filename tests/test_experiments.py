@@ -1,0 +1,82 @@
+"""The research diagnostics of ``experiments/`` (single-subtask trials, the block probe, the steps curve):
+their measuring functions on hand-made inputs. The end-to-end quickstart test runs each script on a
+finished run."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+def _load(name: str):
+    """Import ``experiments/NAME.py`` as a module (the scripts are not part of the package)."""
+    sys.path.insert(0, str(EXPERIMENTS))  # the scripts import their shared _run_folder helper
+    try:
+        spec = importlib.util.spec_from_file_location(name, EXPERIMENTS / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(EXPERIMENTS))
+    return mod
+
+
+def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
+    mod = _load("single_task")
+    blocks = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    # the gripper passes 2 cm from block 0 with the gripper open, then closes 1 cm from block 1
+    trace = [(np.array([0.1, 0.0, 0.0]), 1.0, blocks), (np.array([0.02, 0.0, 0.0]), 1.0, blocks),
+             (np.array([0.29, 0.0, 0.0]), -1.0, blocks)]
+    near, closed, other = mod.block_approach(trace, 0)
+    assert near == pytest.approx(0.02) and not closed and other
+    near, closed, other = mod.block_approach(trace, 1)
+    assert near == pytest.approx(0.01) and closed and not other  # block 0 was never nearer than 1 cm
+    # where the gripper first goes down names the fixture or block it went for
+    places = {"button": (0.4, 0.3), "switch": (0.4, 0.5)}
+    high, low = mod.DESCENT_Z + 0.1, mod.DESCENT_Z - 0.01
+    path = [(np.array([0.0, 0.0, high]), 1.0, blocks), (np.array([0.38, 0.48, low]), 1.0, blocks),
+            (np.array([0.4, 0.3, low]), 1.0, blocks)]
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "switch"
+    assert mod.descent_step(path) == 1 and mod.descent_step(path[:1]) is None
+    path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
+    assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
+    path[1] = (np.array([0.2, 0.6, low]), 1.0, blocks)  # 20 cm from everything: an empty spot
+    assert mod.first_descent(path, places, ("red", "blue", "pink")) == "nothing"
+    from robobert.sim.scenes import get_scene
+    assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
+    from robobert.sim.env import PlayTableEnv
+    from robobert.sim.experts import ScriptedExpert
+    with PlayTableEnv("B", seed=0, render=False) as env:  # the drawer is named by where the expert hooks it
+        env.reset()
+        expert = ScriptedExpert(env, "open_drawer")
+        hook = next(w.pos for w in expert._plan if w.pos[2] < mod.DESCENT_Z)
+    assert np.linalg.norm(np.array(mod.scene_places(get_scene("B"))["drawer"]) - hook[:2]) < 0.01
+
+
+def test_block_probe_ridge_finds_a_linear_quantity_and_not_noise():
+    mod = _load("block_probe")
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((600, 20))
+    y = np.stack([x @ rng.standard_normal(20), rng.standard_normal(600)], axis=1)  # linear / pure noise
+    r2, alpha = mod.ridge_r2(x[:400], y[:400], x[400:], y[400:])
+    assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
+
+
+def test_steps_curve_length_cap_and_rarely_solved_tasks():
+    mod = _load("steps_curve")
+    chains = [("a", "b", "c", "d", "e"), ("b", "a", "c", "d", "e"), ("c", "d", "e", "a", "b")]
+    assert mod.length_cap(chains, set()) == 5.0
+    assert mod.length_cap(chains, {"a"}) == pytest.approx((0 + 1 + 3) / 3)
+    assert mod.length_cap(chains, {"a", "b"}) == pytest.approx(3 / 3)
+    rows = [{"per_task": {"a": {"successes": 0, "attempts": 4}, "b": {"successes": 1, "attempts": 9},
+                          "c": {"successes": 0, "attempts": 2}}},
+            {"per_task": {"a": {"successes": 1, "attempts": 4}, "b": {"successes": 1, "attempts": 3}}}]
+    # a: 1 of 8 (not rare), b: 2 of 12 (not rare at 10%), c: too few attempts to judge
+    assert mod.rarely_solved(rows) == {}
+    assert mod.rarely_solved(rows, rate=0.2) == {"a": (1, 8), "b": (2, 12)}
