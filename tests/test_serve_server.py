@@ -3,6 +3,7 @@ replies while the server keeps serving, the act queue, batching across robots, l
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from pathlib import Path
 
@@ -199,6 +200,12 @@ def test_controller_drops_passed_actions_and_requests_ahead(policy):
     clock = FakeClock()
     with BackgroundServer(policy, ServeConfig(port=0, control_period=0.1)) as srv, \
             PolicyClient(srv.url, instruction="open the drawer") as c:
+        infer = c.infer
+
+        def infer_20ms(*args, **kwargs):  # the round trip the controller plans with, pinned at 20 ms so
+            return dataclasses.replace(infer(*args, **kwargs), round_trip_s=0.02)  # the test needs no fast machine
+
+        c.infer = infer_20ms
         ctl = ChunkedController(c, clock=clock, asynchronous=True, margin_s=0.0)
         ctl.observe(frame(rng), t=0.0)
         first = ctl.action(0.0)  # nothing queued: blocks for the first chunk (actions due at 0, .1, .2, .3)
