@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.format import open_memmap
 
-from robobert.data.sources import Annotation, DataError, Source, match_scenes, open_source
+from robobert.data.formats import open_source
+from robobert.data.sources import Annotation, DataError, Source, match_scenes
 from robobert.data.stats import action_stats, stats_to_json
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
 

@@ -137,8 +137,7 @@ def register_source(name: str, detect: Callable[[Path], bool], open: Callable[..
 
 
 def source_formats() -> dict[str, SourceFormat]:
-    """The registered formats by name (importing ``robobert.data`` registers the built-in ones)."""
-    _load_builtin()
+    """The registered formats by name (:mod:`robobert.data.formats` registers the built-in ones)."""
     return dict(_REGISTRY)
 
 
@@ -166,14 +165,3 @@ def open_source(path: str | Path, format: str = "auto", **options) -> Source:
     if name not in formats:
         raise DataError(f"unknown source format '{name}'; known: {sorted(formats)}")
     return formats[name].open(Path(path), **options)
-
-
-def _load_builtin() -> None:
-    # The built-in formats register on import; robot_sources adds lerobot / plain episodes.
-    import robobert.data.calvin  # noqa: F401
-
-    try:
-        import robobert.data.robot_sources  # noqa: F401
-    except ModuleNotFoundError as e:
-        if e.name != "robobert.data.robot_sources":
-            raise
