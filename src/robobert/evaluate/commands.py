@@ -46,6 +46,11 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--shard", metavar="I/N",
+                   help="evaluate only rank I's share of N (a SLURM array: $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); "
+                        "under torchrun / accelerate launch the rank comes from RANK and WORLD_SIZE")
+    p.add_argument("--merge", metavar="OUT",
+                   help="only write the report of OUT from its ranks' parts (what the last rank does by itself)")
     p.set_defaults(func=run)
 
 
@@ -56,13 +61,38 @@ def default_out(args: argparse.Namespace) -> Path:
     return Path("runs") / f"eval-{args.policy}-{where}"
 
 
+def _merge(out: Path) -> int:
+    import sys
+
+    from robobert.evaluate.report import markdown_table
+    from robobert.evaluate.runner import CONFIG_FILE, EvalConfig, merge
+
+    try:
+        summary = merge(out)
+        cfg = EvalConfig.load(out / CONFIG_FILE)
+    except (ValueError, FileNotFoundError, ImportError) as e:
+        print(f"robobert eval --merge: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
+    print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
 
     from robobert.config import ConfigError
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import EvalConfig, evaluate
+    from robobert.ranks import Shard
 
+    if args.merge:
+        return _merge(Path(args.merge))
+    try:
+        shard = Shard.resolve(args.shard)
+    except ValueError as e:
+        print(f"robobert eval: {e}", file=sys.stderr)
+        return 2
     if args.policy == "checkpoint":
         if not args.checkpoint:
             print("robobert eval: give a CHECKPOINT folder (or --policy expert|noop)", file=sys.stderr)
@@ -96,10 +126,14 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(cfg.torch_threads)  # workers set their own
     try:
-        summary = evaluate(cfg, out, progress=not args.no_progress)
+        summary = evaluate(cfg, out, progress=not args.no_progress, shard=shard)
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"robobert eval: {e}", file=sys.stderr)
         return 1
+    if summary is None:
+        print(f"rank {shard.index} of {shard.count}: its chains are done; the last rank to finish writes the "
+              f"report (or run: robobert eval --merge {out})")
+        return 0
     print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
     print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
     return 0

@@ -9,6 +9,11 @@ torch and NumPy with ``seed + chain index``, so its result does not depend on wh
 At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
 selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
 ``OUT/videos/``.
+
+Over ranks (``shard``, see :mod:`robobert.ranks`) each rank evaluates every N-th chain and appends to
+its own ``OUT/parts/rank-I-of-N.jsonl``; every rank reads all the parts, so no chain is run twice
+even when the rank count changes between runs, and the rank that finds every selected chain done
+writes the report (:func:`merge`), the same one a single process writes.
 """
 
 from __future__ import annotations
@@ -32,9 +37,11 @@ from robobert.evaluate.policies import EvalPolicy
 from robobert.evaluate.report import write_report
 from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
+from robobert.ranks import Shard, folder_lock, rank_device
 
 RESULTS_FILE = "chains.jsonl"
 CONFIG_FILE = "eval_config.json"
+PARTS_DIR = "parts"  # OUT/parts/rank-I-of-N.jsonl: the chains each rank finished
 # settings that change what a chain's result means; the others (chains, workers, video) may change on resume
 RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset")
 
@@ -132,8 +139,9 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
     return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
 
-def load_finished(path: Path) -> dict[int, ChainResult]:
-    """Finished chains stored in a ``chains.jsonl``; a torn last line (interrupted write) is dropped."""
+def load_finished(path: Path, repair: bool = True) -> dict[int, ChainResult]:
+    """Finished chains stored in a ``chains.jsonl``; a torn last line (interrupted write) is dropped,
+    and removed from the file when ``repair`` (only its writer may: another rank may be appending)."""
     if not path.is_file():
         return {}
     lines = path.read_text().splitlines()
@@ -150,7 +158,7 @@ def load_finished(path: Path) -> dict[int, ChainResult]:
             raise ValueError(f"{path}, line {n}: not a chain result ({e}); remove the line or the file") from e
         done[result.index] = result
         kept.append(line)
-    if len(kept) != sum(1 for line in lines if line.strip()):
+    if repair and len(kept) != sum(1 for line in lines if line.strip()):
         path.write_text("".join(k + "\n" for k in kept))
     return done
 
@@ -234,6 +242,35 @@ def _postfix(bar, results: dict[int, ChainResult]) -> None:
         bar.set_postfix_str(f"avg len {sum(lengths) / len(lengths):.2f}")
 
 
+def result_files(out: Path) -> list[Path]:
+    """Every file of ``out`` holding finished chains: ``chains.jsonl`` and the ranks' parts."""
+    files = [out / RESULTS_FILE] if (out / RESULTS_FILE).is_file() else []
+    return files + sorted((out / PARTS_DIR).glob("rank-*-of-*.jsonl"))
+
+
+def own_results_file(out: Path, shard: Shard) -> Path:
+    """Where ``shard`` appends its chains: ``chains.jsonl`` for one process, else its part."""
+    return out / PARTS_DIR / f"{shard.name}.jsonl" if shard.sharded else out / RESULTS_FILE
+
+
+def load_all_finished(out: Path, selected: list[EvalChain], own: Path | None = None) -> dict[int, ChainResult]:
+    """The selected chains finished in any result file of ``out`` (``own`` is repaired if torn), each
+    checked against the chain list."""
+    by_index = {c.index: c for c in selected}
+    done: dict[int, ChainResult] = {}
+    for path in result_files(out):
+        for idx, res in load_finished(path, repair=path == own).items():
+            if idx not in by_index:
+                continue
+            if tuple(res.tasks) != tuple(by_index[idx].tasks):
+                raise ValueError(
+                    f"{path}: chain {idx} was stored with tasks {res.tasks}, the fixed list now has "
+                    f"{by_index[idx].tasks}; the stored results belong to another chain list"
+                )
+            done.setdefault(idx, res)
+    return done
+
+
 def evaluate(
     cfg: EvalConfig,
     out_dir: str | Path,
@@ -241,7 +278,8 @@ def evaluate(
     policy_factory: PolicyFactory = build_policy,
     chains: list[EvalChain] | None = None,
     progress: bool = True,
-) -> dict[str, Any]:
+    shard: Shard = Shard(),
+) -> dict[str, Any] | None:
     """Run (or resume) an evaluation and write its report; returns the summary.
 
     Args:
@@ -250,6 +288,8 @@ def evaluate(
         env_factory, policy_factory: build an environment / policy inside each worker; with
             ``cfg.workers > 1`` they must be picklable (module-level functions).
         chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
+        shard: evaluate only this rank's share (:meth:`Shard.take`) into ``OUT/parts/``; the rank that
+            completes the set writes the report, the others return None.
     """
     if cfg.env == "calvin" and env_factory is build_env:
         from robobert.evaluate.calvin import require_calvin_env
@@ -261,29 +301,39 @@ def evaluate(
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _check_resume(out, cfg)
+    with folder_lock(out):  # ranks starting together write eval_config.json one at a time
+        _check_resume(out, cfg)
     selected = chains if chains is not None else chains_for(cfg)
-    store = out / RESULTS_FILE
-    finished = load_finished(store)
-    by_index = {c.index: c for c in selected}
-    for idx, res in finished.items():
-        if idx in by_index and tuple(res.tasks) != tuple(by_index[idx].tasks):
-            raise ValueError(
-                f"{store}: chain {idx} was stored with tasks {res.tasks}, the fixed list now has "
-                f"{by_index[idx].tasks}; the stored results belong to another chain list"
-            )
-    done = {i: r for i, r in finished.items() if i in by_index}
-    todo = [c for c in selected if c.index not in done]
+    store = own_results_file(out, shard)
+    store.parent.mkdir(parents=True, exist_ok=True)
+    mine = shard.take(selected)
+    mine_ids = {c.index for c in mine}
+    done = {i: r for i, r in load_all_finished(out, selected, own=store).items() if i in mine_ids}
+    todo = [c for c in mine if c.index not in done]
     t0 = time.perf_counter()
-    bar = _progress(len(selected), len(done), progress)
+    bar = _progress(len(mine), len(done), progress)
     _postfix(bar, done)
+    run_cfg = cfg.replace(device=rank_device(cfg.device, shard))
     try:
         if todo and cfg.workers == 1:
-            _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+            _run_inline(run_cfg, out, env_factory, policy_factory, todo, store, done, bar)
         elif todo:
-            _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+            _run_workers(run_cfg, out, env_factory, policy_factory, todo, store, done, bar)
     finally:
         bar.close()
+    if not shard.sharded:
+        return report(cfg, out, done, selected, time.perf_counter() - t0, len(todo))
+    with folder_lock(out):  # the rank that finds every chain done merges; two finishing together merge in turn
+        finished = load_all_finished(out, selected)
+        if len(finished) < len(selected):
+            return None
+        return report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo))
+
+
+def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: list[EvalChain],
+           wall_seconds: float, chains_run: int) -> dict[str, Any]:
+    """Write ``results.json`` / ``results.md`` / the plots of the ``selected`` chains; the one report of
+    a single process and of a merge of ranks."""
     meta = {
         "config": cfg.to_dict(),
         "protocol": {
@@ -293,10 +343,41 @@ def evaluate(
             "chains": f"first {len(selected)} of {cfg.total_chains} fixed chains",
         },
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "wall_seconds_this_run": round(time.perf_counter() - t0, 2),
-        "chains_run_this_run": len(todo),
+        "wall_seconds_this_run": round(wall_seconds, 2),
+        "chains_run_this_run": chains_run,
     }
     return write_report(out, done.values(), meta, title=f"{cfg.env} {cfg.scene} ({cfg.policy})")
+
+
+def merge(out_dir: str | Path, chains: list[EvalChain] | None = None) -> dict[str, Any]:
+    """The report of the evaluation in ``out_dir`` from all its ranks' parts (``robobert eval --merge``).
+
+    Raises ValueError naming the missing chains, and the ranks to re-run, when a part is incomplete.
+    """
+    out = Path(out_dir)
+    if not (out / CONFIG_FILE).is_file():
+        raise FileNotFoundError(f"{out / CONFIG_FILE} not found: {out} is not an evaluation output folder")
+    cfg = EvalConfig.load(out / CONFIG_FILE)
+    selected = chains if chains is not None else chains_for(cfg)
+    t0 = time.perf_counter()
+    with folder_lock(out):
+        done = load_all_finished(out, selected)
+        missing = [(pos, c.index) for pos, c in enumerate(selected) if c.index not in done]
+        if missing:
+            raise ValueError(f"{out}: {len(missing)} of {len(selected)} chains not evaluated yet "
+                             f"({_missing_hint(out, missing)})")
+        return report(cfg, out, done, selected, time.perf_counter() - t0, 0)
+
+
+def _missing_hint(out: Path, missing: list[tuple[int, int]]) -> str:
+    """Which chains are missing and which ranks of the parts' split own them."""
+    first = ", ".join(str(i) for _, i in missing[:8]) + (", ..." if len(missing) > 8 else "")
+    counts = {int(p.stem.rsplit("-", 1)[1]) for p in (out / PARTS_DIR).glob("rank-*-of-*.jsonl")}
+    if len(counts) != 1:
+        return f"chains {first}; run the missing ranks again with the same command"
+    n = counts.pop()
+    ranks = sorted({Shard(0, n).owner(pos) for pos, _ in missing})
+    return f"chains {first}; re-run rank(s) {', '.join(map(str, ranks))} of {n} (--shard I/{n})"
 
 
 def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
