@@ -19,6 +19,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=4, help="threads decoding frames")
     p.add_argument("--overwrite", action="store_true", help="replace an existing store at DST once the new one is complete")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--shard", metavar="I/N",
+                   help="write only rank I's part of N (a SLURM array: $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); "
+                        "under torchrun / accelerate launch the rank comes from RANK and WORLD_SIZE. The last "
+                        "rank to finish merges the parts into DST")
+    p.add_argument("--merge", action="store_true", help="only merge the ranks' finished parts (DST.parts) into DST")
     p.set_defaults(func=_convert)
 
     q = subparsers.add_parser("augment-preview", help="write a PNG grid of one window under each augmentation")
@@ -30,16 +35,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from robobert.data.convert import convert
+    from robobert.data.convert import convert, make_plan
+    from robobert.data.convert_ranks import merge
     from robobert.data.sources import DataError
+    from robobert.ranks import Shard
 
     scenes = tuple(s.strip() for s in args.scenes.split(",") if s.strip())
     try:
-        store = convert(args.src, args.dst, format=args.format, scenes=scenes, chunk_frames=args.chunk_frames,
-                        workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
+        shard = Shard.resolve(args.shard)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        if args.merge:
+            store = merge(make_plan(args.src, args.format, scenes, args.chunk_frames), args.dst)
+        else:
+            store = convert(args.src, args.dst, format=args.format, scenes=scenes, chunk_frames=args.chunk_frames,
+                            workers=args.workers, overwrite=args.overwrite, progress=not args.quiet, shard=shard)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    if store is None:
+        print(f"rank {shard.index} of {shard.count}: its part is written; the last rank to finish merges "
+              f"(or run: robobert convert SRC DST --merge)")
+        return 0
     print(f"store {store.path}: {store.n_frames} frames, {len(store.annotations)} annotated windows, "
           f"cameras {', '.join(store.cameras)}")
     return 0

@@ -8,6 +8,7 @@ finished chunk; an error leaves any existing ``DST`` untouched.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -19,9 +20,10 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.format import open_memmap
 
-from robobert.data.sources import Annotation, DataError, Source, match_scenes, open_source
+from robobert.data.sources import Annotation, DataError, FrameSpec, Source, match_scenes, open_source
 from robobert.data.stats import action_stats, stats_to_json
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
+from robobert.ranks import Shard
 
 PROGRESS = "progress.json"
 
@@ -94,9 +96,76 @@ def _resumable_chunks(tmp: Path, plan_id: str, n_chunks: int, keys: list[str]) -
     return set()
 
 
+@dataclasses.dataclass
+class ConversionPlan:
+    """What a conversion writes: the source, its per-frame arrays, the kept frames, their chunking.
+
+    ``plan_id`` hashes everything the store's bytes depend on (the source's fingerprint, scenes,
+    chunk size, kept frames, array shapes): a resume, a rank's part and a merge must all share it.
+    """
+
+    source: Source
+    src: Path
+    spec: dict[str, FrameSpec]
+    frame_ids: np.ndarray
+    records: list[dict]
+    scenes: tuple[str, ...]
+    chunk_frames: int
+    plan: dict
+    plan_id: str
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_ids)
+
+    @property
+    def n_chunks(self) -> int:
+        return (self.n_frames + self.chunk_frames - 1) // self.chunk_frames
+
+    def chunk_rows(self, c: int) -> tuple[int, int]:
+        """Store rows ``lo .. hi-1`` of chunk ``c``."""
+        return c * self.chunk_frames, min(self.n_frames, (c + 1) * self.chunk_frames)
+
+
+def make_plan(src: str | Path, format: str = "auto", scenes: tuple[str, ...] = (), chunk_frames: int = 256,
+              source: Source | None = None) -> ConversionPlan:
+    """Open the source (unless given) and plan its conversion; raises :class:`DataError`."""
+    source = source or open_source(src, format)
+    spec = source.frame_spec()
+    missing = [c for c in source.cameras if c not in spec] + [k for k in ("actions",) if k not in spec]
+    if missing:
+        raise DataError(f"{source.path}: frames lack {missing}")
+    frame_ids, records = plan_conversion(source, tuple(scenes))
+    plan = {"fingerprint": source.fingerprint(), "scenes": list(scenes), "chunk_frames": chunk_frames,
+            "frames_sha256": hashlib.sha256(frame_ids.tobytes()).hexdigest(),
+            "spec": {k: [list(s.shape), s.dtype] for k, s in spec.items()}}
+    plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()
+    return ConversionPlan(source, Path(src), spec, frame_ids, records, tuple(scenes), chunk_frames, plan, plan_id)
+
+
+def holds_plan(dst: Path, plan: ConversionPlan) -> bool:
+    """True when ``dst`` is a finished store of this plan."""
+    return is_store(dst) and json.loads((dst / MANIFEST).read_text()).get("plan_id") == plan.plan_id
+
+
+def check_destination(dst: Path, plan: ConversionPlan, overwrite: bool) -> Store | None:
+    """The finished store at ``dst`` when it holds this plan (nothing to do), else None; raises when
+    ``dst`` is something else and may not be replaced."""
+    if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
+        raise DataError(f"{dst} exists and is not a store; refusing to replace it")
+    if dst.exists():
+        if holds_plan(dst, plan) and not overwrite:
+            return Store(dst)  # already converted from the same source with the same options
+        if not overwrite:
+            raise DataError(f"{dst} already exists (converted from another source or with other options); "
+                            "pass overwrite=True (--overwrite) to replace it")
+    return None
+
+
 def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tuple[str, ...] = (),
             chunk_frames: int = 256, workers: int = 4, overwrite: bool = False, progress: bool = True,
-            source: Source | None = None, on_chunk: Callable[[int], None] | None = None) -> Store:
+            source: Source | None = None, on_chunk: Callable[[int], None] | None = None,
+            shard: Shard = Shard()) -> Store | None:
     """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened).
 
     ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
@@ -104,61 +173,66 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     Re-running after an interruption resumes; re-running after completion returns the existing store
     (same source and options); a different store at ``dst`` is replaced only with ``overwrite``
     (after the new one is complete). ``source`` overrides opening ``src``;
-    ``on_chunk(i)`` is called after chunk ``i`` is durable.
+    ``on_chunk(i)`` is called after chunk ``i`` is durable. ``shard``: convert only this rank's part
+    (:mod:`robobert.data.convert_ranks`); the rank that completes the set merges the parts into the
+    store and returns it, the others return None.
     """
     dst = Path(dst)
-    if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
-        raise DataError(f"{dst} exists and is not a store; refusing to replace it")
-    source = source or open_source(src, format)
-    spec = source.frame_spec()
-    missing = [c for c in source.cameras if c not in spec] + [k for k in ("actions",) if k not in spec]
-    if missing:
-        raise DataError(f"{source.path}: frames lack {missing}")
-    frame_ids, records = plan_conversion(source, tuple(scenes))
-    n = len(frame_ids)
-    plan = {"fingerprint": source.fingerprint(), "scenes": list(scenes), "chunk_frames": chunk_frames,
-            "frames_sha256": hashlib.sha256(frame_ids.tobytes()).hexdigest(),
-            "spec": {k: [list(s.shape), s.dtype] for k, s in spec.items()}}
-    plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()
-    if dst.exists():
-        if is_store(dst) and json.loads((dst / MANIFEST).read_text()).get("plan_id") == plan_id and not overwrite:
-            return Store(dst)  # already converted from the same source with the same options
-        if not overwrite:
-            raise DataError(f"{dst} already exists (converted from another source or with other options); "
-                            "pass overwrite=True (--overwrite) to replace it")
+    plan = make_plan(src, format, tuple(scenes), chunk_frames, source)
+    existing = check_destination(dst, plan, overwrite)
+    if existing is not None:
+        return existing
+    if shard.sharded:
+        from robobert.data.convert_ranks import convert_part
+
+        return convert_part(plan, dst, shard, workers=workers, progress=progress, on_chunk=on_chunk)
     tmp = dst.parent / (dst.name + ".partial")
+    write_chunks(plan, tmp, range(plan.n_chunks), workers=workers, progress=progress, on_chunk=on_chunk)
+    return finish_store(plan, tmp, dst)
+
+
+def write_chunks(plan: ConversionPlan, folder: Path, chunks: range, workers: int = 4, progress: bool = True,
+                 on_chunk: Callable[[int], None] | None = None) -> None:
+    """Write the rows of the consecutive ``chunks`` into ``folder``'s arrays (one ``.npy`` per key, the
+    rows of those chunks only), resuming from ``folder/progress.json``."""
+    spec, frame_ids, chunk_frames = plan.spec, plan.frame_ids, plan.chunk_frames
+    row_lo = plan.chunk_rows(chunks.start)[0] if len(chunks) else 0
+    n = plan.chunk_rows(chunks.stop - 1)[1] - row_lo if len(chunks) else 0
     done: set[int] = set()
-    n_chunks = (n + chunk_frames - 1) // chunk_frames
-    if tmp.exists():
-        done = _resumable_chunks(tmp, plan_id, n_chunks, list(spec))
+    if folder.exists():
+        done = _resumable_chunks(folder, plan.plan_id, plan.n_chunks, list(spec)) & set(chunks)
         if not done:
-            shutil.rmtree(tmp)
-    tmp.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if n == 0:  # a rank with no chunks (more ranks than chunks) has an empty part
+        _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": []})
+        return
     files = {}  # key -> (fd, data offset, bytes per row); rows are written with pwrite, not mmap
     for key, s in spec.items():
-        path = tmp / f"{key}.npy"
+        path = folder / f"{key}.npy"
         if not (done and path.is_file()):
             created = open_memmap(path, mode="w+", dtype=np.dtype(s.dtype), shape=(n, *s.shape))
             del created  # header written, file sized (sparse); rows follow
         header = np.load(path, mmap_mode="r")
         if header.shape != (n, *s.shape):
-            raise DataError(f"{path}: unexpected shape {header.shape} while resuming; delete {tmp}")
+            raise DataError(f"{path}: unexpected shape {header.shape} while resuming; delete {folder}")
         files[key] = (os.open(path, os.O_RDWR), header.offset, header.itemsize * int(np.prod(s.shape)))
         del header
-    _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+    _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=n, initial=sum(min(chunk_frames, n - c * chunk_frames) for c in done),
-               desc=f"convert {Path(src).name}", unit="frame", disable=not progress)
+    bar = tqdm(total=n, initial=sum(hi - lo for lo, hi in map(plan.chunk_rows, done)),
+               desc=f"convert {plan.src.name}", unit="frame", disable=not progress)
     # sources that decode sequentially (videos) override iter_frames; others are read by threads
+    source = plan.source
     sequential = type(source).iter_frames is not Source.iter_frames
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
-        for c in range(n_chunks):
+        for c in chunks:
             if c in done:
                 continue
-            lo, hi = c * chunk_frames, min(n, (c + 1) * chunk_frames)
+            lo, hi = plan.chunk_rows(c)
             buf = {k: np.empty((hi - lo, *s.shape), np.dtype(s.dtype)) for k, s in spec.items()}
             ids = frame_ids[lo:hi].tolist()
             if sequential:
@@ -169,13 +243,9 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
                 for key, b in buf.items():
                     b[j] = frame[key]
             for key, (fd, offset, row_bytes) in files.items():
-                data = memoryview(np.ascontiguousarray(buf[key])).cast("B")
-                written = 0
-                while written < len(data):
-                    written += os.pwrite(fd, data[written:], offset + lo * row_bytes + written)
-                os.fdatasync(fd)
+                pwrite_rows(fd, offset + (lo - row_lo) * row_bytes, buf[key])
             done.add(c)
-            _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+            _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(c)
@@ -185,6 +255,20 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         for fd, _, _ in files.values():
             os.close(fd)
 
+
+def pwrite_rows(fd: int, offset: int, rows: np.ndarray) -> None:
+    """Write ``rows`` at byte ``offset`` of the open file ``fd`` and make them durable."""
+    data = memoryview(np.ascontiguousarray(rows)).cast("B")
+    written = 0
+    while written < len(data):
+        written += os.pwrite(fd, data[written:], offset + written)
+    os.fdatasync(fd)
+
+
+def finish_store(plan: ConversionPlan, tmp: Path, dst: Path) -> Store:
+    """Statistics, frame ids, checksums and the manifest of the fully written ``tmp``; validate it and
+    install it as ``dst``."""
+    source, spec, frame_ids, n = plan.source, plan.spec, plan.frame_ids, plan.n_frames
     try:
         stats = action_stats(np.load(tmp / "actions.npy", mmap_mode="r"))
     except ValueError as e:
@@ -199,15 +283,15 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
             raise DataError(f"{path}: shape {arr.shape}, expected {expected}")
         manifest_arrays[key] = {"shape": list(arr.shape), "dtype": arr.dtype.str, "sha256": file_sha256(path)}
     manifest = {
-        "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True, "plan_id": plan_id,
-        "source": {"format": source.format_name, "path": Path(src).name, "scenes": list(scenes)},
+        "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True, "plan_id": plan.plan_id,
+        "source": {"format": source.format_name, "path": plan.src.name, "scenes": list(plan.scenes)},
         "cameras": list(source.cameras), "n_frames": n, "arrays": manifest_arrays,
         "action_stats": stats_to_json(stats), "episodes": [list(e) for e in source.episodes()],
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
-        "annotations": records,
+        "annotations": plan.records,
     }
     _atomic_json(tmp / MANIFEST, manifest)
-    (tmp / PROGRESS).unlink()  # a complete manifest of the same plan also lets a re-run finish
+    (tmp / PROGRESS).unlink(missing_ok=True)  # a complete manifest of the same plan also lets a re-run finish
     store = Store(tmp)  # checks every array against the manifest just written
     _install(tmp, dst)
     store.path = dst
