@@ -248,10 +248,12 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
                             loss, logs = step_module(batch)
                         value = float(loss.detach())
                         bad = not math.isfinite(value)
-                        if world > 1:
-                            flags = torch.tensor([float(bad), float(stop_flag.requested)], device=device)
+                        if world > 1:  # one all-reduce: any rank's NaN or Ctrl-C, and the global mean loss
+                            flags = torch.tensor([float(bad), float(stop_flag.requested), 0.0 if bad else value],
+                                                 device=device, dtype=torch.float64)
                             flags = accelerator.reduce(flags, reduction="sum")
                             bad, stop_flag.requested = bool(flags[0] > 0), bool(flags[1] > 0)
+                            value = value if bad else float(flags[2]) / world
                         if bad:
                             raise NonFiniteLossError(_nonfinite_message(name, "loss", value, step + 1, ckpt_root))
                         accelerator.backward(loss / tc.grad_accum)
