@@ -62,11 +62,14 @@ def convert_part(plan: ConversionPlan, dst: Path, shard: Shard, workers: int = 4
     write_chunks(plan, parts / shard.name, part_chunks(plan.n_chunks, shard), workers=workers, progress=progress,
                  on_chunk=on_chunk)
     with folder_lock(parts):
-        if holds_plan(dst, plan):
-            return Store(dst)  # another rank finishing at the same moment merged
-        if missing_ranks(plan, dst, shard.count):
-            return None
-        return merge_parts(plan, dst, shard.count)
+        if not holds_plan(dst, plan):
+            if missing_ranks(plan, dst, shard.count):
+                return None
+            return merge_parts(plan, dst, shard.count)
+    # another rank finishing at the same moment merged (and may have removed DST.parts before this
+    # rank's lock re-created it: remove the lock file left behind)
+    shutil.rmtree(parts, ignore_errors=True)
+    return Store(dst)
 
 
 def merge_parts(plan: ConversionPlan, dst: Path, count: int) -> Store:
