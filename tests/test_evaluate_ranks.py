@@ -171,3 +171,14 @@ def test_cli_under_torchrun_and_merge(tmp_path, capsys):
     assert "re-run rank(s) 1 of 2" in capsys.readouterr().err
     assert main(["eval", "--merge", str(tmp_path / "nothing")]) == 2
     assert main(_eval_cli(tmp_path / "bad", "--shard", "2/2")) == 2
+
+
+def test_calvin_env_chains_split_over_ranks_and_merge(tmp_path):
+    """``--env calvin``: CALVIN's chain list is split and merged like the play table's (the simulator
+    itself is replaced by the counting env; building it needs calvin_env)."""
+    cfg = EvalConfig(env="calvin", calvin_dataset=str(tmp_path / "split"), policy="noop", chains=4, seed=5, max_steps=10)
+    one = evaluate(cfg, tmp_path / "one", counting_env, seeded_policy, progress=False)
+    assert evaluate(cfg, tmp_path / "two", counting_env, seeded_policy, progress=False, shard=Shard(0, 2)) is None
+    two = evaluate(cfg, tmp_path / "two", counting_env, seeded_policy, progress=False, shard=Shard(1, 2))
+    assert two == one and _doc(tmp_path / "two") == _doc(tmp_path / "one")
+    assert merge(tmp_path / "two") == one                              # the chain list from eval_config.json
