@@ -36,12 +36,13 @@ from robobert.evaluate.envs import EvalEnv
 from robobert.evaluate.policies import EvalPolicy
 from robobert.evaluate.report import write_report
 from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
+from robobert.evaluate.chain_store import (  # noqa: F401  (PARTS_DIR, RESULTS_FILE, load_finished: re-exported)
+    PARTS_DIR, RESULTS_FILE, already_merged, append_result, load_all_finished, load_finished, mark_merged,
+    missing_hint, own_results_file)
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
 from robobert.ranks import Shard, folder_lock, rank_device
 
-RESULTS_FILE = "chains.jsonl"
 CONFIG_FILE = "eval_config.json"
-PARTS_DIR = "parts"  # OUT/parts/rank-I-of-N.jsonl: the chains each rank finished
 # settings that change what a chain's result means; the others (chains, workers, video) may change on resume
 RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset")
 
@@ -139,30 +140,6 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
     return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
 
-def load_finished(path: Path, repair: bool = True) -> dict[int, ChainResult]:
-    """Finished chains stored in a ``chains.jsonl``; a torn last line (interrupted write) is dropped,
-    and removed from the file when ``repair`` (only its writer may: another rank may be appending)."""
-    if not path.is_file():
-        return {}
-    lines = path.read_text().splitlines()
-    done: dict[int, ChainResult] = {}
-    kept = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            result = ChainResult.from_dict(json.loads(line))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            if n == len(lines):  # the write of the last chain was cut: run it again
-                break
-            raise ValueError(f"{path}, line {n}: not a chain result ({e}); remove the line or the file") from e
-        done[result.index] = result
-        kept.append(line)
-    if repair and len(kept) != sum(1 for line in lines if line.strip()):
-        path.write_text("".join(k + "\n" for k in kept))
-    return done
-
-
 def _check_resume(out: Path, cfg: EvalConfig) -> None:
     path = out / CONFIG_FILE
     if path.is_file():
@@ -223,13 +200,6 @@ def _worker_main(cfg_dict, env_factory, policy_factory, out, tasks, results) -> 
         results.put(("error", traceback.format_exc()))
 
 
-def _append(path: Path, result: ChainResult) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(result.to_dict()) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _progress(total: int, initial: int, show: bool):
     from tqdm.auto import tqdm
 
@@ -240,35 +210,6 @@ def _postfix(bar, results: dict[int, ChainResult]) -> None:
     if results:
         lengths = [r.successes for r in results.values()]
         bar.set_postfix_str(f"avg len {sum(lengths) / len(lengths):.2f}")
-
-
-def result_files(out: Path) -> list[Path]:
-    """Every file of ``out`` holding finished chains: ``chains.jsonl`` and the ranks' parts."""
-    files = [out / RESULTS_FILE] if (out / RESULTS_FILE).is_file() else []
-    return files + sorted((out / PARTS_DIR).glob("rank-*-of-*.jsonl"))
-
-
-def own_results_file(out: Path, shard: Shard) -> Path:
-    """Where ``shard`` appends its chains: ``chains.jsonl`` for one process, else its part."""
-    return out / PARTS_DIR / f"{shard.name}.jsonl" if shard.sharded else out / RESULTS_FILE
-
-
-def load_all_finished(out: Path, selected: list[EvalChain], own: Path | None = None) -> dict[int, ChainResult]:
-    """The selected chains finished in any result file of ``out`` (``own`` is repaired if torn), each
-    checked against the chain list."""
-    by_index = {c.index: c for c in selected}
-    done: dict[int, ChainResult] = {}
-    for path in result_files(out):
-        for idx, res in load_finished(path, repair=path == own).items():
-            if idx not in by_index:
-                continue
-            if tuple(res.tasks) != tuple(by_index[idx].tasks):
-                raise ValueError(
-                    f"{path}: chain {idx} was stored with tasks {res.tasks}, the fixed list now has "
-                    f"{by_index[idx].tasks}; the stored results belong to another chain list"
-                )
-            done.setdefault(idx, res)
-    return done
 
 
 def evaluate(
@@ -323,11 +264,13 @@ def evaluate(
         bar.close()
     if not shard.sharded:
         return report(cfg, out, done, selected, time.perf_counter() - t0, len(todo))
-    with folder_lock(out):  # the rank that finds every chain done merges; two finishing together merge in turn
+    with folder_lock(out):  # the rank that finds every chain done merges (once, when two finish together)
         finished = load_all_finished(out, selected)
-        if len(finished) < len(selected):
+        if len(finished) < len(selected) or already_merged(out):
             return None
-        return report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo))
+        summary = report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo))
+        mark_merged(out)
+        return summary
 
 
 def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: list[EvalChain],
@@ -365,19 +308,10 @@ def merge(out_dir: str | Path, chains: list[EvalChain] | None = None) -> dict[st
         missing = [(pos, c.index) for pos, c in enumerate(selected) if c.index not in done]
         if missing:
             raise ValueError(f"{out}: {len(missing)} of {len(selected)} chains not evaluated yet "
-                             f"({_missing_hint(out, missing)})")
-        return report(cfg, out, done, selected, time.perf_counter() - t0, 0)
-
-
-def _missing_hint(out: Path, missing: list[tuple[int, int]]) -> str:
-    """Which chains are missing and which ranks of the parts' split own them."""
-    first = ", ".join(str(i) for _, i in missing[:8]) + (", ..." if len(missing) > 8 else "")
-    counts = {int(p.stem.rsplit("-", 1)[1]) for p in (out / PARTS_DIR).glob("rank-*-of-*.jsonl")}
-    if len(counts) != 1:
-        return f"chains {first}; run the missing ranks again with the same command"
-    n = counts.pop()
-    ranks = sorted({Shard(0, n).owner(pos) for pos, _ in missing})
-    return f"chains {first}; re-run rank(s) {', '.join(map(str, ranks))} of {n} (--shard I/{n})"
+                             f"({missing_hint(out, missing)})")
+        summary = report(cfg, out, done, selected, time.perf_counter() - t0, 0)
+        mark_merged(out)
+        return summary
 
 
 def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
@@ -386,7 +320,7 @@ def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -
         policy = policy_factory(cfg, env)
         for chain in todo:
             result = evaluate_one(env, policy, chain, cfg, out)
-            _append(store, result)
+            append_result(store, result)
             done[result.index] = result
             bar.update(1)
             _postfix(bar, done)
@@ -425,7 +359,7 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
             if kind == "error":
                 raise RuntimeError(f"an evaluation worker failed:\n{payload}")
             result = ChainResult.from_dict(payload)
-            _append(store, result)
+            append_result(store, result)
             done[result.index] = result
             remaining -= 1
             bar.update(1)
