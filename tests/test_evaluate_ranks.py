@@ -145,6 +145,26 @@ def test_shard_from_the_launchers():
     assert rank_device("cpu", Shard(1, 2, 1)) == "cpu" and rank_device("cuda:0", Shard(1, 2, 1)) == "cuda:0"
 
 
+def test_each_rank_takes_its_own_gpu(monkeypatch, tmp_path):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert [rank_device("cuda", Shard(r, 6, r % 3)) for r in range(6)] == \
+        ["cuda:0", "cuda:1", "cuda:0", "cuda:0", "cuda:1", "cuda:0"]        # LOCAL_RANK modulo the host's GPUs
+    assert rank_device("cuda", Shard(0, 1)) == "cuda"                        # one process: as given
+    devices = []
+
+    def recording_policy(cfg, env):
+        devices.append(cfg.device)
+        return SeededPolicy()
+
+    evaluate(_cfg(device="cuda"), tmp_path, counting_env, recording_policy, chains=CHAINS, progress=False,
+             shard=Shard(1, 2, local_rank=1))
+    assert devices == ["cuda:1"]                                             # what the rank's policy is built on
+    assert EvalConfig.load(tmp_path / "eval_config.json").device == "cuda"   # the run's settings stay as given
+
+
 def _eval_cli(out: Path, *extra: str) -> list[str]:
     return ["eval", "--policy", "noop", "--chains", "4", "--max-steps", "2", "--static-size", "32x32",
             "--gripper-size", "16x16", "--no-progress", "--out", str(out), *extra]
