@@ -13,7 +13,7 @@ import pytest
 from robobert.cli import main
 from robobert.data import CalvinSource, DataError, Store, SyntheticSpec, convert, make_calvin_dataset
 from robobert.data.convert import make_plan, write_chunks
-from robobert.data.convert_ranks import merge, part_chunks, parts_dir
+from robobert.data.convert_ranks import convert_shard, merge, part_chunks, parts_dir
 from robobert.ranks import Shard
 
 SPEC = SyntheticSpec(n_episodes=5, frames_per_episode=30, window=12, stride=10, static_size=24,
@@ -72,8 +72,8 @@ def test_a_rank_that_died_resumes_alone_and_the_last_rank_merges(calvin, one, tm
             raise Died
 
     with pytest.raises(Died):
-        convert(calvin, dst, chunk_frames=CHUNK, progress=False, shard=Shard(1, 3), on_chunk=die)
-    assert convert(calvin, dst, chunk_frames=CHUNK, progress=False, shard=Shard(0, 3)) is None
+        convert_shard(calvin, dst, Shard(1, 3), chunk_frames=CHUNK, progress=False, on_chunk=die)
+    assert convert_shard(calvin, dst, Shard(0, 3), chunk_frames=CHUNK, progress=False) is None
     with pytest.raises(DataError, match=r"rank\(s\) 1, 2 of 3"):
         merge(make_plan(calvin, chunk_frames=CHUNK), dst)
     assert main(_cli(calvin, dst, "--shard", "2/3")) == 0              # rank 2 (CLI): still rank 1 missing
@@ -81,13 +81,13 @@ def test_a_rank_that_died_resumes_alone_and_the_last_rank_merges(calvin, one, tm
     reads = []
     orig = CalvinSource.read_frame
     monkeypatch.setattr(CalvinSource, "read_frame", lambda self, i: reads.append(i) or orig(self, i))
-    store = convert(calvin, dst, chunk_frames=CHUNK, progress=False, shard=Shard(1, 3))
+    store = convert_shard(calvin, dst, Shard(1, 3), chunk_frames=CHUNK, progress=False)
     assert store is not None and store.path == dst                     # rank 1 completed the set: it merged
     lo, hi = mine.start * CHUNK, mine.stop * CHUNK
     assert len(reads) == (hi - lo) - CHUNK                             # only its chunks not yet durable were read
     assert _files(dst) == _files(one)
     # every rank run again afterwards finds the store done
-    assert convert(calvin, dst, chunk_frames=CHUNK, progress=False, shard=Shard(0, 3)).path == dst
+    assert convert_shard(calvin, dst, Shard(0, 3), chunk_frames=CHUNK, progress=False).path == dst
 
 
 def test_merge_by_hand_after_the_ranks(calvin, one, tmp_path, capsys):

@@ -35,8 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from robobert.data.convert import convert, make_plan
-    from robobert.data.convert_ranks import merge
+    from robobert.data.convert import make_plan
+    from robobert.data.convert_ranks import convert_shard, merge
     from robobert.data.sources import DataError
     from robobert.ranks import Shard
 
@@ -50,8 +50,9 @@ def _convert(args: argparse.Namespace) -> int:
         if args.merge:
             store = merge(make_plan(args.src, args.format, scenes, args.chunk_frames), args.dst)
         else:
-            store = convert(args.src, args.dst, format=args.format, scenes=scenes, chunk_frames=args.chunk_frames,
-                            workers=args.workers, overwrite=args.overwrite, progress=not args.quiet, shard=shard)
+            store = convert_shard(args.src, args.dst, shard, format=args.format, scenes=scenes,
+                                  chunk_frames=args.chunk_frames, workers=args.workers, overwrite=args.overwrite,
+                                  progress=not args.quiet)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -24,7 +24,6 @@ from robobert.data.formats import open_source
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, match_scenes
 from robobert.data.stats import action_stats, stats_to_json
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
-from robobert.ranks import Shard
 
 PROGRESS = "progress.json"
 
@@ -165,8 +164,7 @@ def check_destination(dst: Path, plan: ConversionPlan, overwrite: bool) -> Store
 
 def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tuple[str, ...] = (),
             chunk_frames: int = 256, workers: int = 4, overwrite: bool = False, progress: bool = True,
-            source: Source | None = None, on_chunk: Callable[[int], None] | None = None,
-            shard: Shard = Shard()) -> Store | None:
+            source: Source | None = None, on_chunk: Callable[[int], None] | None = None) -> Store:
     """Convert the dataset at ``src`` into a store at ``dst`` and return it (opened).
 
     ``scenes`` keeps only annotations of those scenes (``("A", "B", "C")``). ``workers`` threads
@@ -174,19 +172,14 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     Re-running after an interruption resumes; re-running after completion returns the existing store
     (same source and options); a different store at ``dst`` is replaced only with ``overwrite``
     (after the new one is complete). ``source`` overrides opening ``src``;
-    ``on_chunk(i)`` is called after chunk ``i`` is durable. ``shard``: convert only this rank's part
-    (:mod:`robobert.data.convert_ranks`); the rank that completes the set merges the parts into the
-    store and returns it, the others return None.
+    ``on_chunk(i)`` is called after chunk ``i`` is durable. Over ranks:
+    :func:`robobert.data.convert_ranks.convert_shard`.
     """
     dst = Path(dst)
     plan = make_plan(src, format, tuple(scenes), chunk_frames, source)
     existing = check_destination(dst, plan, overwrite)
     if existing is not None:
         return existing
-    if shard.sharded:
-        from robobert.data.convert_ranks import convert_part
-
-        return convert_part(plan, dst, shard, workers=workers, progress=progress, on_chunk=on_chunk)
     tmp = dst.parent / (dst.name + ".partial")
     write_chunks(plan, tmp, range(plan.n_chunks), workers=workers, progress=progress, on_chunk=on_chunk)
     return finish_store(plan, tmp, dst)

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.format import open_memmap
 
-from robobert.data.convert import (PROGRESS, ConversionPlan, pwrite_rows, check_destination, finish_store, holds_plan,
-                                   write_chunks)
-from robobert.data.sources import DataError
+from robobert.data.convert import (PROGRESS, ConversionPlan, check_destination, convert, finish_store, holds_plan,
+                                   make_plan, pwrite_rows, write_chunks)
+from robobert.data.sources import DataError, Source
 from robobert.data.store import Store
 from robobert.ranks import Shard, folder_lock
 
@@ -52,6 +52,22 @@ def missing_ranks(plan: ConversionPlan, dst: Path, count: int) -> list[int]:
     """The ranks of ``count`` whose part is not complete yet."""
     return [i for i in range(count)
             if not part_complete(plan, parts_dir(dst) / Shard(i, count).name, part_chunks(plan.n_chunks, Shard(i, count)))]
+
+
+def convert_shard(src: str | Path, dst: str | Path, shard: Shard, format: str = "auto", scenes: tuple[str, ...] = (),
+                  chunk_frames: int = 256, workers: int = 4, overwrite: bool = False, progress: bool = True,
+                  source: Source | None = None, on_chunk: Callable[[int], None] | None = None) -> Store | None:
+    """:func:`robobert.data.convert.convert` (same arguments) as rank ``shard``: write its part, and
+    merge when it completes the set. Returns the store when this rank merged (or found it done), else
+    None. One rank (``Shard()``) is a plain conversion."""
+    if not shard.sharded:
+        return convert(src, dst, format, scenes, chunk_frames, workers, overwrite, progress, source, on_chunk)
+    dst = Path(dst)
+    plan = make_plan(src, format, tuple(scenes), chunk_frames, source)
+    existing = check_destination(dst, plan, overwrite)
+    if existing is not None:
+        return existing
+    return convert_part(plan, dst, shard, workers=workers, progress=progress, on_chunk=on_chunk)
 
 
 def convert_part(plan: ConversionPlan, dst: Path, shard: Shard, workers: int = 4, progress: bool = True,
