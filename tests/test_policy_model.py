@@ -255,7 +255,15 @@ def test_cache_filled_under_inference_mode_still_trains(bert):
     assert policy.head.final[1].weight.grad is not None
 
 
-def test_bf16_cpu_inference_of_the_vit_tracks_the_fp32_weights(bert, clip):
+@pytest.fixture
+def native_bf16_cpu(monkeypatch):
+    """Simulate a CPU with native bf16 (AMX): bf16 copies are used only there (test_policy_backend.py)."""
+    from robobert.policy import precision
+
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx2", "avx512f", "avx512_bf16", "amx_bf16"}))
+
+
+def test_bf16_cpu_inference_of_the_vit_tracks_the_fp32_weights(bert, clip, native_bf16_cpu):
     cfg = micro_config(text_encoder_path=bert, vision="clip", vision_path=clip)
     cfg = cfg.replace(vision=cfg.vision.replace(cpu_inference_bf16=True))
     policy = RoboBERTPolicy(cfg)
@@ -264,7 +272,7 @@ def test_bf16_cpu_inference_of_the_vit_tracks_the_fp32_weights(bert, clip):
         ref = policy.encode_images(images)["rgb_static"].detach()  # with gradients: the fp32 encoder
     with torch.no_grad():
         fast = policy.encode_images(images)["rgb_static"]
-    assert policy._vision_bf16 is not None and fast.dtype == torch.float32
+    assert policy.backend._vision_bf16 is not None and fast.dtype == torch.float32
     assert not torch.equal(fast, ref)  # really another precision ...
     assert ((fast - ref).norm() / ref.norm()) < 0.03  # ... close to the fp32 result
     with torch.no_grad():  # an in-place weight update is picked up (no stale copies)
@@ -285,7 +293,7 @@ def test_conv_as_matmul_matches_conv1d():
                                atol=1e-5, rtol=1e-5)
 
 
-def test_bf16_cpu_sampling_of_the_unet_stays_close_to_fp32(bert):
+def test_bf16_cpu_sampling_of_the_unet_stays_close_to_fp32(bert, native_bf16_cpu):
     cfg = micro_config(text_encoder_path=bert, unet=UnetConfig(down_dims=(16, 32), kernel_size=3, n_groups=4,
                                                                step_embed_dim=16, cpu_inference_bf16=True))
     fast = RoboBERTPolicy(cfg)
@@ -296,7 +304,7 @@ def test_bf16_cpu_sampling_of_the_unet_stays_close_to_fp32(bert):
     images = _images(cfg.cameras, 2, 2, {"rgb_static": 32, "rgb_gripper": 32})
     a = fast.predict_chunk(images, "open the drawer", generator=torch.Generator().manual_seed(0))
     b = exact.predict_chunk(images, "open the drawer", generator=torch.Generator().manual_seed(0))
-    assert fast._head_bf16 is not None and exact._head_bf16 is None
+    assert fast.backend._head_bf16 is not None and exact.backend._head_bf16 is None
     assert not torch.equal(a, b)
     assert (a - b).abs().max() < 0.05  # actions in [-1, 1]
 

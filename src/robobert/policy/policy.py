@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from robobert.policy.backend import TorchBackend, make_backend, resolve_backend
 from robobert.policy.configuration import PolicyConfig
 from robobert.policy.diffusion import ActionDiffusion
 from robobert.policy.fusion import FusionDecoder
@@ -29,7 +30,6 @@ from robobert.policy.normalize import Normalizer
 from robobert.policy.session import Frame, Session
 from robobert.policy.text import InstructionEncoder, LanguageConnector
 from robobert.policy.unet import ConditionalUnet1D
-from robobert.policy.precision import Bfloat16Shadow, use_cpu_bf16
 from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
                                     default_normalization)
 
@@ -64,8 +64,8 @@ class RoboBERTPolicy(nn.Module):
         self.diffusion = ActionDiffusion(cfg.diffusion)
         self._frozen: list[nn.Module] = []
         self._session: Session | None = None
-        self._vision_bf16: Bfloat16Shadow | None = None
-        self._head_bf16: Bfloat16Shadow | None = None
+        self._eager = TorchBackend(self)
+        self._backend = self._eager  # see use_backend
         self.stage = "direct"
         self.apply_freezing("direct")
 
@@ -98,14 +98,36 @@ class RoboBERTPolicy(nn.Module):
         Cached per distinct sentence while the text encoder is frozen; differentiable when trainable."""
         return self.text_encoder(sentences)
 
+    # ------------------------------------------------------------------ inference backend
+    def use_backend(self, name: str = "auto", onnx_dir: str | Path | None = None) -> str:
+        """Run inference's frozen parts (vision, fusion, UNet step) with ``name``: ``"torch"``,
+        ``"onnxruntime"`` or ``"auto"`` (the fastest available: :func:`robobert.policy.backend.resolve_backend`).
+        ``onnx_dir``: where the onnxruntime backend reads and writes its exported graphs. Returns the
+        backend chosen; :meth:`backend_description` says what it runs."""
+        chosen = resolve_backend(name, self)
+        self._backend = self._eager if chosen == "torch" else make_backend(chosen, self, onnx_dir)
+        return chosen
+
+    @property
+    def backend(self):
+        """The inference backend object (``.name``: "torch" or "onnxruntime")."""
+        return self._backend
+
+    def backend_description(self) -> str:
+        """One line: the backend and the precision each part runs in (CPU inference)."""
+        return self._backend.describe()
+
+    def _runtime(self, device: torch.device):
+        """The backend for a call now: the chosen one for CPU inference (eval mode, no gradients), else
+        eager torch (training, gradients, GPUs)."""
+        b = self._backend
+        if b.name != "torch" and (device.type != "cpu" or torch.is_grad_enabled() or self.training):
+            return self._eager
+        return b
+
     def _run_vision(self, pixels: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
-        """The vision encoder; on CPU without gradients optionally with bfloat16 weight copies."""
-        if use_cpu_bf16(self.config.vision.cpu_inference_bf16, pixels.device):
-            if self._vision_bf16 is None:
-                self._vision_bf16 = Bfloat16Shadow(self.vision)
-            film16 = None if film is None else film.to(torch.bfloat16)
-            return self._vision_bf16(pixels.to(torch.bfloat16), film16).float()
-        return self.vision(pixels, film)
+        """The vision encoder through the inference backend (eager with gradients)."""
+        return self._runtime(pixels.device).vision(pixels, film)
 
     @property
     def language_conditioned_vision(self) -> bool:
@@ -174,7 +196,12 @@ class RoboBERTPolicy(nn.Module):
     def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
              proprio: torch.Tensor | None = None) -> torch.Tensor:
         """Fusion of connector queries ``(B, Lq, d)`` with image tokens -> condition ``(B, cond_dim)``
-        (``PolicyConfig.cond_dim``: To x (d + keypoint coordinates + P))."""
+        (``PolicyConfig.cond_dim``: To x (d + keypoint coordinates + P)), through the inference backend."""
+        return self._runtime(queries.device).fuse(tokens, queries, query_mask, proprio)
+
+    def fuse_eager(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
+                   proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`fuse` with the eager modules (what the backends export)."""
         fused = self.fusion(queries, query_mask, tokens)
         if self.config.proprio_dim:
             fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
@@ -227,18 +254,7 @@ class RoboBERTPolicy(nn.Module):
     # ------------------------------------------------------------------ inference
     def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
-        terms = self.head.cond_terms(cond)  # the condition's FiLM share, computed once per plan
-        if use_cpu_bf16(self.config.unet.cpu_inference_bf16, cond.device):
-            if self._head_bf16 is None:
-                self._head_bf16 = Bfloat16Shadow(self.head)
-            terms16 = [t.to(torch.bfloat16) for t in terms]
-            weights16 = self._head_bf16.tensors()  # checked once per plan, used by every step
-
-            def denoise(x, t):
-                return self._head_bf16.run(weights16, x.to(torch.bfloat16), t, cond_terms=terms16).float()
-        else:
-            def denoise(x, t):
-                return self.head(x, t, cond_terms=terms)
+        denoise = self._runtime(cond.device).denoiser(cond)  # FiLM condition share computed once per plan
         chunk = self.diffusion.sample(denoise, shape, cond.device, generator)
         return self.normalizer.unnormalize(chunk)
 

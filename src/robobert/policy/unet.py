@@ -33,8 +33,9 @@ class StepEmbedding(nn.Module):
 
 
 def conv1d_as_matmul(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """Stride-1 'same' Conv1d as one matmul: ``(B, C_in, T)`` -> ``(B, C_out, T)``. Used for bfloat16
-    on CPU, where the batch-1 convolution kernels are slow but bf16 matmuls are fast."""
+    """Stride-1 'same' Conv1d as one matmul: ``(B, C_in, T)`` -> ``(B, C_out, T)``. Used for inference on
+    CPU, where torch's batch-1 convolution takes its slow im2col path (2.7x slower than this matmul in
+    fp32 for the paper UNet's 1024-channel convolutions) and bf16 matmuls are fast."""
     k = weight.shape[-1]
     b, c, t = x.shape
     cols = F.pad(x, (k // 2, k // 2)).unfold(2, k, 1)  # (B, C_in, T, k)
@@ -43,9 +44,17 @@ def conv1d_as_matmul(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     return rearrange(y, "(b t) o -> b o t", b=b, t=t)
 
 
+def matmul_convolutions(x: torch.Tensor) -> bool:
+    """Whether :class:`ConvBlock` runs its convolution as :func:`conv1d_as_matmul` for ``x``: in bfloat16,
+    and for CPU inference (no gradients; not while a graph is traced for export, where the exported
+    runtime's own convolution is the faster one)."""
+    return x.dtype == torch.bfloat16 or (x.device.type == "cpu" and not torch.is_grad_enabled()
+                                         and not torch.jit.is_tracing())
+
+
 class ConvBlock(nn.Module):
-    """Conv1d -> GroupNorm -> Mish, length preserved. In bfloat16 the convolution runs as a matmul and
-    the normalisation in float32."""
+    """Conv1d -> GroupNorm -> Mish, length preserved. On CPU without gradients the convolution runs as a
+    matmul (:func:`matmul_convolutions`); in bfloat16 the normalisation runs in float32."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
         super().__init__()
@@ -53,10 +62,13 @@ class ConvBlock(nn.Module):
                                  nn.Mish())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype != torch.bfloat16:
+        if not matmul_convolutions(x):
             return self.net(x)
-        conv, norm, _ = self.net
-        h = conv1d_as_matmul(x, conv.weight, conv.bias).float()
+        conv, norm, act = self.net
+        h = conv1d_as_matmul(x, conv.weight, conv.bias)
+        if x.dtype != torch.bfloat16:
+            return act(norm(h))
+        h = h.float()
         h = F.group_norm(h, norm.num_groups, norm.weight.float(), norm.bias.float(), norm.eps)
         return F.mish(h).to(torch.bfloat16)
 
