@@ -196,3 +196,34 @@ def test_export_onnx_writes_the_graphs_and_checks_them(bert, tmp_path):
     assert report["max_abs_diff"] < 1e-4 and policy.backend.name == "torch"
     assert {"vision_40x40", "vision_24x24", "unet_step"} <= set(report["graphs"])
     assert all((tmp_path / "onnx" / f"{k}.onnx").stat().st_size > 0 for k in report["graphs"])
+
+
+def test_export_onnx_cli_and_eval_policy_use_the_checkpoint_graphs(bert, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    from robobert.cli import main
+    from robobert.evaluate.policies import CheckpointPolicy
+
+    cfg = micro_config(text_encoder_path=bert, image_size=None, vision=VisionConfig(
+        backbone="conv", pretrained=False, image_size=None, camera_sizes={"rgb_static": 32}, conv_channels=(8, 16),
+        conv_dim=16))
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(7))
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    assert main(["export-onnx", str(tmp_path / "missing")]) == 2
+    assert main(["export-onnx", str(ckpt)]) == 2  # the gripper camera has no configured size
+    assert "native resolution" in capsys.readouterr().err
+    assert main(["export-onnx", str(ckpt), "--camera-size", "wrist=20x20"]) == 2
+    assert main(["export-onnx", str(ckpt), "--camera-size", "rgb_gripper=24x24"]) == 0
+    out = capsys.readouterr().out
+    assert "max |chunk difference|" in out and (ckpt / "onnx" / "vision_24x24.onnx").is_file()
+
+    evaluated = CheckpointPolicy.from_pretrained(ckpt, backend="auto")
+    assert evaluated.policy.backend.name == "onnxruntime"
+    assert "inference backend: onnxruntime" in capsys.readouterr().err
+    rng = np.random.default_rng(0)
+    obs = {"rgb_obs": {"rgb_static": rng.integers(0, 256, (40, 40, 3), dtype=np.uint8),
+                       "rgb_gripper": rng.integers(0, 256, (24, 24, 3), dtype=np.uint8)}}
+    action = evaluated.act(obs, "open the drawer")  # under torch.inference_mode, as evaluation runs it
+    assert action.shape == (7,) and np.isfinite(action).all()
+    assert evaluated.policy.backend.graphs and all(g.source == "loaded" for g in evaluated.policy.backend.graphs.values())

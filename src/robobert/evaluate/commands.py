@@ -45,6 +45,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
+                   help="inference backend (default auto: onnxruntime when installed, unless the CPU runs the "
+                        "config's bf16 natively; printed at start)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
@@ -85,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             torch_threads=args.threads,
+            backend=args.backend,
             static_size=args.static_size,
             gripper_size=args.gripper_size,
         )

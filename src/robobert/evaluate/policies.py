@@ -89,13 +89,20 @@ class CheckpointPolicy:
         self._torch = torch
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, device: str = "cpu") -> "CheckpointPolicy":
+    def from_pretrained(cls, folder: str | Path, device: str = "cpu", backend: str = "torch") -> "CheckpointPolicy":
+        """Load ``folder`` and run it with inference ``backend`` ("auto", "torch", "onnxruntime"; the
+        onnxruntime graphs are kept in ``folder/onnx``); the backend chosen is printed to stderr."""
+        import sys
+
         folder = Path(folder)
         if not folder.is_dir():
             raise FileNotFoundError(f"checkpoint folder not found: {folder}")
         from robobert.policy import RoboBERTPolicy
 
-        return cls(RoboBERTPolicy.from_pretrained(folder, device=device), device=device)
+        policy = RoboBERTPolicy.from_pretrained(folder, device=device)
+        policy.use_backend(backend, onnx_dir=folder / "onnx")
+        print(f"inference backend: {policy.backend_description()}", file=sys.stderr, flush=True)
+        return cls(policy, device=device)
 
     def reset(self) -> None:
         self.policy.reset()

@@ -53,6 +53,8 @@ class EvalConfig(Config):
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
+    backend: inference backend of a checkpoint policy: "auto" (the fastest available, see
+    :mod:`robobert.policy.backend`), "torch" or "onnxruntime"; graphs are kept in ``CHECKPOINT/onnx``.
     static_size, gripper_size: play-table camera sizes (height, width); render at the sizes the
     training demonstrations were recorded at (CALVIN's are 200x200 and 84x84).
     """
@@ -71,6 +73,7 @@ class EvalConfig(Config):
     seed: int = 0
     device: str = "cpu"
     torch_threads: int = 1
+    backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     static_size: tuple[int, int] = (200, 200)
     gripper_size: tuple[int, int] = (84, 84)
 
@@ -117,7 +120,7 @@ def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
         return policies.NoopPolicy()
     if cfg.policy == "expert":
         return policies.ExpertPolicy.for_env(env)
-    return policies.CheckpointPolicy.from_pretrained(cfg.checkpoint or "", device=cfg.device)
+    return policies.CheckpointPolicy.from_pretrained(cfg.checkpoint or "", device=cfg.device, backend=cfg.backend)
 
 
 def chains_for(cfg: EvalConfig) -> list[EvalChain]:

@@ -1,4 +1,5 @@
-"""``robobert info``: parameter counts of a policy preset or checkpoint, per component and per stage."""
+"""``robobert info``: parameter counts of a policy preset or checkpoint, per component and per stage;
+``robobert export-onnx``: a checkpoint's inference graphs for the onnxruntime backend."""
 
 from __future__ import annotations
 
@@ -47,6 +48,52 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_onnx(args: argparse.Namespace) -> int:
+    import sys
+    from pathlib import Path
+
+    from robobert.policy.backend import onnxruntime_available
+    from robobert.policy.policy import RoboBERTPolicy
+
+    if not onnxruntime_available():
+        print("robobert export-onnx: needs onnxruntime and onnx: pip install 'robobert[onnx]'", file=sys.stderr)
+        return 2
+    from robobert.policy.onnx_backend import export_onnx
+
+    folder = Path(args.checkpoint)
+    try:
+        policy = RoboBERTPolicy.from_pretrained(folder)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"robobert export-onnx: cannot load {folder}: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else folder / "onnx"
+    sizes = dict(args.camera_size or [])
+    unknown = sorted(set(sizes) - set(policy.config.cameras))
+    if unknown:
+        print(f"robobert export-onnx: --camera-size names unknown camera(s) {unknown}; the policy's cameras: "
+              f"{list(policy.config.cameras)}", file=sys.stderr)
+        return 2
+    try:
+        report = export_onnx(policy, out, camera_sizes=sizes)
+    except ValueError as e:
+        print(f"robobert export-onnx: {e}", file=sys.stderr)
+        return 2
+    for path in report["files"]:
+        print(f"wrote {path} ({Path(path).stat().st_size / 2**20:.1f} MiB)")
+    print(f"one plan through onnxruntime against eager torch, same noise: max |chunk difference| "
+          f"{report['max_abs_diff']:.1e}")
+    return 0
+
+
+def _camera_size(text: str) -> tuple[str, tuple[int, int]]:
+    from robobert.sim.commands import parse_image_size
+
+    cam, sep, size = text.partition("=")
+    if not sep or not cam:
+        raise argparse.ArgumentTypeError(f"expected CAMERA=HxW, got {text!r}")
+    return cam, parse_image_size(size)
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("info", help="parameter counts of a policy preset or checkpoint",
                               description="Print the parameter count of each policy component and the trainable "
@@ -55,3 +102,15 @@ def register(subparsers) -> None:
                    help="preset to build with random weights (default: paper)")
     p.add_argument("--checkpoint", default=None, help="a checkpoint folder instead of a preset")
     p.set_defaults(func=_info)
+
+    p = subparsers.add_parser(
+        "export-onnx", help="export a checkpoint's inference graphs for the onnxruntime backend",
+        description="Export the vision encoder, the fusion and one UNet step of CHECKPOINT to ONNX (fp32), run one "
+                    "plan through onnxruntime and through eager torch with the same noise, and print the largest "
+                    "difference. Serving and evaluation read the graphs from CHECKPOINT/onnx (and export what is "
+                    "missing themselves).")
+    p.add_argument("checkpoint", help="policy folder (config.json + model.safetensors)")
+    p.add_argument("--out", default=None, help="output folder (default CHECKPOINT/onnx)")
+    p.add_argument("--camera-size", type=_camera_size, action="append", metavar="CAMERA=HxW",
+                   help="frame size of a camera the policy keeps at native resolution (repeatable)")
+    p.set_defaults(func=_export_onnx)

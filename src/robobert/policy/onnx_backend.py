@@ -5,7 +5,7 @@ Each graph is exported from the policy's own modules (``torch.onnx.export``, Tor
 
 - ``vision_HxW[_film]``: pixels ``(N, 3, H, W)`` [+ film ``(N, d)``] -> tokens ``(N, n_tokens, D_vis)``,
   one graph per input size (N is dynamic);
-- ``fusion_Lq``: tokens ``(B, To, N_cam, D_vis)`` of each camera, queries ``(B, Lq, d)``, their mask
+- ``fusion_qLq_tN1xN2..``: tokens ``(B, To, N_cam, D_vis)`` of each camera, queries ``(B, Lq, d)``, their mask
   ``(B, Lq)`` [+ proprio ``(B, To, P)``] -> the head's condition ``(B, cond_dim)`` (B dynamic);
 - ``unet_step``: noisy chunk ``(B, T, A)``, steps ``(B,)`` int64 and the 2L FiLM condition terms
   (``ConditionalUnet1D.cond_terms``, computed by torch once per plan) -> prediction ``(B, T, A)``.
@@ -203,7 +203,8 @@ class OnnxBackend:
         if with_proprio:
             example.append(torch.randn(2, *proprio.shape[1:]))
         names = [f"tokens_{c}" for c in cams] + ["queries", "query_mask"] + (["proprio"] if with_proprio else [])
-        g = self.graph(f"fusion_{queries.shape[1]}", _Fusion(policy, with_proprio), [policy.fusion, policy.normalizer],
+        key = f"fusion_q{queries.shape[1]}_t" + "x".join(str(tokens[c].shape[2]) for c in cams)
+        g = self.graph(key, _Fusion(policy, with_proprio), [policy.fusion, policy.normalizer],
                        example, names, {n: {0: "batch"} for n in names})
         return g.run(*[x if x.dtype == torch.bool else x.float() for x in inputs]).to(queries.device)
 
@@ -225,12 +226,13 @@ class OnnxBackend:
 
 
 def export_onnx(policy: "RoboBERTPolicy", folder: str | Path, camera_sizes: Mapping[str, tuple[int, int]] | None = None,
-                instruction: str = "open the drawer", seed: int = 0) -> dict:
+                instruction: str = "open the drawer", seed: int = 0, keep: bool = False) -> dict:
     """Export every graph one plan needs into ``folder`` and check it against eager torch.
 
     One plan on random frames runs through the ``onnxruntime`` backend (exporting and writing each
     graph) and through eager fp32 torch with the same noise. ``camera_sizes`` ``{cam: (H, W)}`` gives the
-    frame size of cameras the config keeps at native resolution (``vision.size_for`` is None).
+    frame size of cameras the config keeps at native resolution (``vision.size_for`` is None). ``keep``:
+    leave the policy on the onnxruntime backend with these graphs loaded (else its backend is restored).
     Returns ``{"graphs": [...], "max_abs_diff": float, "files": [...]}``."""
     cfg = policy.config
     sizes = {}
@@ -252,6 +254,8 @@ def export_onnx(policy: "RoboBERTPolicy", folder: str | Path, camera_sizes: Mapp
         policy.use_backend("onnxruntime", onnx_dir=folder)
         out = policy.predict_chunk(images, instruction, proprio, torch.Generator().manual_seed(seed))
         graphs = sorted(policy._backend.graphs)
+        if keep:
+            before = policy._backend
     finally:
         policy._backend = before
     folder = Path(folder)

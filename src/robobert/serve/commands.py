@@ -28,6 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-sessions", type=int, default=64, help="robots connected at once")
     p.add_argument("--max-message-mb", type=float, default=16.0, help="largest accepted request (MiB)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler's noise")
+    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
+                   help="inference backend (default auto: onnxruntime when installed, unless the CPU runs the "
+                        "config's bf16 natively); graphs kept in CHECKPOINT/onnx")
     p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
     p.set_defaults(func=_serve)
 
@@ -37,6 +40,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     except ImportError:
         return
     extend_convert_verb(subparsers)
+
+
+def _prepare_onnx(policy, folder) -> None:
+    """Export (or load) the onnxruntime graphs before the first robot connects, and check them against torch;
+    cameras at native resolution get their graphs at their first request."""
+    from robobert.policy.onnx_backend import export_onnx
+
+    if any(policy.config.vision.size_for(c) is None for c in policy.config.cameras):
+        return
+    report = export_onnx(policy, folder, keep=True)
+    print(f"onnxruntime graphs ready in {folder} ({', '.join(report['graphs'])}); max |chunk - torch| "
+          f"{report['max_abs_diff']:.1e}", flush=True)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -60,16 +75,25 @@ def _serve(args: argparse.Namespace) -> int:
         return 2
     from robobert.policy import RoboBERTPolicy
 
+    from pathlib import Path
+
     try:
-        policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
+        policy = RoboBERTPolicy.from_pretrained(args.checkpoint, device=args.device)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
         return 1
+    try:
+        if policy.use_backend(args.backend, onnx_dir=Path(args.checkpoint) / "onnx") == "onnxruntime":
+            _prepare_onnx(policy, Path(args.checkpoint) / "onnx")
+    except ImportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     def ready(server) -> None:
         print(f"serving {args.checkpoint} on {server.url} "
-              f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'})", flush=True)
+              f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'}; "
+              f"inference backend {policy.backend_description()})", flush=True)
 
     try:
         asyncio.run(serve_forever(policy, cfg, ready=ready))
