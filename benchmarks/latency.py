@@ -103,6 +103,7 @@ def bench_preset(name: str, runs: int) -> None:
     a, ta = cfg.action_dim, cfg.n_action_steps
     policy.set_action_stats({"min": -np.ones(a), "max": np.ones(a)})
     n_params = sum(p.numel() for p in policy.parameters())
+    n_text = sum(p.numel() for p in policy.text_encoder.parameters())
     rng = np.random.default_rng(0)
     backends = ["torch"] + (["onnxruntime"] if onnxruntime_available() else [])
     auto = resolve_backend("auto", policy)
@@ -183,7 +184,8 @@ def bench_preset(name: str, runs: int) -> None:
                         cond = out
     med = {v: {k: statistics.median(x) * 1000 for k, x in d.items()} for v, d in times.items()}
 
-    print(f"\npreset {name}: {n_params / 1e6:.0f}M parameters (random weights), batch 1, To={cfg.n_obs_steps} "
+    print(f"\npreset {name}: {n_params / 1e6:.0f}M parameters, {(n_params - n_text) / 1e6:.0f}M without the BERT "
+          f"(random weights), batch 1, To={cfg.n_obs_steps} "
           f"Ta={ta}, {cfg.diffusion.inference_steps} {cfg.diffusion.scheduler} steps; median of {runs} runs, ms")
     print(f"  precision on this CPU: vision {cpu_precision(cfg.vision.cpu_inference_bf16)}, UNet "
           f"{cpu_precision(cfg.unet.cpu_inference_bf16)} (config asks bf16: vision {cfg.vision.cpu_inference_bf16}, "

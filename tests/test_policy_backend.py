@@ -139,20 +139,23 @@ def test_onnxruntime_backend_gives_the_eager_chunk(bert, clip, tmp_path, variant
         sources.append({g.source for g in policy.backend.graphs.values()})
     graphs = policy.backend.graphs
     assert {k.split("_")[0] for k in graphs} == {"vision", "fusion", "unet"}
-    assert sources == [{"exported"}, {"loaded"}]  # the second backend read the first one's files
+    assert sources == [{"exported"}, {"exported"}]  # switching back kept the backend and its graphs
     assert sorted(p.stem for p in (tmp_path / "onnx").glob("*.onnx")) == sorted(graphs)
 
-    # the rollout API through the backend: the same actions as eager torch
+    # the rollout API through the backend of another policy with these weights: it reads the graphs
+    # from the folder, and acts as eager torch does
+    other = RoboBERTPolicy(cfg)
+    other.load_state_dict(policy.state_dict())
     actions = {}
-    for name in ("torch", "onnxruntime"):
-        policy.use_backend(name, onnx_dir=tmp_path / "onnx")
-        session = policy.new_session(seed=3)
+    for name, pol in (("torch", policy), ("onnxruntime", other)):
+        pol.use_backend(name, onnx_dir=tmp_path / "onnx")
+        session = pol.new_session(seed=3)
         rng = np.random.default_rng(0)
-        actions[name] = np.stack([policy.act(
+        actions[name] = np.stack([pol.act(
             {"images": {c: rng.integers(0, 256, (*sizes[c], 3), dtype=np.uint8) for c in cfg.cameras},
              "proprio": rng.normal(size=cfg.proprio_dim).astype(np.float32)}, "open the drawer", session)
             for _ in range(2 * cfg.n_action_steps)])
-    assert policy.backend.graphs and all(g.source == "loaded" for g in policy.backend.graphs.values())
+    assert other.backend.graphs and all(g.source == "loaded" for g in other.backend.graphs.values())
     np.testing.assert_allclose(actions["onnxruntime"], actions["torch"], atol=1e-4)
 
 

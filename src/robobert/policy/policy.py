@@ -66,6 +66,7 @@ class RoboBERTPolicy(nn.Module):
         self._session: Session | None = None
         self._eager = TorchBackend(self)
         self._backend = self._eager  # see use_backend
+        self._backends: dict[tuple[str, str | None], Any] = {}  # (name, onnx_dir) -> backend, kept for reuse
         self.stage = "direct"
         self.apply_freezing("direct")
 
@@ -85,12 +86,14 @@ class RoboBERTPolicy(nn.Module):
     @contextlib.contextmanager
     def _inference(self):
         was_training = self.training
-        self.eval()
+        if was_training:  # switching modes walks every submodule: only when needed
+            self.eval()
         try:
             with torch.no_grad():
                 yield
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train(True)
 
     # ------------------------------------------------------------------ encoders
     def encode_instructions(self, sentences: list[str] | str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,9 +106,16 @@ class RoboBERTPolicy(nn.Module):
         """Run inference's frozen parts (vision, fusion, UNet step) with ``name``: ``"torch"``,
         ``"onnxruntime"`` or ``"auto"`` (the fastest available: :func:`robobert.policy.backend.resolve_backend`).
         ``onnx_dir``: where the onnxruntime backend reads and writes its exported graphs. Returns the
-        backend chosen; :meth:`backend_description` says what it runs."""
+        backend chosen; :meth:`backend_description` says what it runs. Switching back to a backend used
+        before keeps its exported graphs."""
         chosen = resolve_backend(name, self)
-        self._backend = self._eager if chosen == "torch" else make_backend(chosen, self, onnx_dir)
+        if chosen == "torch":
+            self._backend = self._eager
+        else:
+            key = (chosen, None if onnx_dir is None else str(Path(onnx_dir).resolve()))
+            if key not in self._backends:
+                self._backends[key] = make_backend(chosen, self, onnx_dir)
+            self._backend = self._backends[key]
         return chosen
 
     @property
