@@ -11,29 +11,12 @@ from robobert.policy import RoboBERTPolicy
 from robobert.policy import precision
 from robobert.policy.backend import resolve_backend
 from robobert.policy.configuration import FusionConfig, UnetConfig, VisionConfig
-from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
+from robobert.policy.testing import micro_config
 
 torch.set_num_threads(1)
 
 AVX2 = frozenset({"fpu", "sse2", "avx", "avx2", "fma"})  # an AMD EPYC (Zen 3): no native bf16
 SAPPHIRE = AVX2 | {"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}
-
-
-@pytest.fixture(scope="module")
-def encoders(tmp_path_factory):
-    """A tiny random BERT and CLIP ViT, as folders."""
-    root = tmp_path_factory.mktemp("encoders")
-    return make_tiny_bert(root / "bert"), make_tiny_clip(root / "clip")
-
-
-@pytest.fixture(scope="module")
-def bert(encoders):
-    return encoders[0]
-
-
-@pytest.fixture(scope="module")
-def clip(encoders):
-    return encoders[1]
 
 
 def _images(cameras, b, to, sizes, seed=0):

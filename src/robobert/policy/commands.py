@@ -86,12 +86,12 @@ def _export_onnx(args: argparse.Namespace) -> int:
 
 
 def _camera_size(text: str) -> tuple[str, tuple[int, int]]:
-    from robobert.sim.commands import parse_image_size
-
+    """"CAMERA=HxW" (or "CAMERA=N", square) -> (camera, (height, width))."""
     cam, sep, size = text.partition("=")
-    if not sep or not cam:
+    h, x, w = size.lower().partition("x")
+    if not (sep and cam and h.isdigit() and (w.isdigit() if x else not w)):
         raise argparse.ArgumentTypeError(f"expected CAMERA=HxW, got {text!r}")
-    return cam, parse_image_size(size)
+    return cam, (int(h), int(w or h))
 
 
 def register(subparsers) -> None:
