@@ -58,6 +58,7 @@ def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import logging
     import os
+    from pathlib import Path
 
     from robobert.config import ConfigError
     from robobert.serve.config import ServeConfig
@@ -75,13 +76,15 @@ def _serve(args: argparse.Namespace) -> int:
         return 2
     from robobert.policy import RoboBERTPolicy
 
-    from pathlib import Path
-
     try:
         policy = RoboBERTPolicy.from_pretrained(args.checkpoint, device=args.device)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
         return 1
+    if args.threads is not None:  # before the onnxruntime sessions are made: they take torch's thread count
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         if policy.use_backend(args.backend, onnx_dir=Path(args.checkpoint) / "onnx") == "onnxruntime":
             _prepare_onnx(policy, Path(args.checkpoint) / "onnx")
