@@ -91,12 +91,17 @@ FILM_KEYPOINTS = dict(vision=VisionConfig(backbone="conv", pretrained=False, ima
                       proprio_dim=3)
 
 
-@pytest.mark.parametrize("variant", ["conv_film_keypoints_proprio", "clip"])
+AUTHORS_FUSION = FusionConfig(d_model=32, layers=2, heads=2, ff_dim=64, dropout=0.1, norm_first=False,
+                              activation="relu", final_norm=False, project_memory=False, position="sinusoidal")
+
+
+@pytest.mark.parametrize("variant", ["conv_film_keypoints_proprio", "clip_authors_fusion"])
 def test_onnxruntime_backend_gives_the_eager_chunk(bert, clip, tmp_path, variant):
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    if variant == "clip":
-        cfg = micro_config(text_encoder_path=bert, vision="clip", vision_path=clip)
+    if variant == "clip_authors_fusion":  # the paper preset's fusion block and ViT post-norm, on a tiny ViT
+        cfg = micro_config(text_encoder_path=bert, vision="clip", vision_path=clip, fusion=AUTHORS_FUSION)
+        cfg = cfg.replace(vision=cfg.vision.replace(post_layernorm=True))
         sizes = {"rgb_static": (32, 32), "rgb_gripper": (32, 32)}
     else:
         cfg = micro_config(text_encoder_path=bert, **FILM_KEYPOINTS)
