@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robobert.data.labels import LayoutLabeller, label_key
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -90,6 +91,16 @@ class CalvinSource(Source):
         if scene_path.is_file():
             raw = _load_pickled_dict(scene_path)
             self._scenes = {str(k): (int(v[0]), int(v[1])) for k, v in raw.items()}
+        from robobert.sim.calvin_format import LAYOUT_FILE
+
+        layout = root / LAYOUT_FILE
+        self._labeller = LayoutLabeller(layout) if layout.is_file() else None
+
+    def label_objects(self) -> tuple[str, ...] | None:
+        """The named objects of the ``labels_<camera>`` arrays (play-table recordings), or None."""
+        from robobert.sim.objects import OBJECTS
+
+        return OBJECTS if self._labeller is not None else None
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -136,6 +147,10 @@ class CalvinSource(Source):
             raise DataError(f"{path}: corrupt npz ({type(e).__name__}: {e})") from e
         if "actions" in out:
             out["actions"] = out["actions"].astype(np.float32, copy=False)
+        if self._labeller is not None:
+            sizes = {c: tuple(out[c].shape[:2]) for c in self._cameras}
+            for cam, lab in self._labeller.labels(frame_id, out["scene_obs"], out["robot_obs"], sizes).items():
+                out[label_key(cam)] = lab
         return out
 
     def read_frame(self, frame_id: int) -> dict[str, np.ndarray]:

@@ -202,6 +202,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True, "plan_id": plan_id,
         "source": {"format": source.format_name, "path": Path(src).name, "scenes": list(scenes)},
         "cameras": list(source.cameras), "n_frames": n, "arrays": manifest_arrays,
+        "objects": list(source.label_objects() or ()),
         "action_stats": stats_to_json(stats), "episodes": [list(e) for e in source.episodes()],
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
         "annotations": records,

@@ -35,6 +35,7 @@ class SourceFrames:
     def __init__(self, source: Source, scenes: tuple[str, ...] = (), cache_frames: int = 64) -> None:
         self.source = source
         self.cameras = tuple(source.cameras)
+        self.objects = tuple(source.label_objects() or ())
         self.frame_ids, records = plan_conversion(source, scenes)
         self.annotations = [StoredAnnotation(**r) for r in records]
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()

@@ -82,6 +82,11 @@ class Source(abc.ABC):
         for i in frame_ids:
             yield int(i), self.read_frame(int(i))
 
+    def label_objects(self) -> tuple[str, ...] | None:
+        """Names of the objects whose image positions the frames carry as ``labels_<camera>`` arrays
+        (:mod:`robobert.data.labels`), or None when the source has no object labels."""
+        return None
+
     def fingerprint(self) -> str:
         """A string that changes when the source's content listing changes (used to resume safely)."""
         return f"{self.format_name}:{self.path.resolve()}"

@@ -10,6 +10,8 @@ Layout of a store folder (written by :func:`robobert.data.convert.convert`)::
     robot_obs.npy        (N, P) float32
     scene_obs.npy        (N, S) float32          when the source has it
     frame_ids.npy        (N,) int64              source frame id of each row
+    labels_<camera>.npy  (N, K, 3) float32       object labels (x, y, state) of the manifest's ``objects``,
+                                                 when the source has them (robobert.data.labels)
 
 Only frames inside annotated windows are stored; annotation windows are contiguous row ranges.
 A folder without a complete manifest, or whose arrays disagree with it, is not a store.
@@ -105,6 +107,8 @@ class Store:
         self.manifest = manifest
         self.n_frames = int(manifest["n_frames"])
         self.cameras: tuple[str, ...] = tuple(manifest["cameras"])
+        self.objects: tuple[str, ...] = tuple(manifest.get("objects") or ())
+        """Named objects of the ``labels_<camera>`` arrays (empty: the store has no object labels)."""
         self.episodes: list[tuple[int, int]] = [tuple(e) for e in manifest["episodes"]]
         try:
             self.annotations = [StoredAnnotation(**a) for a in manifest["annotations"]]

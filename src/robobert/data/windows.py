@@ -18,6 +18,7 @@ import torch
 from torch.utils.data import Dataset
 
 from robobert.data.config import WindowEnd
+from robobert.data.labels import label_key, mirror_labels
 from robobert.data.language import LanguagePool
 from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task_map,
                                   mirrored_stats)
@@ -80,6 +81,10 @@ class WindowDataset(Dataset):
     With ``mirror_prob > 0`` a sample is shown in a left-right mirror with that probability
     (``robobert.data.mirror``): images flipped, actions times ``mirror_signs``, ``task`` the mirrored
     task and ``instruction`` drawn from its pool. Tasks whose mirror is not in the pool stay as they are.
+
+    A store with object labels (``frames.objects``, :mod:`robobert.data.labels`) adds ``object_labels``
+    {camera: ``(To, K, 3) float32``} (mirrored with the images) and ``target_object`` (``()`` int64: the index
+    of the object the task names, :func:`robobert.sim.objects.task_object`, or -1).
     """
 
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
@@ -109,6 +114,8 @@ class WindowDataset(Dataset):
         self.mirror_prob = float(mirror_prob)
         self.mirror_signs = tuple(float(v) for v in mirror_signs)
         self.mirror_tasks = mirror_task_map(pool.tasks) if mirror_prob > 0 else {}
+        self.objects = tuple(getattr(frames, "objects", ()) or ())
+        self._task_objects: dict[str, int] = {}
 
     @property
     def action_stats(self) -> dict[str, np.ndarray]:
@@ -130,6 +137,16 @@ class WindowDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def _target_object(self, task: str) -> int:
+        """Index into ``self.objects`` of the object ``task`` names, or -1."""
+        if task not in self._task_objects:
+            from robobert.sim.objects import OBJECTS, task_object
+
+            i = task_object(task)
+            name = OBJECTS[i] if i >= 0 else None
+            self._task_objects[task] = self.objects.index(name) if name in self.objects else -1
+        return self._task_objects[task]
+
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range for {len(self)} samples")
@@ -142,9 +159,11 @@ class WindowDataset(Dataset):
             actions = np.concatenate([actions, np.repeat(actions[-1:], self.horizon - n_real, axis=0)])
         actions = np.ascontiguousarray(actions, dtype=np.float32)
         images = {c: self.frames.get(c, o0, t + 1) for c in self.cameras}
+        labels = {c: self.frames.get(label_key(c), o0, t + 1) for c in self.cameras} if self.objects else {}
         task = a.task
         if a.task in self.mirror_tasks and float(torch.rand(())) < self.mirror_prob:
             task = self.mirror_tasks[a.task]
+            labels = {c: mirror_labels(x, images[c].shape[-2]) for c, x in labels.items()}
             images = {c: mirror_images(x) for c, x in images.items()}
             actions = mirror_actions(actions, self.mirror_signs)
         item = {
@@ -154,6 +173,10 @@ class WindowDataset(Dataset):
             "instruction": self.pool.choose(task, float(torch.rand(()))),
             "task": task,
         }
+        if labels:
+            item["object_labels"] = {c: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+                                     for c, x in labels.items()}
+            item["target_object"] = torch.tensor(self._target_object(task), dtype=torch.int64)
         if self.use_proprio:
             item["proprio"] = torch.from_numpy(self.frames.get("robot_obs", o0, t + 1).astype(np.float32))
         return item

@@ -50,6 +50,7 @@ SWITCH_RAIL = (0.14, 0.04, 0.02)
 SWITCH_KNOB = (0.024, 0.03, 0.05)
 LED_OFF = (0.10, 0.22, 0.10, 1.0)
 LED_ON = (0.25, 1.00, 0.25, 1.0)
+BULB_HEIGHT = 0.22  # the bulb's centre above the table top
 BULB_OFF = (0.45, 0.45, 0.40, 1.0)
 BULB_ON = (1.00, 0.95, 0.35, 1.0)
 
@@ -192,7 +193,7 @@ def lightbulb_urdf(spec: SceneSpec) -> str:
     post = _link("post", [_Part("cylinder", (0.008, 0.20), (0, 0, 0.10), rgba, collide=False)])
     bulb = _link("bulb", [_Part("sphere", (0.035,), (0, 0, 0), BULB_OFF, collide=False)], mass=0.01)
     joint = ('<joint name="bulb_joint" type="fixed"><parent link="post"/><child link="bulb"/>'
-             '<origin xyz="0 0 0.22"/></joint>')
+             f'<origin xyz="0 0 {BULB_HEIGHT:.5f}"/></joint>')
     return _robot("lightbulb", post + bulb + joint)
 
 

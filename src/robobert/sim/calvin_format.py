@@ -5,7 +5,9 @@ atomically as soon as it is finished); :func:`write_split` then lays the units o
 folder: ``episode_XXXXXXX.npz`` per frame (7-digit global index), ``ep_start_end_ids.npy`` (inclusive
 frame range of each unit), ``scene_info.npy`` (``calvin_scene_X`` -> [first, last] frame) and
 ``lang_annotations/auto_lang_ann.npy`` (``info.indx``, ``language.ann`` / ``task`` / ``emb`` (N, 1, 384)) and
-``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions).
+``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions), and, outside
+CALVIN's format, ``object_layout.json``: each unit's frame range, scene and fixture layout (``null`` for units
+recorded before layouts were kept), from which :mod:`robobert.sim.objects` derives the object labels.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 EMB_DIM = 384
+LAYOUT_FILE = "object_layout.json"  # not part of CALVIN: each unit's frames and fixture layout
+LAYOUT_FORMAT = "robobert-object-layout"
 
 
 def save_unit(path: Path, result: dict | None) -> None:
@@ -27,7 +31,8 @@ def save_unit(path: Path, result: dict | None) -> None:
     if result is None:
         np.savez(tmp, failed=np.array(1))
     else:
-        meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"]})
+        meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"],
+                           "layout": result.get("layout")})
         np.savez_compressed(tmp, meta=np.array(meta), **result["arrays"])
     os.replace(tmp, path)
 
@@ -79,7 +84,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
     root.mkdir(parents=True, exist_ok=True)
     manifest_path = root / ".written.json"
     written = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
-    ranges, scene_ranges, indx, anns, tasks, todo, layout = [], {}, [], [], [], [], {}
+    ranges, scene_ranges, indx, anns, tasks, todo, layout, fixtures = [], {}, [], [], [], [], {}, []
     frame = 0
     for unit_file, scene in units:
         meta = unit_meta(Path(unit_file))
@@ -91,6 +96,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
         if written.get(name) != [frame, n]:
             todo.append((str(unit_file), str(root), frame))
         ranges.append((frame, frame + n - 1))
+        fixtures.append({"frames": [frame, frame + n - 1], "scene": scene, "layout": meta.get("layout")})
         key = f"calvin_scene_{scene}"
         scene_ranges[key] = (scene_ranges.get(key, (frame, frame))[0], frame + n - 1)
         for (s, e, task), sentence in zip(meta["annotations"], meta["sentences"]):
@@ -127,6 +133,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
             "language": {"ann": anns, "task": tasks, "emb": emb}}
     (root / "lang_annotations").mkdir(exist_ok=True)
     np.save(root / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
+    (root / LAYOUT_FILE).write_text(json.dumps({"format": LAYOUT_FORMAT, "version": 1, "units": fixtures}))
     manifest_path.write_text(json.dumps(layout))
     return root
 

@@ -1,8 +1,15 @@
-"""The two cameras of the play table, rendered with PyBullet's CPU TinyRenderer.
+"""The two cameras of the play table: their view and projection matrices, rendering, and projection.
 
 ``rgb_static``: fixed, in front of the table looking back at the robot (default 200x200).
 ``rgb_gripper``: rides on the hand, looking along the fingers (default 84x84, fov 75 deg).
 Images are ``(H, W, 3) uint8``; depth maps ``(H, W) float32`` in metres.
+
+The matrices are PyBullet's (OpenGL conventions, 16 floats in column-major order); this module is their
+one home: rendering (:class:`Cameras`) and the projection of world points into pixels (:func:`project`,
+used for the object labels of :mod:`robobert.sim.objects`) take them from the same functions.
+
+Pixel coordinates are continuous: ``(0, 0)`` is the top-left corner of the image, pixel column ``i``
+covers ``[i, i + 1)``, so a point at ``x`` lies in column ``floor(x)`` and the image spans ``[0, W]``.
 """
 
 from __future__ import annotations
@@ -14,16 +21,88 @@ STATIC_TARGET = (0.0, 0.38, 0.0)
 STATIC_FOV = 58.0
 GRIPPER_FOV = 75.0
 NEAR, FAR = 0.02, 3.0
+GRIPPER_NEAR, GRIPPER_FAR = 0.01, 2.0
+HAND_TO_TCP = 0.105  # metres from the hand link to the TCP (panda_grasptarget) along the hand's z axis
+CAMERA_UP_OFFSET = 0.05  # the wrist camera sits this far along the hand's x axis ...
+CAMERA_FORWARD_OFFSET = 0.02  # ... and this far along its z axis (the fingers' direction)
 
 
-def _render(p, client: int, width: int, height: int, view, proj, depth: bool):
+def _pybullet():
+    import pybullet
+
+    return pybullet
+
+
+def static_view() -> tuple[float, ...]:
+    """The static camera's view matrix (16 floats, column-major)."""
+    return tuple(_pybullet().computeViewMatrix(STATIC_EYE, STATIC_TARGET, (0, 0, 1)))
+
+
+def static_projection(size: tuple[int, int]) -> tuple[float, ...]:
+    """The static camera's projection matrix for images of ``size`` (height, width)."""
+    h, w = size
+    return tuple(_pybullet().computeProjectionMatrixFOV(STATIC_FOV, w / h, NEAR, FAR))
+
+
+def gripper_projection(size: tuple[int, int]) -> tuple[float, ...]:
+    """The wrist camera's projection matrix for images of ``size`` (height, width)."""
+    h, w = size
+    return tuple(_pybullet().computeProjectionMatrixFOV(GRIPPER_FOV, w / h, GRIPPER_NEAR, GRIPPER_FAR))
+
+
+def gripper_view(hand_pos: np.ndarray, hand_rot: np.ndarray) -> tuple[float, ...]:
+    """The wrist camera's view matrix for a hand pose: position (3,), rotation matrix (3, 3) (z along the
+    fingers, y the opening direction); the camera sits 5 cm along the hand's x axis, 2 cm along its z."""
+    hand_pos, hand_rot = np.asarray(hand_pos, np.float64), np.asarray(hand_rot, np.float64)
+    forward, up = hand_rot[:, 2], hand_rot[:, 0]
+    eye = hand_pos + CAMERA_UP_OFFSET * up + CAMERA_FORWARD_OFFSET * forward
+    return tuple(_pybullet().computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist()))
+
+
+def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
+    """PyBullet's XYZ Euler angles ``(..., 3)`` -> rotation matrices ``(..., 3, 3)`` (``Rz @ Ry @ Rx``)."""
+    e = np.asarray(euler, np.float64)
+    cx, cy, cz = np.cos(e[..., 0]), np.cos(e[..., 1]), np.cos(e[..., 2])
+    sx, sy, sz = np.sin(e[..., 0]), np.sin(e[..., 1]), np.sin(e[..., 2])
+    rows = [[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+            [-sy, cy * sx, cy * cx]]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def gripper_view_from_tcp(tcp_pos: np.ndarray, tcp_euler: np.ndarray) -> tuple[float, ...]:
+    """The wrist camera's view matrix from the TCP pose that ``robot_obs`` records (xyz, XYZ Euler): the hand
+    link has the TCP's orientation and sits ``HAND_TO_TCP`` behind it along the fingers."""
+    rot = euler_to_matrix(tcp_euler)
+    return gripper_view(np.asarray(tcp_pos, np.float64) - HAND_TO_TCP * rot[:, 2], rot)
+
+
+def project(points: np.ndarray, view: tuple[float, ...], proj: tuple[float, ...],
+            size: tuple[int, int]) -> np.ndarray:
+    """World points ``(..., 3)`` -> ``(..., 3)`` float32 ``(x, y, in_view)``: continuous pixel coordinates of
+    an image of ``size`` (height, width) (see the module docstring) and 1.0 where the point lies in front of
+    the camera, between its near and far planes and inside the image, else 0.0 (its x, y are still given)."""
+    pts = np.asarray(points, np.float64)
+    m = np.asarray(proj, np.float64).reshape(4, 4).T @ np.asarray(view, np.float64).reshape(4, 4).T
+    hom = np.concatenate([pts, np.ones((*pts.shape[:-1], 1))], axis=-1) @ m.T
+    w = hom[..., 3]
+    safe = np.where(np.abs(w) < 1e-9, 1e-9, w)
+    ndc = hom[..., :3] / safe[..., None]
+    h, wid = size
+    x = (ndc[..., 0] + 1.0) * 0.5 * wid
+    y = (1.0 - ndc[..., 1]) * 0.5 * h
+    inside = (w > 0) & (np.abs(ndc[..., 2]) <= 1.0) & (x >= 0) & (x <= wid) & (y >= 0) & (y <= h)
+    return np.stack([x, y, inside.astype(np.float64)], axis=-1).astype(np.float32)
+
+
+def _render(p, client: int, width: int, height: int, view, proj, depth: bool, near: float, far: float):
     out = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
     rgb = np.asarray(out[2], dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
     if not depth:
         return rgb, None
     buf = np.asarray(out[3], dtype=np.float32).reshape(height, width)
-    return rgb, (FAR * NEAR / (FAR - (FAR - NEAR) * buf)).astype(np.float32)
+    return rgb, (far * near / (far - (far - near) * buf)).astype(np.float32)
 
 
 class Cameras:
@@ -32,24 +111,20 @@ class Cameras:
     def __init__(self, p, client: int, static_size: tuple[int, int], gripper_size: tuple[int, int]):
         self.p, self.client = p, client
         self.static_size, self.gripper_size = static_size, gripper_size
-        h, w = static_size
-        self._static_view = p.computeViewMatrix(STATIC_EYE, STATIC_TARGET, (0, 0, 1))
-        self._static_proj = p.computeProjectionMatrixFOV(STATIC_FOV, w / h, NEAR, FAR)
-        gh, gw = gripper_size
-        self._gripper_proj = p.computeProjectionMatrixFOV(GRIPPER_FOV, gw / gh, 0.01, 2.0)
+        self._static_view = static_view()
+        self._static_proj = static_projection(static_size)
+        self._gripper_proj = gripper_projection(gripper_size)
 
     def static(self, depth: bool = False):
         h, w = self.static_size
-        return _render(self.p, self.client, w, h, self._static_view, self._static_proj, depth)
+        return _render(self.p, self.client, w, h, self._static_view, self._static_proj, depth, NEAR, FAR)
 
     def gripper_view(self, hand_pos: np.ndarray, hand_rot: np.ndarray):
-        """The wrist camera's view matrix for a hand pose: position (3,), rotation matrix (3, 3) (z along
-        the fingers, y the opening direction); the camera sits 5 cm along the hand's x axis."""
-        forward, up = hand_rot[:, 2], hand_rot[:, 0]
-        eye = hand_pos + 0.05 * up + 0.02 * forward
-        return self.p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist())
+        """The wrist camera's view matrix for a hand pose (see :func:`gripper_view`)."""
+        return gripper_view(hand_pos, hand_rot)
 
     def gripper(self, hand_pos: np.ndarray, hand_rot: np.ndarray, depth: bool = False):
-        """Wrist view from the hand pose (see :meth:`gripper_view`)."""
+        """Wrist view from the hand pose (see :func:`gripper_view`)."""
         h, w = self.gripper_size
-        return _render(self.p, self.client, w, h, self.gripper_view(hand_pos, hand_rot), self._gripper_proj, depth)
+        return _render(self.p, self.client, w, h, gripper_view(hand_pos, hand_rot), self._gripper_proj, depth,
+                       GRIPPER_NEAR, GRIPPER_FAR)

@@ -17,7 +17,9 @@ split folder ``OUT/<split>/`` is written in CALVIN's layout (:mod:`robobert.sim.
   ``scene_obs`` (24), optionally ``depth_static`` / ``depth_gripper``;
 - ``ep_start_end_ids.npy`` (inclusive frame range of each unit's recording), ``scene_info.npy``
   (``calvin_scene_X`` -> [first, last] frame), ``lang_annotations/auto_lang_ann.npy`` with ``info.indx``,
-  ``language.ann`` / ``task`` / ``emb`` ((N, 1, 384) float32: zeros, or real MiniLM sentence embeddings).
+  ``language.ann`` / ``task`` / ``emb`` ((N, 1, 384) float32: zeros, or real MiniLM sentence embeddings);
+- ``object_layout.json`` (not part of CALVIN; CALVIN readers ignore it): each unit's frame range and fixture
+  layout, from which the object labels follow (:mod:`robobert.sim.objects`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 
 from robobert.config import Config, require
 from robobert.sim.calvin_format import save_unit, write_split
-from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, random_layout
+from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
 from robobert.sim.tasks import TASKS, check_task, task_precondition, train_sentences
 
 STATE_TRIES = 500
@@ -212,7 +214,7 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
             anns.append((begin, len(frames["rel_actions"]) - 1, task))
         arrays = {k: np.stack(v) for k, v in frames.items()}
         sentences = [train_sentences(t)[rng.integers(len(train_sentences(t)))] for _, _, t in anns]
-        return {"arrays": arrays, "annotations": anns, "sentences": sentences}
+        return {"arrays": arrays, "annotations": anns, "sentences": sentences, "layout": layout_fields(layout)}
     return None
 
 

@@ -171,6 +171,20 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
     raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart")
 
 
+def layout_fields(spec: SceneSpec) -> dict[str, list[float]]:
+    """Where ``spec``'s movable fixtures stand: ``{"drawer_xy": [x, y], "button_xy": ..., ...}`` (JSON-ready)."""
+    return {f: [float(v) for v in getattr(spec, f)] for fields in JITTER_GROUPS.values() for f in fields}
+
+
+def with_layout(spec: SceneSpec, fields: dict) -> SceneSpec:
+    """``spec`` with the fixtures where ``fields`` (:func:`layout_fields`) puts them; unknown names are refused."""
+    known = {f for group in JITTER_GROUPS.values() for f in group}
+    unknown = set(fields) - known
+    if unknown:
+        raise ValueError(f"unknown fixture fields {sorted(unknown)}; known: {sorted(known)}")
+    return dataclasses.replace(spec, **{f: (float(v[0]), float(v[1])) for f, v in fields.items()})
+
+
 def same_look(a: SceneSpec, b: SceneSpec) -> bool:
     """Whether ``a`` and ``b`` differ at most in where the jittered fixtures stand."""
     return dataclasses.replace(a, **{f: getattr(b, f) for fields in JITTER_GROUPS.values() for f in fields}) == b

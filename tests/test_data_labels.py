@@ -1,0 +1,83 @@
+"""Object labels through the pipeline: recorded layout -> CALVIN folder -> convert -> store -> samples."""
+
+import json
+
+import numpy as np
+import pytest
+
+from robobert.data import DataConfig, build_datasets, convert
+from robobert.data.calvin import CalvinSource, frame_path
+from robobert.data.labels import label_key, mirror_labels
+from robobert.sim.calvin_format import LAYOUT_FILE
+from robobert.sim.objects import OBJECTS, frame_labels
+from robobert.sim.recorder import CollectConfig, collect
+from robobert.sim.scenes import get_scene, random_layout, with_layout
+
+SIZES = {"rgb_static": (48, 48), "rgb_gripper": (32, 32)}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("labelled")
+    cfg = CollectConfig(out=str(out), scenes=["A", "C"], tasks=["turn_on_led"], episodes_per_task=1,
+                        static_size=SIZES["rgb_static"], gripper_size=SIZES["rgb_gripper"], max_steps=150,
+                        fixture_jitter=0.08, fixture_swap=1.0)
+    return collect(cfg, progress=False)
+
+
+def test_the_recording_keeps_each_units_layout(recording):
+    data = json.loads((recording / LAYOUT_FILE).read_text())
+    ids = np.load(recording / "ep_start_end_ids.npy")
+    assert [u["frames"] for u in data["units"]] == ids.tolist()
+    for unit in data["units"]:
+        base = get_scene(unit["scene"])
+        spec = with_layout(base, unit["layout"])
+        assert spec.button_xy != base.button_xy  # jittered and swapped: near the scene's switch place
+        assert np.hypot(*np.subtract(spec.button_xy, base.switch_xy)) <= 0.08 * np.sqrt(2) + 1e-9
+
+
+def test_labels_survive_convert(recording, tmp_path):
+    source = CalvinSource(recording)
+    assert source.label_objects() == OBJECTS
+    store = convert(recording, tmp_path / "store", progress=False)
+    assert store.objects == OBJECTS
+    layout = json.loads((recording / LAYOUT_FILE).read_text())["units"]
+    ids = np.load(store.path / "frame_ids.npy")
+    for cam, (h, w) in SIZES.items():
+        labels = store.array(label_key(cam))
+        assert labels.shape == (store.n_frames, len(OBJECTS), 3) and labels.dtype == np.float32
+    for row in (0, store.n_frames // 2, store.n_frames - 1):
+        fid = int(ids[row])
+        unit = next(u for u in layout if u["frames"][0] <= fid <= u["frames"][1])
+        spec = with_layout(get_scene(unit["scene"]), unit["layout"])
+        with np.load(frame_path(recording, fid)) as npz:
+            want = frame_labels(spec, npz["scene_obs"], npz["robot_obs"], SIZES)
+        for cam in SIZES:
+            assert np.array_equal(store.array(label_key(cam))[row], want[cam])
+    static = store.array(label_key("rgb_static"))
+    assert (static[:, :, 2] == 1).mean() > 0.9  # the static camera sees nearly everything
+    # the button's label moves with the layout: it differs from where the scene's own button projects
+    base = frame_labels(get_scene("A"), np.zeros(24), np.zeros(15), {"rgb_static": SIZES["rgb_static"]})
+    assert np.abs(static[0, OBJECTS.index("button"), :2] - base["rgb_static"][OBJECTS.index("button"), :2]).max() > 3
+
+
+def test_samples_carry_labels_and_the_instructions_object(recording, tmp_path):
+    store = convert(recording, tmp_path / "store", progress=False)
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False), "natural")
+    item = train[5]
+    assert item["object_labels"]["rgb_static"].shape == (2, len(OBJECTS), 3)
+    assert OBJECTS[int(item["target_object"])] == "button"  # turn_on_led names the button
+    lab = np.array([[[10.0, 5.0, 1.0], [0.0, 0.0, -1.0]]], np.float32)
+    assert mirror_labels(lab, 48).tolist() == [[[38.0, 5.0, 1.0], [0.0, 0.0, -1.0]]]
+
+
+def test_a_folder_without_layouts_has_no_labels(recording, tmp_path):
+    import shutil
+
+    copy = tmp_path / "nolayout"
+    shutil.copytree(recording, copy)
+    (copy / LAYOUT_FILE).unlink()
+    store = convert(copy, tmp_path / "store", progress=False)
+    assert store.objects == () and not any(k.startswith("labels_") for k in store.keys)
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), "natural")
+    assert "object_labels" not in train[0]
