@@ -185,7 +185,8 @@ class Augmenter:
         """A new batch whose ``images`` are float32 in [0, 1], translated, jittered and noised.
 
         Order: translation, colour jitter, salt-and-pepper (so impulses stay pure black/white).
-        Other keys are passed through untouched.
+        Other keys are passed through untouched; a translation records its shifts as
+        ``translate_shift`` {camera: ``(B, 2)`` long ``(dy, dx)``}.
         """
         cfg = self.cfg
         images = {c: to_float_images(x) for c, x in batch["images"].items()}
@@ -195,6 +196,7 @@ class Augmenter:
         if first.dim() != 5 or first.shape[-1] != 3:
             raise ValueError(f"images must be (B, To, H, W, 3), got {tuple(first.shape)}")
         bsz, dev = first.shape[0], first.device
+        shifts = {}
         if cfg.translate and cfg.translate_amplitude > 0:
             for c, x in images.items():
                 h, w = x.shape[2:4]
@@ -202,6 +204,7 @@ class Augmenter:
                 size = torch.tensor([h, w], device=dev, dtype=torch.float32)
                 shift = torch.round(u * cfg.translate_amplitude * size).long()
                 images[c] = translate(x, shift, cfg.translate_padding)
+                shifts[c] = shift
         if cfg.color_jitter:
             u = _rand((bsz, 3), generator, dev) * 2.0 - 1.0
             hue, sat, val = u[:, 0] * cfg.jitter_hue, 1.0 + u[:, 1] * cfg.jitter_saturation, \
@@ -214,6 +217,8 @@ class Augmenter:
                 images[c] = salt_and_pepper(x, cfg.salt_pepper_snr, apply, u)
         out = dict(batch)
         out["images"] = images
+        if shifts:
+            out["translate_shift"] = shifts  # {camera: (B, 2) (dy, dx)}: object labels move with the pixels
         return out
 
     def mixup(self, batch: dict, generator: torch.Generator | None = None) -> dict:

@@ -24,6 +24,7 @@ from torch import nn
 from robobert.policy.configuration import PolicyConfig
 from robobert.policy.diffusion import ActionDiffusion
 from robobert.policy.fusion import FusionDecoder
+from robobert.policy.grounding import GroundingHead
 from robobert.policy.inputs import check_actions, check_finite, check_images, check_proprio
 from robobert.policy.normalize import Normalizer
 from robobert.policy.session import Frame, Session
@@ -58,6 +59,8 @@ class RoboBERTPolicy(nn.Module):
                                            film_dim=cfg.fusion.d_model)
         self.preprocess = ImagePreprocessor(*default_normalization(cfg.vision))
         self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
+        self.grounding = (GroundingHead(self.vision.dim, cfg.cameras, len(cfg.grounding.objects))
+                          if cfg.grounding.objects else None)
         self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
                                       cfg.unet.n_groups, cfg.unet.step_embed_dim)
         self.normalizer = Normalizer(cfg.action_dim, cfg.proprio_dim, cfg.normalization)
@@ -201,10 +204,14 @@ class RoboBERTPolicy(nn.Module):
         return self.encode_instructions(list(instructions))
 
     # ------------------------------------------------------------------ training
-    def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, batch: Mapping[str, Any], grounding_weight: float = 0.0, action_loss: bool = True
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Diffusion loss of a training batch (docs/contracts.md, "The training batch"), noise or clean
         chunk as target (``DiffusionConfig.prediction``); padded action steps (``action_is_pad``) are
-        left out. Returns (scalar, {"loss": float})."""
+        left out. With ``grounding_weight`` > 0, a grounding head and ``object_labels`` in the batch, plus
+        ``grounding_weight`` times the grounding loss (:mod:`robobert.policy.grounding`) on the same image
+        tokens; ``action_loss=False`` leaves the action head out (a grounding-only step). Returns (scalar,
+        {"loss": float, "action": float, "grounding": float} (the last two when computed))."""
         cfg = self.config
         images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
         b = next(iter(images.values())).shape[0]
@@ -219,10 +226,38 @@ class RoboBERTPolicy(nn.Module):
             valid = ~pad.to(self.device).bool()
         proprio = check_proprio(batch.get("proprio"), cfg.proprio_dim, (b, cfg.n_obs_steps))
         emb, mask = self._language(batch, b)
-        cond = self.observe(images, emb, mask, proprio)
-        target = self.normalizer.normalize(actions)
-        loss = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
-        return loss, {"loss": float(loss.detach())}
+        queries, query_mask = self.connector(emb, mask)
+        tokens = self.encode_images(images, self.vision_film(queries, query_mask))
+        grounded = grounding_weight > 0 and self.grounding is not None and batch.get("object_labels") is not None
+        if not (action_loss or grounded):
+            raise ValueError("loss(action_loss=False) needs a grounding head, object labels and grounding_weight > 0")
+        total = torch.zeros((), device=self.device)
+        logs: dict[str, float] = {}
+        if action_loss:
+            cond = self.fuse(tokens, queries, query_mask, proprio)
+            target = self.normalizer.normalize(actions)
+            total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
+            logs["action"] = float(total.detach())
+        if grounded:
+            g = self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
+                                    batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
+                                    batch.get("translate_shift"))
+            logs["grounding"] = float(g.detach())
+            total = total + grounding_weight * g
+        logs["loss"] = float(total.detach())
+        return total, logs
+
+    def locate_objects(self, images: Mapping[str, Any], instruction: str | list[str]) -> dict[str, torch.Tensor]:
+        """Where the grounding head puts each object: ``{cam: (B, To, K + 1, 2)}`` normalised (x, y) in [0, 1]
+        of the image (the last row: the instruction's object), for frames ``{cam: (B, To, H, W, 3)}``."""
+        if self.grounding is None:
+            raise ValueError("this policy has no grounding head (grounding.objects is empty)")
+        imgs = check_images(images, self.config.cameras, None)
+        b = next(iter(imgs.values())).shape[0]
+        sentences = [instruction] * b if isinstance(instruction, str) else list(instruction)
+        with self._inference():
+            queries, query_mask = self.connector(*self.encode_instructions(sentences))
+            return self.grounding.locate(self.encode_images(imgs, self.vision_film(queries, query_mask)))
 
     # ------------------------------------------------------------------ inference
     def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -386,7 +421,7 @@ class RoboBERTPolicy(nn.Module):
     def parameter_counts(self) -> dict[str, dict[str, int]]:
         """``{component: {"total": n, "trainable": n}}`` for the current freezing state."""
         out = {}
-        for comp in COMPONENTS:
+        for comp in COMPONENTS + (("grounding",) if self.grounding is not None else ()):
             params = list(getattr(self, comp).parameters())
             out[comp] = {"total": sum(p.numel() for p in params),
                          "trainable": sum(p.numel() for p in params if p.requires_grad)}

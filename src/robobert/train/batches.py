@@ -63,11 +63,12 @@ class TrainStep(nn.Module):
         self.augmenter = augmenter
         self.generator = generator
 
-    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, Any], grounding_weight: float = 0.0, action_loss: bool = True
+                ) -> tuple[torch.Tensor, dict[str, float]]:
         if self.augmenter is not None:
             batch = self.augmenter.images(batch, self.generator)
         batch = dict(batch)
         batch["lang_emb"], batch["lang_mask"] = self.policy.encode_instructions(list(batch["instruction"]))
         if self.augmenter is not None:
             batch = self.augmenter.mixup(batch, self.generator)
-        return self.policy.loss(batch)
+        return self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss)

@@ -54,6 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
                    help="also show samples in a left-right mirror with probability PROB (default 0.5; not in "
                         "the paper; only for cameras symmetric about the robot's plane, as the play table's)")
+    p.add_argument("--grounding-weight", type=float, metavar="W",
+                   help="weight of the object-grounding loss beside the action loss in every stage (needs a policy "
+                        "with a grounding head, e.g. tiny, and a store with object labels; not in the paper)")
+    p.add_argument("--grounding-only-steps", type=int, metavar="N",
+                   help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
@@ -64,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "encoder_lr": "encoder_lr",
               "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
-              "seed": "seed"}
+              "seed": "seed", "grounding_weight": "grounding_weight"}
 
 
 def build_run_config(args: argparse.Namespace):
@@ -107,6 +112,8 @@ def build_run_config(args: argparse.Namespace):
             changes.update(steps=steps, epochs=None)
         if epochs is not None:
             changes["epochs"] = epochs
+        if args.grounding_only_steps is not None and name in ("stage1", "direct"):
+            changes["grounding_only_steps"] = args.grounding_only_steps
         if args.no_tensorboard:
             changes["tensorboard"] = False
         if args.wandb:

@@ -59,6 +59,9 @@ class TrainConfig(Config):
     tensorboard: bool = True
     wandb: bool = False
     find_unused_parameters: bool = False     # DDP option, for policies with conditionally used parts
+    grounding_weight: float = 0.0            # weight of the object-grounding loss beside the action loss (policy
+                                             # with a grounding head, store with object labels; else ignored)
+    grounding_only_steps: int = 0            # the stage's first optimizer steps train the grounding loss alone
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -78,6 +81,11 @@ class TrainConfig(Config):
         require(self.val_every >= 0 and self.val_batches >= 0, "train.val_every / val_batches must be >= 0")
         require(self.log_every >= 1, "train.log_every must be >= 1")
         require(self.num_workers >= 0, "train.num_workers must be >= 0")
+        require(self.grounding_weight >= 0, f"train.grounding_weight must be >= 0, got {self.grounding_weight}")
+        require(0 <= self.grounding_only_steps <= self.steps or self.epochs is not None,
+                f"train.grounding_only_steps must be in [0, steps={self.steps}], got {self.grounding_only_steps}")
+        require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
+                "train.grounding_only_steps needs train.grounding_weight > 0")
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows

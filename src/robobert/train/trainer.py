@@ -1,7 +1,9 @@
 """The training loop of one stage, on Hugging Face Accelerate (CPU, one GPU, DDP over many).
 
 One optimizer step = ``grad_accum`` micro-batches, each: device transfer -> augmentation -> language
-encoding -> robotic mixup -> diffusion loss (docs/contracts.md), under bf16 autocast on GPUs. Then
+encoding -> robotic mixup -> diffusion loss (docs/contracts.md), plus ``grounding_weight`` times the
+object-grounding loss when the policy and the store support it (only the grounding loss during the
+stage's first ``grounding_only_steps``), under bf16 autocast on GPUs. Then
 gradient clipping, AdamW, the cosine schedule and the EMA update. Checkpoints every
 ``checkpoint_every`` steps and at the end; ``resume=True`` continues from the newest one exactly
 (parameters, optimizer, schedule, EMA, RNG states and the data position are all restored).
@@ -158,6 +160,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         p = policy.config.proprio_dim
         stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
     policy.set_action_stats(stats)
+    check_grounding(tc, policy, train_ds)
     policy.apply_freezing(stage.freeze)
     groups = policy.parameter_groups(tc)
     policy.to(device)
@@ -245,7 +248,8 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
                     ctx = contextlib.nullcontext() if sync else accelerator.no_sync(step_module)
                     with ctx:
                         with autocast():
-                            loss, logs = step_module(batch)
+                            loss, logs = step_module(batch, grounding_weight=tc.grounding_weight,
+                                                     action_loss=step >= tc.grounding_only_steps)
                         value = float(loss.detach())
                         bad = not math.isfinite(value)
                         if world > 1:
@@ -315,6 +319,19 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     return StageResult(name, stage_dir, policy_dir, step, True, resumed_from, val_metrics,
                        samples_per_s=_rate(samples, t_compute + t_data),
                        data_wait_share=_share(t_data, t_compute + t_data))
+
+
+def check_grounding(tc: Any, policy: Any, dataset: Any) -> None:
+    """Refuse a grounding schedule the policy or the data cannot follow (ConfigError naming the problem):
+    grounding-only steps need a grounding head and labelled data; labelled data must name the head's objects."""
+    objects = tuple(getattr(dataset, "objects", ()) or ())
+    head = tuple(policy.config.grounding.objects)
+    if tc.grounding_only_steps and not (head and objects):
+        raise ConfigError(f"train.grounding_only_steps={tc.grounding_only_steps} needs a policy with a grounding head "
+                          f"(grounding.objects) and a store with object labels; "
+                          f"{'the policy has no head' if not head else 'the store has no labels'}")
+    if tc.grounding_weight > 0 and head and objects and objects != head:
+        raise ConfigError(f"the store labels objects {list(objects)}, the policy's grounding head {list(head)}")
 
 
 def _rate(samples: int, seconds: float) -> float:

@@ -1,0 +1,118 @@
+"""Grounding: a readout that says where each named object is, from the vision encoder's token grid.
+
+Not part of the paper (``PolicyConfig.grounding.objects``, empty = off; on in ``tiny``). A from-scratch CNN
+trained on actions alone picks fixtures by where they stood in the training scenes; this readout, trained
+against the simulator's object labels (:mod:`robobert.data.labels`), teaches the encoder *what* the objects
+look like. Per camera a linear map scores every grid cell for the K named objects and for one more map,
+the object the instruction names (``target_object``; with a FiLM-conditioned encoder the tokens depend on
+the instruction, so this map can follow it). A softmax over the cells gives a distribution per map; the
+loss is its cross-entropy against the label's bilinear split over the four nearest cell centres (whose
+mean is the label itself, so the soft-argmax of a perfect readout is exact, below the cell size). Labels
+that are unknown or out of view are left out. With robotic mixup the images are blends, and so are the
+targets: ``lam`` of the sample's own labels and ``1 - lam`` of its partner's (the loss is linear in the
+target). A translation augmentation's shift (``translate_shift``) moves the labels with the pixels.
+
+Coordinates: grid cells are row-major (as the tokens); positions are normalised to ``[0, 1]`` of the image
+width / height (``x / W``, ``y / H`` of the continuous pixel coordinates), independent of resizing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from robobert.policy.keypoints import grid_side
+
+
+def tent_weights(u: torch.Tensor, side: int) -> torch.Tensor:
+    """Bilinear weights of positions ``u`` ``(...)`` in ``[0, 1]`` over the ``side`` cell centres
+    ``(i + 0.5) / side`` -> ``(..., side)`` summing to one (positions beyond the outer centres go to them)."""
+    pos = (u * side - 0.5).clamp(0.0, side - 1.0)
+    centres = torch.arange(side, device=u.device, dtype=u.dtype)
+    return (1.0 - (pos[..., None] - centres).abs()).clamp_min(0.0)
+
+
+def soft_targets(xy: torch.Tensor, side: int) -> torch.Tensor:
+    """Normalised positions ``(..., 2)`` (x, y in [0, 1]) -> target distributions ``(..., side * side)``
+    over a row-major grid."""
+    wx, wy = tent_weights(xy[..., 0], side), tent_weights(xy[..., 1], side)
+    return (wy[..., :, None] * wx[..., None, :]).flatten(-2)
+
+
+class GroundingHead(nn.Module):
+    """``tokens {cam: (B, To, N_cam, D_vis)}`` -> score maps ``{cam: (B, To, N_cam, K + 1)}``: one per named
+    object and, last, the instruction's object."""
+
+    def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int):
+        super().__init__()
+        if n_objects < 1:
+            raise ValueError(f"GroundingHead needs at least one object, got {n_objects}")
+        self.cameras = tuple(cameras)
+        self.n_objects = n_objects
+        self.scores = nn.ModuleDict({cam: nn.Linear(vision_dim, n_objects + 1) for cam in self.cameras})
+
+    def forward(self, tokens: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {cam: self.scores[cam](tokens[cam]).float() for cam in self.cameras if cam in tokens}
+
+    def locate(self, tokens: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Soft-argmax positions ``{cam: (B, To, K + 1, 2)}``, normalised (x, y) in [0, 1] of the image."""
+        out = {}
+        for cam, logits in self(tokens).items():
+            side = grid_side(logits.shape[2], cam)
+            centres = (torch.arange(side, device=logits.device, dtype=torch.float32) + 0.5) / side
+            ys, xs = torch.meshgrid(centres, centres, indexing="ij")
+            grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
+            out[cam] = torch.einsum("btnk,nc->btkc", logits.softmax(dim=2), grid)
+        return out
+
+    def loss(self, tokens: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Tensor],
+             image_sizes: Mapping[str, tuple[int, int]], target_object: torch.Tensor | None = None,
+             mixup_lambda: torch.Tensor | float | None = None, mixup_perm: torch.Tensor | None = None,
+             shifts: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Mean KL divergence of the score maps from the labels' targets, per map in view (0 when none is).
+
+        ``labels {cam: (B, To, K, 3)}`` pixel (x, y, state) at ``image_sizes[cam]`` (H, W), the images' size
+        as the batch holds them; ``target_object`` ``(B,)`` index or -1; ``shifts {cam: (B, 2)}`` integer
+        ``(dy, dx)`` of a translation; ``mixup_lambda`` / ``mixup_perm`` as the augmenter records them."""
+        total = None
+        weight = None
+        for cam, logits in self(tokens).items():
+            if cam not in labels:
+                continue
+            lab = labels[cam].to(logits.device, torch.float32)
+            b, to, k = lab.shape[:3]
+            if k != self.n_objects:
+                raise ValueError(f"labels of {cam!r} have {k} objects, the grounding head {self.n_objects}")
+            h, w = image_sizes[cam]
+            xy = lab[..., :2]
+            if shifts is not None and cam in shifts:
+                dy, dx = shifts[cam].to(lab.device, torch.float32).unbind(-1)
+                xy = xy + torch.stack([dx, dy], dim=-1)[:, None, None, :]
+            seen = (lab[..., 2] == 1.0) & (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
+            xy = xy / torch.tensor([w, h], device=lab.device, dtype=torch.float32)
+            if target_object is not None:
+                t = target_object.to(lab.device).long()
+                pick = t.clamp_min(0)[:, None, None, None].expand(b, to, 1, 2)
+                xy = torch.cat([xy, xy.gather(2, pick)], dim=2)
+                seen = torch.cat([seen, seen.gather(2, pick[..., 0]) & (t >= 0)[:, None, None]], dim=2)
+            else:
+                seen = torch.cat([seen, torch.zeros_like(seen[..., :1])], dim=2)
+                xy = torch.cat([xy, xy[..., :1, :]], dim=2)
+            side = grid_side(logits.shape[2], cam)
+            logp = logits.log_softmax(dim=2)  # (B, To, N, K + 1)
+            target = soft_targets(xy, side) * seen[..., None]  # (B, To, K + 1, N)
+            mass = seen.float()
+            if mixup_perm is not None and mixup_lambda is not None:
+                lam = float(mixup_lambda)
+                perm = mixup_perm.to(lab.device).long()
+                target = lam * target + (1.0 - lam) * target[perm]
+                mass = lam * mass + (1.0 - lam) * mass[perm]
+            # KL divergence (the cross-entropy less the target's own entropy): 0 for a perfect readout
+            ce = (target * (target.clamp_min(1e-12).log() - logp.transpose(2, 3))).sum()
+            total = ce if total is None else total + ce
+            weight = mass.sum() if weight is None else weight + mass.sum()
+        if total is None:
+            raise ValueError(f"no labels for the grounding head's cameras {list(self.cameras)}")
+        return total / weight.clamp_min(1.0)

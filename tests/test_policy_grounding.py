@@ -1,0 +1,125 @@
+"""The object-grounding readout (not in the paper): targets, the loss, and that it learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from robobert.config import ConfigError
+from robobert.policy import RoboBERTPolicy
+from robobert.policy.configuration import GroundingConfig, VisionConfig, make_preset
+from robobert.policy.grounding import GroundingHead, soft_targets
+from robobert.policy.testing import make_tiny_bert, micro_config
+
+torch.set_num_threads(1)
+OBJS = ("red", "blue")
+
+
+@pytest.fixture(scope="module")
+def bert(tmp_path_factory):
+    return make_tiny_bert(tmp_path_factory.mktemp("bert"))
+
+
+def _policy(bert, objects=OBJS, seed=0):
+    torch.manual_seed(seed)
+    vision = VisionConfig(backbone="conv", pretrained=False, image_size=None, conv_channels=(16, 32), conv_dim=32,
+                          language_film=True)
+    cfg = micro_config(cameras=("rgb_static",), text_encoder_path=bert, vision=vision,
+                       grounding=GroundingConfig(objects=objects))
+    p = RoboBERTPolicy(cfg)
+    p.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    return p
+
+
+def _batch(b=8, size=32, seed=0):
+    """Images with a red and a blue square at random places; labels at their centres."""
+    rng = np.random.default_rng(seed)
+    img = np.full((b, 2, size, size, 3), 90, np.uint8)
+    labels = np.zeros((b, 2, 2, 3), np.float32)
+    tasks = []
+    for i in range(b):
+        for k, colour in enumerate(((230, 20, 20), (20, 40, 230))):
+            y, x = rng.integers(2, size - 6, 2)
+            img[i, :, y:y + 4, x:x + 4] = colour
+            labels[i, :, k] = (x + 2, y + 2, 1.0)
+        tasks.append(int(rng.integers(2)))
+    return {"images": {"rgb_static": torch.from_numpy(img)},
+            "actions": torch.from_numpy(rng.uniform(-1, 1, (b, 8, 7)).astype(np.float32)),
+            "instruction": ["push the red block" if t == 0 else "push the blue block" for t in tasks],
+            "object_labels": {"rgb_static": torch.from_numpy(labels)},
+            "target_object": torch.tensor(tasks)}
+
+
+def test_soft_targets_are_centred_on_the_label():
+    side = 6
+    xy = torch.tensor([[0.31, 0.77], [0.5, 0.5], [0.12, 0.9]])
+    t = soft_targets(xy, side)
+    assert torch.allclose(t.sum(-1), torch.ones(3))
+    centres = (torch.arange(side) + 0.5) / side
+    ys, xs = torch.meshgrid(centres, centres, indexing="ij")
+    mean = torch.stack([(t * xs.reshape(-1)).sum(-1), (t * ys.reshape(-1)).sum(-1)], -1)
+    assert torch.allclose(mean, xy, atol=1e-6)  # inside the outer cell centres the mean is exact
+
+
+def test_the_loss_skips_unseen_labels_and_is_linear_under_mixup():
+    torch.manual_seed(0)
+    head = GroundingHead(4, ("cam",), 2)
+    tokens = {"cam": torch.randn(3, 1, 16, 4)}
+    lab = torch.tensor([[[10.0, 10.0, 1.0], [5.0, 20.0, 1.0]]]).repeat(3, 1, 1)[:, None]
+    lab[1, :, 1, 2] = 0.0  # out of view
+    lab[2, :, :, 2] = -1.0  # unknown
+    sizes = {"cam": (32, 32)}
+    base = head.loss(tokens, {"cam": lab}, sizes)
+    moved = lab.clone()
+    moved[1, :, 1, :2] = 0.0
+    moved[2, :, :, :2] = 3.0
+    assert torch.allclose(head.loss(tokens, {"cam": moved}, sizes), base)  # labels not in view never count
+    shifted = head.loss(tokens, {"cam": lab}, sizes, shifts={"cam": torch.tensor([[0, 6], [0, 6], [0, 6]])})
+    lab_dx = lab.clone()
+    lab_dx[..., 0] += 6
+    assert torch.allclose(shifted, head.loss(tokens, {"cam": lab_dx}, sizes))
+    perm = torch.tensor([1, 2, 0])
+    mixed = head.loss(tokens, {"cam": lab}, sizes, mixup_lambda=1.0, mixup_perm=perm)
+    assert torch.allclose(mixed, base)
+
+
+def test_grounding_loss_falls_on_a_memorised_batch(bert):
+    policy = _policy(bert)
+    batch = _batch()
+    opt = torch.optim.Adam(policy.trainable_parameters(), lr=3e-3)
+    first = None
+    for _ in range(80):
+        loss, logs = policy.loss(batch, grounding_weight=1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = logs["grounding"] if first is None else first
+    assert set(logs) == {"loss", "action", "grounding"}
+    assert logs["grounding"] < 0.3 * first, (first, logs)
+    where = policy.locate_objects(batch["images"], batch["instruction"])["rgb_static"]  # (B, To, K + 1, 2)
+    want = batch["object_labels"]["rgb_static"][..., :2] / 32
+    err = (where[:, :, :2] - want).abs().mul(32)
+    assert err.median() < 3.0  # pixels, on a 32-pixel image with 8 x 8 cells of 4 pixels
+    named = want.gather(2, batch["target_object"][:, None, None, None].expand(-1, 2, 1, 2))
+    assert (where[:, :, 2:] - named).abs().mul(32).median() < 4.0  # the instruction's own object
+
+
+def test_a_batch_without_labels_or_a_zero_weight_is_the_plain_action_loss(bert):
+    policy = _policy(bert)
+    batch = _batch()
+    torch.manual_seed(1)
+    plain, _ = policy.loss({k: v for k, v in batch.items() if k not in ("object_labels", "target_object")},
+                           grounding_weight=1.0)
+    torch.manual_seed(1)
+    zero, logs = policy.loss(batch, grounding_weight=0.0)
+    assert torch.allclose(plain, zero) and "grounding" not in logs
+    only, logs = policy.loss(batch, grounding_weight=2.0, action_loss=False)
+    assert "action" not in logs and only.item() == pytest.approx(2.0 * logs["grounding"], rel=1e-5)
+
+
+def test_presets():
+    assert make_preset("paper").grounding.objects == ()
+    assert "button" in make_preset("tiny").grounding.objects
+    with pytest.raises(ConfigError, match="conv backbone"):
+        make_preset("paper", grounding=GroundingConfig(objects=("button",)))
