@@ -78,6 +78,9 @@ class QuickstartConfig(Config):
     not in CALVIN); 0: the scenes' own layouts."""
     fixture_swap: float = 0.0
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
+    grounding_weight: float = 0.0
+    """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
+    not in the paper); 0: off."""
     chains: int = 20
     max_steps: int = 360
     workers: int = 2
@@ -101,6 +104,7 @@ class QuickstartConfig(Config):
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(self.workers >= 1, "workers must be >= 1")
@@ -272,7 +276,8 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
 
         def stage_train(stage, steps: int, seed: int):
             return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed, lr=LEARNING_RATE,
-                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10))
+                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10),
+                                       grounding_weight=cfg.grounding_weight)
 
         run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
@@ -351,6 +356,9 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
                         "PROB (not in CALVIN; default 0)")
+    p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
+                   help="train the vision encoder to locate the named objects too, with this weight beside the action "
+                        "loss (robobert.policy.grounding; not in the paper; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 

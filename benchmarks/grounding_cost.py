@@ -1,0 +1,93 @@
+"""What the grounding objective adds to a training step of the ``tiny`` preset.
+
+One optimizer step (loss, backward, AdamW) on the same synthetic batch at the quickstart's sizes (static
+96x96, gripper 84x84, To=2, batch 32, labels for the 9 named objects in both cameras), alternating the
+plain action loss and the action loss plus the grounding loss (weight > 0), ``--repeats`` rounds of
+``--steps`` steps each; prints the median step time of each and their ratio. Run it beside other work
+only for the ratio: the two variants share the machine's state round by round.
+
+    python benchmarks/grounding_cost.py --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--weight", type=float, default=0.2)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from robobert.policy import RoboBERTPolicy, make_preset
+    from robobert.sim.objects import OBJECTS
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(make_preset("tiny"))
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    policy.apply_freezing("stage1")
+    policy.train()
+    opt = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-4)
+    rng = np.random.default_rng(0)
+    b, k = args.batch_size, len(OBJECTS)
+
+    def labels(size):
+        lab = np.zeros((b, 2, k, 3), np.float32)
+        lab[..., :2] = rng.uniform(0, size, (b, 2, k, 2))
+        lab[..., 2] = 1.0
+        return torch.from_numpy(lab)
+
+    batch = {"images": {"rgb_static": torch.from_numpy(rng.integers(0, 256, (b, 2, 96, 96, 3), dtype=np.uint8)),
+                        "rgb_gripper": torch.from_numpy(rng.integers(0, 256, (b, 2, 84, 84, 3), dtype=np.uint8))},
+             "actions": torch.from_numpy(rng.uniform(-1, 1, (b, 16, 7)).astype(np.float32)),
+             "action_is_pad": torch.zeros(b, 16, dtype=torch.bool),
+             "instruction": ["push the button" if i % 2 else "open the drawer" for i in range(b)],
+             "object_labels": {"rgb_static": labels(96), "rgb_gripper": labels(84)},
+             "target_object": torch.from_numpy(rng.integers(-1, k, b))}
+
+    def step(weight: float) -> None:
+        loss, _ = policy.loss(batch, grounding_weight=weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    for w in (0.0, args.weight):  # warm-up
+        step(w)
+    times: dict[float, list[float]] = {0.0: [], args.weight: []}
+    for _ in range(args.repeats):
+        for w in times:
+            t0 = time.perf_counter()
+            for _ in range(args.steps):
+                step(w)
+            times[w].append((time.perf_counter() - t0) / args.steps)
+    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    plain, grounded = statistics.median(times[0.0]), statistics.median(times[args.weight])
+    print(f"machine: {cpu}, {os.cpu_count()} cores, torch threads {args.threads}, load {os.getloadavg()[0]:.1f} "
+          f"(shared machine: compare the ratio)")
+    print(f"tiny, batch {b}, static 96 + gripper 84, To 2; {args.repeats} rounds x {args.steps} steps, alternating")
+    print("| variant | median s per step | rounds |")
+    print("|---|---:|---|")
+    print(f"| action loss | {plain:.3f} | {', '.join(f'{t:.3f}' for t in times[0.0])} |")
+    print(f"| action + grounding (weight {args.weight}) | {grounded:.3f} | "
+          f"{', '.join(f'{t:.3f}' for t in times[args.weight])} |")
+    print(f"ratio grounded / plain: {grounded / plain:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
