@@ -52,7 +52,9 @@ def test_read_frame_matches_npz_and_maps_rel_actions(calvin):
         np.testing.assert_array_equal(frame["actions"], npz["rel_actions"])  # relative, not absolute
         assert not np.array_equal(frame["actions"], npz["actions"])
         np.testing.assert_array_equal(frame["robot_obs"], npz["robot_obs"])
-    assert set(frame) == {"rgb_static", "rgb_gripper", "actions", "robot_obs", "scene_obs"}
+    # and the object labels a CALVIN frame allows (robobert.data.labels: the blocks in the static camera)
+    assert set(frame) == {"rgb_static", "rgb_gripper", "actions", "robot_obs", "scene_obs", "labels_rgb_static",
+                          "labels_rgb_gripper"}
 
 
 def test_registry_detects_calvin(calvin, tmp_path):

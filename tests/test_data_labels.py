@@ -71,13 +71,31 @@ def test_samples_carry_labels_and_the_instructions_object(recording, tmp_path):
     assert mirror_labels(lab, 48).tolist() == [[[38.0, 5.0, 1.0], [0.0, 0.0, -1.0]]]
 
 
-def test_a_folder_without_layouts_has_no_labels(recording, tmp_path):
+def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(recording, tmp_path):
     import shutil
 
-    copy = tmp_path / "nolayout"
+    from robobert.data.labels import (CALVIN_STATIC_EYE, CALVIN_STATIC_FAR, CALVIN_STATIC_FOV, CALVIN_STATIC_NEAR,
+                                      CALVIN_STATIC_TARGET, CALVIN_STATIC_UP)
+    from robobert.sim.cameras import project
+    import pybullet
+
+    copy = tmp_path / "calvin_like"
     shutil.copytree(recording, copy)
     (copy / LAYOUT_FILE).unlink()
     store = convert(copy, tmp_path / "store", progress=False)
+    assert store.objects == OBJECTS
+    static, gripper = store.array(label_key("rgb_static")), store.array(label_key("rgb_gripper"))
+    blocks = [OBJECTS.index(b) for b in ("red_block", "blue_block", "pink_block")]
+    others = [i for i in range(len(OBJECTS)) if i not in blocks]
+    assert (static[:, others, 2] == -1).all() and (gripper[..., 2] == -1).all()
+    view = pybullet.computeViewMatrix(CALVIN_STATIC_EYE, CALVIN_STATIC_TARGET, CALVIN_STATIC_UP)
+    proj = pybullet.computeProjectionMatrixFOV(CALVIN_STATIC_FOV, 1.0, CALVIN_STATIC_NEAR, CALVIN_STATIC_FAR)
+    scene = store.array("scene_obs")
+    assert np.allclose(static[:, blocks[1]], project(scene[:, 12:15], view, proj, SIZES["rgb_static"]))
+
+
+def test_a_source_without_labels_converts_and_samples_without_them(recording, tmp_path):
+    store = convert(recording, tmp_path / "store", progress=False, source=CalvinSource(recording, labels=False))
     assert store.objects == () and not any(k.startswith("labels_") for k in store.keys)
     train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), "natural")
     assert "object_labels" not in train[0]

@@ -10,6 +10,7 @@ import torch
 
 from robobert.config import ConfigError
 from robobert.data import convert
+from robobert.data.calvin import CalvinSource
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import GroundingConfig
 from robobert.sim.objects import OBJECTS
@@ -24,15 +25,17 @@ torch.set_num_threads(1)
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("ground")
     base = micro_setup(root / "micro", n_episodes=2, frames_per_episode=30)
+    unlabelled = convert(root / "micro" / "calvin", root / "unlabelled", progress=False,
+                         source=CalvinSource(root / "micro" / "calvin", labels=False))
     rec = collect(CollectConfig(out=str(root / "rec"), scenes=["A"], tasks=["turn_on_led", "open_drawer"],
                                 episodes_per_task=1, static_size=(32, 32), gripper_size=(32, 32), max_steps=150),
                   progress=False)
     labelled = convert(rec, root / "store", progress=False)
-    return base, labelled.path
+    return base, labelled.path, unlabelled.path
 
 
 def _config(setup, out, store=None, **train):
-    base, labelled = setup
+    base, labelled, _ = setup
     cfg = micro_run_config(base, out, recipe="stage1", steps=4, checkpoint_every=4, **train)
     policy = cfg.policy.replace(grounding=GroundingConfig(objects=OBJECTS))
     data = cfg.data.replace(path=str(store or labelled), use_proprio=False)
@@ -69,10 +72,10 @@ def test_beside_the_action_loss_both_are_logged(setup, tmp_path):
 
 
 def test_a_store_without_labels_trains_as_before(setup, tmp_path):
-    base, _ = setup
-    cfg = _config(setup, tmp_path / "run", store=base.store, grounding_weight=1.0)
+    _, _, unlabelled = setup
+    cfg = _config(setup, tmp_path / "run", store=unlabelled, grounding_weight=1.0)
     assert train(cfg, progress=False).completed
     assert "train/grounding" not in _rows(tmp_path / "run")[-1]
     with pytest.raises(ConfigError, match="no labels"):
-        train(_config(setup, tmp_path / "run2", store=base.store, grounding_weight=1.0, grounding_only_steps=2),
+        train(_config(setup, tmp_path / "run2", store=unlabelled, grounding_weight=1.0, grounding_only_steps=2),
               progress=False)

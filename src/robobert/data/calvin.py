@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robobert.data.labels import LayoutLabeller, label_key
+from robobert.data.labels import CalvinStaticLabeller, LayoutLabeller, label_key
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -63,11 +63,14 @@ def read_annotations(root: Path) -> list[Annotation]:
 
 
 class CalvinSource(Source):
-    """One CALVIN split folder (``training/`` or ``validation/``) or a play-table recording."""
+    """One CALVIN split folder (``training/`` or ``validation/``) or a play-table recording.
+
+    ``labels``: derive the object labels of every frame (``labels_<camera>``, :mod:`robobert.data.labels`);
+    False: frames carry none."""
 
     format_name = "calvin"
 
-    def __init__(self, path: str | Path, cameras: tuple[str, ...] = CALVIN_CAMERAS) -> None:
+    def __init__(self, path: str | Path, cameras: tuple[str, ...] = CALVIN_CAMERAS, labels: bool = True) -> None:
         super().__init__(path)
         root = self.path
         if not root.is_dir():
@@ -94,10 +97,13 @@ class CalvinSource(Source):
         from robobert.sim.calvin_format import LAYOUT_FILE
 
         layout = root / LAYOUT_FILE
-        self._labeller = LayoutLabeller(layout) if layout.is_file() else None
+        # play-table recordings: every label; official CALVIN folders: the blocks in the static camera
+        self._labeller = None
+        if labels:
+            self._labeller = LayoutLabeller(layout) if layout.is_file() else CalvinStaticLabeller()
 
     def label_objects(self) -> tuple[str, ...] | None:
-        """The named objects of the ``labels_<camera>`` arrays (play-table recordings), or None."""
+        """The named objects of the ``labels_<camera>`` arrays (unknown ones marked, robobert.data.labels)."""
         from robobert.sim.objects import OBJECTS
 
         return OBJECTS if self._labeller is not None else None
@@ -147,7 +153,7 @@ class CalvinSource(Source):
             raise DataError(f"{path}: corrupt npz ({type(e).__name__}: {e})") from e
         if "actions" in out:
             out["actions"] = out["actions"].astype(np.float32, copy=False)
-        if self._labeller is not None:
+        if self._labeller is not None and "scene_obs" in out and "robot_obs" in out:
             sizes = {c: tuple(out[c].shape[:2]) for c in self._cameras}
             for cam, lab in self._labeller.labels(frame_id, out["scene_obs"], out["robot_obs"], sizes).items():
                 out[label_key(cam)] = lab

@@ -7,8 +7,11 @@ and ``state`` 1 (in view), 0 (known, outside the image or behind the camera) or 
 
 Play-table recordings carry ``object_layout.json`` (each unit's fixture layout); with it every label of
 both cameras follows from the frame's ``scene_obs`` and ``robot_obs``. A CALVIN folder without that file
-(the official datasets) gets no labels: the official scenes' fixture places and camera poses are not in
-its files (see docs/data.md). A store without labels trains as before.
+(the official datasets) gets what its frames allow (:class:`CalvinStaticLabeller`): the three blocks in the
+static camera, from their positions in ``scene_obs`` and the static camera's fixed matrices (CALVIN's
+camera configuration); the fixtures' places are constants of the official scene files, not of the
+dataset, and the wrist camera's pose needs the official robot's camera link, so those labels are
+unknown. A store without labels trains as before.
 """
 
 from __future__ import annotations
@@ -37,6 +40,40 @@ def mirror_labels(labels: np.ndarray, width: int) -> np.ndarray:
     known = out[..., 2] != UNKNOWN
     out[..., 0] = np.where(known, width - out[..., 0], out[..., 0])
     return out
+
+
+# CALVIN's static camera (calvin_env's camera configuration): PyBullet view / projection from these values.
+CALVIN_STATIC_EYE = (2.871459009488717, -2.166602199425597, 2.555159848480571)
+CALVIN_STATIC_TARGET = (-0.026242351159453392, -0.0302329882979393, 0.3920000493526459)
+CALVIN_STATIC_UP = (0.4041403970338857, 0.22629790978217404, 0.8862616969685161)
+CALVIN_STATIC_FOV, CALVIN_STATIC_NEAR, CALVIN_STATIC_FAR = 10.0, 0.01, 10.0
+
+
+class CalvinStaticLabeller:
+    """What an official CALVIN frame allows: the blocks (``scene_obs`` 6:9, 12:15, 18:21, as CALVIN orders
+    them: red, blue, pink) in the static camera; every other label unknown (-1)."""
+
+    def labels(self, frame_id: int, scene_obs: np.ndarray, robot_obs: np.ndarray,
+               sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+        import pybullet
+
+        from robobert.sim.cameras import project
+        from robobert.sim.objects import OBJECTS
+        from robobert.sim.scenes import BLOCKS
+
+        out = {}
+        for cam, (h, w) in sizes.items():
+            lab = np.zeros((len(OBJECTS), 3), np.float32)
+            lab[:, 2] = UNKNOWN
+            if cam == "rgb_static":
+                view = pybullet.computeViewMatrix(CALVIN_STATIC_EYE, CALVIN_STATIC_TARGET, CALVIN_STATIC_UP)
+                proj = pybullet.computeProjectionMatrixFOV(CALVIN_STATIC_FOV, w / h, CALVIN_STATIC_NEAR,
+                                                           CALVIN_STATIC_FAR)
+                s = np.asarray(scene_obs, np.float64)
+                for i, block in enumerate(BLOCKS):
+                    lab[OBJECTS.index(block)] = project(s[6 + 6 * i: 9 + 6 * i], view, proj, (h, w))
+            out[cam] = lab
+        return out
 
 
 class LayoutLabeller:
