@@ -7,9 +7,10 @@ import pytest
 
 from robobert.data import DataConfig, build_datasets, convert
 from robobert.data.calvin import CalvinSource, frame_path
-from robobert.data.labels import label_key, mirror_labels
-from robobert.sim.calvin_format import LAYOUT_FILE
-from robobert.sim.objects import OBJECTS, frame_labels
+from robobert.data.labels import (CALVIN_STATIC_PROJECTION, CALVIN_STATIC_VIEW, LAYOUT_FILE, label_key, mirror_labels,
+                                  project)
+from robobert.sim.objects import frame_labels
+from robobert.task_model import OBJECTS
 from robobert.sim.recorder import CollectConfig, collect
 from robobert.sim.scenes import get_scene, random_layout, with_layout
 
@@ -53,7 +54,7 @@ def test_labels_survive_convert(recording, tmp_path):
         with np.load(frame_path(recording, fid)) as npz:
             want = frame_labels(spec, npz["scene_obs"], npz["robot_obs"], SIZES)
         for cam in SIZES:
-            assert np.array_equal(store.array(label_key(cam))[row], want[cam])
+            assert np.allclose(store.array(label_key(cam))[row], want[cam], atol=1e-3)
     static = store.array(label_key("rgb_static"))
     assert (static[:, :, 2] == 1).mean() > 0.9  # the static camera sees nearly everything
     # the button's label moves with the layout: it differs from where the scene's own button projects
@@ -74,24 +75,27 @@ def test_samples_carry_labels_and_the_instructions_object(recording, tmp_path):
 def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(recording, tmp_path):
     import shutil
 
-    from robobert.data.labels import (CALVIN_STATIC_EYE, CALVIN_STATIC_FAR, CALVIN_STATIC_FOV, CALVIN_STATIC_NEAR,
-                                      CALVIN_STATIC_TARGET, CALVIN_STATIC_UP)
-    from robobert.sim.cameras import project
     import pybullet
 
     copy = tmp_path / "calvin_like"
     shutil.copytree(recording, copy)
-    (copy / LAYOUT_FILE).unlink()
+    for extra in (LAYOUT_FILE, "object_labels_rgb_static.npy", "object_labels_rgb_gripper.npy"):
+        (copy / extra).unlink()
     store = convert(copy, tmp_path / "store", progress=False)
     assert store.objects == OBJECTS
     static, gripper = store.array(label_key("rgb_static")), store.array(label_key("rgb_gripper"))
     blocks = [OBJECTS.index(b) for b in ("red_block", "blue_block", "pink_block")]
     others = [i for i in range(len(OBJECTS)) if i not in blocks]
     assert (static[:, others, 2] == -1).all() and (gripper[..., 2] == -1).all()
-    view = pybullet.computeViewMatrix(CALVIN_STATIC_EYE, CALVIN_STATIC_TARGET, CALVIN_STATIC_UP)
-    proj = pybullet.computeProjectionMatrixFOV(CALVIN_STATIC_FOV, 1.0, CALVIN_STATIC_NEAR, CALVIN_STATIC_FAR)
+    # the constants are PyBullet's matrices of CALVIN's static camera configuration
+    view = pybullet.computeViewMatrix((2.871459009488717, -2.166602199425597, 2.555159848480571),
+                                      (-0.026242351159453392, -0.0302329882979393, 0.3920000493526459),
+                                      (0.4041403970338857, 0.22629790978217404, 0.8862616969685161))
+    assert np.allclose(view, CALVIN_STATIC_VIEW, atol=1e-6)
+    assert np.allclose(pybullet.computeProjectionMatrixFOV(10.0, 1.0, 0.01, 10.0), CALVIN_STATIC_PROJECTION, atol=1e-6)
     scene = store.array("scene_obs")
-    assert np.allclose(static[:, blocks[1]], project(scene[:, 12:15], view, proj, SIZES["rgb_static"]))
+    want = project(scene[:, 12:15], CALVIN_STATIC_VIEW, CALVIN_STATIC_PROJECTION, SIZES["rgb_static"])
+    assert np.array_equal(static[:, blocks[1]], want)
 
 
 def test_a_source_without_labels_converts_and_samples_without_them(recording, tmp_path):

@@ -1,4 +1,4 @@
-"""``benchmarks/grounding_probe.py`` on a tiny run: the policy's own grounding head, and a linear readout
+"""``experiments/grounding_probe.py`` on a tiny run: the policy's own grounding head, and a linear readout
 fitted on frozen tokens (what a policy trained without the objective gets)."""
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import torch
 
 from robobert.data import convert
 from robobert.policy.configuration import GroundingConfig
-from robobert.sim.objects import OBJECTS
+from robobert.task_model import OBJECTS
 from robobert.sim.recorder import CollectConfig, collect
 from robobert.train import train
 from robobert.train.testing import micro_run_config, micro_setup
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 torch.set_num_threads(1)
 
 
@@ -39,7 +39,7 @@ def run(tmp_path_factory):
 @pytest.mark.parametrize("readout", ["head", "fit"])
 def test_the_probe_prints_a_table_per_object_and_camera(run, tmp_path, readout):
     out = tmp_path / "probe.json"
-    proc = subprocess.run([sys.executable, str(BENCHMARKS / "grounding_probe.py"), str(run), "--scene", "D",
+    proc = subprocess.run([sys.executable, str(EXPERIMENTS / "grounding_probe.py"), str(run), "--scene", "D",
                            "--readout", readout, "--tasks", "turn_on_led,lift_red_block_table", "--demos", "1",
                            "--every", "10", "--fit-frames", "40", "--fit-steps", "5", "--threads", "1",
                            "--json", str(out)], capture_output=True, text=True, timeout=600)
@@ -54,6 +54,6 @@ def test_the_probe_prints_a_table_per_object_and_camera(run, tmp_path, readout):
 
 
 def test_a_policy_folder_needs_its_store(run):
-    proc = subprocess.run([sys.executable, str(BENCHMARKS / "grounding_probe.py"), str(run / "policy")],
+    proc = subprocess.run([sys.executable, str(EXPERIMENTS / "grounding_probe.py"), str(run / "policy")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "pass --store" in proc.stderr

@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 
 from robobert.sim import assets
-from robobert.sim.cameras import (gripper_projection, gripper_view, gripper_view_from_tcp, project,
-                                  static_projection, static_view, euler_to_matrix)
+from robobert.data.labels import project
+from robobert.sim.cameras import (euler_to_matrix, gripper_projection, gripper_view, gripper_view_from_tcp,
+                                  static_projection, static_view)
 from robobert.sim.env import PlayTableEnv
-from robobert.sim.objects import OBJECTS, frame_labels, object_points, task_object
+from robobert.sim.objects import frame_labels, object_points
+from robobert.task_model import OBJECTS, task_object
 from robobert.sim.scenes import get_scene, random_layout
 from robobert.sim.tasks import TASKS
 

@@ -13,7 +13,7 @@ from robobert.data import convert
 from robobert.data.calvin import CalvinSource
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import GroundingConfig
-from robobert.sim.objects import OBJECTS
+from robobert.task_model import OBJECTS
 from robobert.sim.recorder import CollectConfig, collect
 from robobert.train import train
 from robobert.train.testing import micro_run_config, micro_setup

@@ -43,6 +43,8 @@ SECONDS_PER_CONVERTED_FRAME = 0.0013  # one frame into the store (cameras 96 + 8
 FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.42   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
                                 # on, checkpoints and validation included (FiLM + keypoints: 4436 in 1861 s)
+GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
+                                # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
 SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
                                 # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
@@ -135,7 +137,8 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
     chain = overrides.get("chain", 1)
     demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    steps = max(20, int(seconds * SHARE_TRAIN / SECONDS_PER_TRAIN_STEP))
+    step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if overrides.get("grounding_weight", 0) > 0 else 1.0)
+    steps = max(20, int(seconds * SHARE_TRAIN / step_s))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
                   steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
@@ -153,7 +156,8 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     return {
         "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.chain) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.chain) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
-        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32,
+        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32
+                 * (GROUNDING_STEP_FACTOR if cfg.grounding_weight > 0 else 1.0),
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }

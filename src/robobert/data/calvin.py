@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robobert.data.labels import CalvinStaticLabeller, LayoutLabeller, label_key
+from robobert.data.labels import LAYOUT_FILE, CalvinStaticLabeller, RecordedLabels, label_key
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -94,19 +94,15 @@ class CalvinSource(Source):
         if scene_path.is_file():
             raw = _load_pickled_dict(scene_path)
             self._scenes = {str(k): (int(v[0]), int(v[1])) for k, v in raw.items()}
-        from robobert.sim.calvin_format import LAYOUT_FILE
-
-        layout = root / LAYOUT_FILE
         # play-table recordings: every label; official CALVIN folders: the blocks in the static camera
         self._labeller = None
         if labels:
-            self._labeller = LayoutLabeller(layout) if layout.is_file() else CalvinStaticLabeller()
+            recorded = (root / LAYOUT_FILE).is_file()
+            self._labeller = RecordedLabels(root, self._cameras) if recorded else CalvinStaticLabeller()
 
     def label_objects(self) -> tuple[str, ...] | None:
         """The named objects of the ``labels_<camera>`` arrays (unknown ones marked, robobert.data.labels)."""
-        from robobert.sim.objects import OBJECTS
-
-        return OBJECTS if self._labeller is not None else None
+        return self._labeller.objects if self._labeller is not None else None
 
     @property
     def cameras(self) -> tuple[str, ...]:

@@ -84,7 +84,7 @@ class WindowDataset(Dataset):
 
     A store with object labels (``frames.objects``, :mod:`robobert.data.labels`) adds ``object_labels``
     {camera: ``(To, K, 3) float32``} (mirrored with the images) and ``target_object`` (``()`` int64: the index
-    of the object the task names, :func:`robobert.sim.objects.task_object`, or -1).
+    of the object the task names, :func:`robobert.task_model.task_object`, or -1).
     """
 
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
@@ -140,7 +140,7 @@ class WindowDataset(Dataset):
     def _target_object(self, task: str) -> int:
         """Index into ``self.objects`` of the object ``task`` names, or -1."""
         if task not in self._task_objects:
-            from robobert.sim.objects import OBJECTS, task_object
+            from robobert.task_model import OBJECTS, task_object
 
             i = task_object(task)
             name = OBJECTS[i] if i >= 0 else None

@@ -5,8 +5,8 @@
 Images are ``(H, W, 3) uint8``; depth maps ``(H, W) float32`` in metres.
 
 The matrices are PyBullet's (OpenGL conventions, 16 floats in column-major order); this module is their
-one home: rendering (:class:`Cameras`) and the projection of world points into pixels (:func:`project`,
-used for the object labels of :mod:`robobert.sim.objects`) take them from the same functions.
+one home: rendering (:class:`Cameras`) and the object labels of :mod:`robobert.sim.objects` (projected by
+:func:`robobert.data.labels.project`) take them from the same functions.
 
 Pixel coordinates are continuous: ``(0, 0)`` is the top-left corner of the image, pixel column ``i``
 covers ``[i, i + 1)``, so a point at ``x`` lies in column ``floor(x)`` and the image spans ``[0, W]``.
@@ -75,24 +75,6 @@ def gripper_view_from_tcp(tcp_pos: np.ndarray, tcp_euler: np.ndarray) -> tuple[f
     link has the TCP's orientation and sits ``HAND_TO_TCP`` behind it along the fingers."""
     rot = euler_to_matrix(tcp_euler)
     return gripper_view(np.asarray(tcp_pos, np.float64) - HAND_TO_TCP * rot[:, 2], rot)
-
-
-def project(points: np.ndarray, view: tuple[float, ...], proj: tuple[float, ...],
-            size: tuple[int, int]) -> np.ndarray:
-    """World points ``(..., 3)`` -> ``(..., 3)`` float32 ``(x, y, in_view)``: continuous pixel coordinates of
-    an image of ``size`` (height, width) (see the module docstring) and 1.0 where the point lies in front of
-    the camera, between its near and far planes and inside the image, else 0.0 (its x, y are still given)."""
-    pts = np.asarray(points, np.float64)
-    m = np.asarray(proj, np.float64).reshape(4, 4).T @ np.asarray(view, np.float64).reshape(4, 4).T
-    hom = np.concatenate([pts, np.ones((*pts.shape[:-1], 1))], axis=-1) @ m.T
-    w = hom[..., 3]
-    safe = np.where(np.abs(w) < 1e-9, 1e-9, w)
-    ndc = hom[..., :3] / safe[..., None]
-    h, wid = size
-    x = (ndc[..., 0] + 1.0) * 0.5 * wid
-    y = (1.0 - ndc[..., 1]) * 0.5 * h
-    inside = (w > 0) & (np.abs(ndc[..., 2]) <= 1.0) & (x >= 0) & (x <= wid) & (y >= 0) & (y <= h)
-    return np.stack([x, y, inside.astype(np.float64)], axis=-1).astype(np.float32)
 
 
 def _render(p, client: int, width: int, height: int, view, proj, depth: bool, near: float, far: float):

@@ -9,9 +9,8 @@ and switch) and the episode's fixture layout (a :class:`~robobert.sim.scenes.Sce
 per camera, ``(K, 3)`` float32 rows ``(x, y, in_view)`` at the image's own resolution.
 
 ``in_view`` is 1 when the point lies inside the image in front of the camera; occlusion (by the arm or
-another object) is not tested. The mapping from a task to the object its instruction names is
-:data:`TASK_OBJECT` (tasks that name no single object, ``place_in_*``, ``stack_block``,
-``unstack_block``, map to none).
+another object) is not tested. The names and the object each task's instruction names
+(``OBJECTS``, ``task_object``) are part of the task model (:mod:`robobert.task_model`).
 """
 
 from __future__ import annotations
@@ -19,32 +18,11 @@ from __future__ import annotations
 import numpy as np
 
 from robobert.sim import assets
-from robobert.sim.cameras import (gripper_projection, gripper_view_from_tcp, project, static_projection,
-                                  static_view)
+from robobert.data.labels import project
+from robobert.sim.cameras import gripper_projection, gripper_view_from_tcp, static_projection, static_view
 from robobert.sim.scenes import BLOCKS, SHELF_DEPTH, SHELF_LENGTH, SHELF_TOP, SLIDER_Y, SWITCH_RANGE, SceneSpec
 
-OBJECTS = ("red_block", "blue_block", "pink_block", "button", "switch", "drawer_handle", "slider_handle", "led",
-           "lightbulb")
 LABEL_CAMERAS = ("rgb_static", "rgb_gripper")
-
-
-_FIXTURE_TASKS = {"move_slider_left": "slider_handle", "move_slider_right": "slider_handle",
-                  "open_drawer": "drawer_handle", "close_drawer": "drawer_handle",
-                  "turn_on_led": "button", "turn_off_led": "button",
-                  "turn_on_lightbulb": "switch", "turn_off_lightbulb": "switch"}
-
-
-def _task_object(task: str) -> str | None:
-    blocks = [b for b in BLOCKS if f"_{b}_" in f"_{task}_"]
-    return blocks[0] if len(blocks) == 1 else _FIXTURE_TASKS.get(task)
-
-
-def task_object(task: str) -> int:
-    """Index into ``OBJECTS`` of the object a task's instruction names (what the hand must reach), or -1:
-    a block task names its block, the LED tasks the button, the lightbulb tasks the switch, the drawer
-    and slider tasks their handles."""
-    name = _task_object(task)
-    return -1 if name is None else OBJECTS.index(name)
 
 
 def object_points(spec: SceneSpec, scene_obs: np.ndarray) -> np.ndarray:
@@ -73,19 +51,26 @@ def object_points(spec: SceneSpec, scene_obs: np.ndarray) -> np.ndarray:
     return np.stack([np.broadcast_to(p, np.broadcast_shapes(*(q.shape for q in points))) for p in points], axis=-2)
 
 
-def frame_labels(spec: SceneSpec, scene_obs: np.ndarray, robot_obs: np.ndarray,
-                 sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
-    """Labels of one frame: ``{camera: (K, 3) float32 (x, y, in_view)}`` for the cameras of ``sizes``
-    (``{"rgb_static": (H, W), "rgb_gripper": (h, w)}``), from ``scene_obs`` (24,) and ``robot_obs`` (15,)."""
-    pts = object_points(spec, scene_obs)
+def recording_labels(spec: SceneSpec, scene_obs: np.ndarray, robot_obs: np.ndarray,
+                     sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+    """Labels of N frames in one layout: ``{camera: (N, K, 3) float32 (x, y, in_view)}`` for the cameras of
+    ``sizes`` (``{"rgb_static": (H, W), "rgb_gripper": (h, w)}``), from ``scene_obs`` (N, 24) and
+    ``robot_obs`` (N, 15) (the wrist camera's pose from its TCP pose)."""
+    pts = object_points(spec, np.atleast_2d(scene_obs))
+    ro = np.atleast_2d(np.asarray(robot_obs, np.float64))
     out = {}
     for cam, size in sizes.items():
         if cam == "rgb_static":
-            view, proj = static_view(), static_projection(size)
+            out[cam] = project(pts, static_view(), static_projection(size), size)
         elif cam == "rgb_gripper":
-            ro = np.asarray(robot_obs, np.float64)
-            view, proj = gripper_view_from_tcp(ro[:3], ro[3:6]), gripper_projection(size)
+            proj = gripper_projection(size)
+            out[cam] = np.stack([project(p, gripper_view_from_tcp(r[:3], r[3:6]), proj, size) for p, r in zip(pts, ro)])
         else:
             raise ValueError(f"no camera model for {cam!r}; the play table has {LABEL_CAMERAS}")
-        out[cam] = project(pts, view, proj, size)
     return out
+
+
+def frame_labels(spec: SceneSpec, scene_obs: np.ndarray, robot_obs: np.ndarray,
+                 sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+    """Labels of one frame: ``{camera: (K, 3)}`` (see :func:`recording_labels`)."""
+    return {cam: lab[0] for cam, lab in recording_labels(spec, scene_obs, robot_obs, sizes).items()}

@@ -18,8 +18,9 @@ split folder ``OUT/<split>/`` is written in CALVIN's layout (:mod:`robobert.sim.
 - ``ep_start_end_ids.npy`` (inclusive frame range of each unit's recording), ``scene_info.npy``
   (``calvin_scene_X`` -> [first, last] frame), ``lang_annotations/auto_lang_ann.npy`` with ``info.indx``,
   ``language.ann`` / ``task`` / ``emb`` ((N, 1, 384) float32: zeros, or real MiniLM sentence embeddings);
-- ``object_layout.json`` (not part of CALVIN; CALVIN readers ignore it): each unit's frame range and fixture
-  layout, from which the object labels follow (:mod:`robobert.sim.objects`).
+- ``object_labels_<camera>.npy`` and ``object_layout.json`` (not part of CALVIN; CALVIN readers ignore them):
+  every frame's object labels, from its state, its unit's fixture layout and the cameras' matrices
+  (:mod:`robobert.sim.objects`, :mod:`robobert.data.labels`).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import numpy as np
 from robobert.config import Config, require
 from robobert.sim.calvin_format import save_unit, write_split
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
-from robobert.sim.tasks import TASKS, check_task, task_precondition, train_sentences
+from robobert.sim.tasks import TASKS, check_task, train_sentences
+from robobert.task_model import PLAYTABLE
 
 STATE_TRIES = 500
 
@@ -113,9 +115,9 @@ def prerequisites(task: str, state: dict, rng: np.random.Generator) -> list[str]
         probe = dict(state, **{lifted: "grasped", "grasped": 1})
         pre = [f"lift_{lifted.split('_')[0]}_block_table"]
         if task == "unstack_block":
-            return pre + ["stack_block"] if task_precondition("stack_block", probe) else None
-        return pre if task_precondition(task, probe) else None
-    return [] if task_precondition(task, state) else None
+            return pre + ["stack_block"] if PLAYTABLE.can_attempt(probe, "stack_block") else None
+        return pre if PLAYTABLE.can_attempt(probe, task) else None
+    return [] if PLAYTABLE.can_attempt(state, task) else None
 
 
 def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:

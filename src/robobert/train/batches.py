@@ -71,4 +71,6 @@ class TrainStep(nn.Module):
         batch["lang_emb"], batch["lang_mask"] = self.policy.encode_instructions(list(batch["instruction"]))
         if self.augmenter is not None:
             batch = self.augmenter.mixup(batch, self.generator)
+        if grounding_weight == 0 and action_loss:
+            return self.policy.loss(batch)  # the plain contract: any policy with loss(batch)
         return self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss)

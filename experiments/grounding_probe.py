@@ -10,8 +10,8 @@ trained for ``--fit-steps`` on ``--fit-frames`` frames of the training scenes. T
 and camera, the median and 90th-percentile pixel error (at the recorded image size) over the frames where
 the object is in view, and the same for the object each frame's instruction names.
 
-    python benchmarks/grounding_probe.py runs/quickstart --scene D              # a quickstart or train folder
-    python benchmarks/grounding_probe.py POLICY_DIR --store STORE --readout fit  # a policy folder + its store
+    python experiments/grounding_probe.py runs/quickstart --scene D              # a quickstart or train folder
+    python experiments/grounding_probe.py POLICY_DIR --store STORE --readout fit  # a policy folder + its store
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ def record_frames(scene: str, tasks: list[str], demos: int, every: int, sizes: d
     "sentences": [F], "tasks": [F], "target": (F,)}."""
     from robobert.sim.env import PlayTableEnv
     from robobert.sim.experts import ScriptedExpert
-    from robobert.sim.objects import frame_labels, task_object
+    from robobert.sim.objects import frame_labels
+    from robobert.task_model import task_object
     from robobert.sim.recorder import run_demo
     from robobert.sim.tasks import eval_sentence
 
@@ -82,6 +83,25 @@ def record_frames(scene: str, tasks: list[str], demos: int, every: int, sizes: d
             "sentences": out["sentences"], "tasks": out["tasks"], "target": np.array(out["target"])}
 
 
+def save_frames(path: Path, frames: dict) -> None:
+    """Keep recorded probe frames for other policies (the same frames, no second recording)."""
+    arrays = {f"images_{c}": v for c, v in frames["images"].items()}
+    arrays.update({f"labels_{c}": v for c, v in frames["labels"].items()})
+    np.savez(path, **arrays, target=frames["target"], sentences=np.array(frames["sentences"]),
+             tasks=np.array(frames["tasks"]))
+
+
+def load_frames(path: Path, sizes: dict[str, tuple[int, int]]) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        frames = {"images": {c: z[f"images_{c}"] for c in sizes}, "labels": {c: z[f"labels_{c}"] for c in sizes},
+                  "target": z["target"], "sentences": [str(s) for s in z["sentences"]],
+                  "tasks": [str(t) for t in z["tasks"]]}
+    for c, size in sizes.items():
+        if tuple(frames["images"][c].shape[1:3]) != size:
+            raise SystemExit(f"{path}: {c} frames are {frames['images'][c].shape[1:3]}, the store's {size}")
+    return frames
+
+
 def encode(policy, images: dict[str, np.ndarray], sentences: list[str], batch: int = 64) -> dict:
     """Frozen tokens ``{cam: (F, N, D)}`` of single frames ``{cam: (F, H, W, 3)}`` under their instructions."""
     import torch
@@ -102,7 +122,7 @@ def training_frames(store_path: str, scenes: tuple[str, ...], n: int, seed: int)
     """``n`` labelled frames of the training store (annotated rows of ``scenes``), with their sentences."""
     from robobert.data.labels import label_key
     from robobert.data.store import Store
-    from robobert.sim.objects import OBJECTS, task_object
+    from robobert.task_model import OBJECTS, task_object
 
     store = Store(store_path)
     if tuple(store.objects) != OBJECTS:
@@ -203,14 +223,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
+    ap.add_argument("--frames", type=Path, default=None,
+                    help="an .npz of recorded probe frames: loaded when it exists (same sizes), else written")
     args = ap.parse_args(argv)
 
     import torch
 
     from robobert.data.store import Store
     from robobert.policy import RoboBERTPolicy
-    from robobert.sim.objects import OBJECTS
     from robobert.sim.tasks import check_task
+    from robobert.task_model import OBJECTS
 
     torch.set_num_threads(args.threads)
     policy_dir, store_path, scenes = resolve(args.target, args.store)
@@ -228,7 +250,12 @@ def main(argv: list[str] | None = None) -> int:
     if readout == "head" and policy.grounding is None:
         raise SystemExit(f"{policy_dir}: the policy has no grounding head; use --readout fit")
     t0 = time.perf_counter()
-    frames = record_frames(args.scene, tasks, args.demos, args.every, sizes, args.seed)
+    if args.frames is not None and args.frames.is_file():
+        frames = load_frames(args.frames, sizes)
+    else:
+        frames = record_frames(args.scene, tasks, args.demos, args.every, sizes, args.seed)
+        if args.frames is not None:
+            save_frames(args.frames, frames)
     t_record = time.perf_counter() - t0
     if readout == "fit":
         train_frames = training_frames(store_path, scenes, args.fit_frames, args.seed)
