@@ -103,3 +103,18 @@ def test_a_source_without_labels_converts_and_samples_without_them(recording, tm
     assert store.objects == () and not any(k.startswith("labels_") for k in store.keys)
     train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), "natural")
     assert "object_labels" not in train[0]
+
+
+def test_the_augmenter_says_which_frames_its_geometry_moved():
+    import torch
+
+    from robobert.data import AugmentConfig, Augmenter
+
+    batch = {"images": {"rgb_static": torch.zeros(3, 2, 16, 16, 3, dtype=torch.uint8)}}
+    gen = torch.Generator().manual_seed(0)
+    plain = Augmenter(AugmentConfig.none()).images(batch, gen)
+    assert "warped" not in plain and "translate_shift" not in plain
+    cfg = AugmentConfig.none().replace(rotate=True, rotate_prob=1.0, translate=True)
+    out = Augmenter(cfg).images(batch, gen)
+    assert out["warped"]["rgb_static"].shape == (3, 2) and bool(out["warped"]["rgb_static"].all())
+    assert out["translate_shift"]["rgb_static"].shape == (3, 2)

@@ -79,6 +79,11 @@ def test_the_loss_skips_unseen_labels_and_is_linear_under_mixup():
     lab_dx = lab.clone()
     lab_dx[..., 0] += 6
     assert torch.allclose(shifted, head.loss(tokens, {"cam": lab_dx}, sizes))
+    only_first = lab.clone()
+    only_first[1:, :, :, 2] = -1.0
+    warped = {"cam": torch.tensor([[False], [True], [True]])}
+    assert torch.allclose(head.loss(tokens, {"cam": lab}, sizes, warped=warped),
+                          head.loss(tokens, {"cam": only_first}, sizes))  # a warped frame's labels are left out
     perm = torch.tensor([1, 2, 0])
     mixed = head.loss(tokens, {"cam": lab}, sizes, mixup_lambda=1.0, mixup_perm=perm)
     assert torch.allclose(mixed, base)

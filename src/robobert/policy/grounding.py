@@ -10,7 +10,8 @@ loss is its cross-entropy against the label's bilinear split over the four neare
 mean is the label itself, so the soft-argmax of a perfect readout is exact, below the cell size). Labels
 that are unknown or out of view are left out. With robotic mixup the images are blends, and so are the
 targets: ``lam`` of the sample's own labels and ``1 - lam`` of its partner's (the loss is linear in the
-target). A translation augmentation's shift (``translate_shift``) moves the labels with the pixels.
+target). A translation augmentation's shift (``translate_shift``) moves the labels with the pixels; frames a
+resized crop or rotation warped (``warped``) are left out.
 
 Coordinates: grid cells are row-major (as the tokens); positions are normalised to ``[0, 1]`` of the image
 width / height (``x / W``, ``y / H`` of the continuous pixel coordinates), independent of resizing.
@@ -70,12 +71,14 @@ class GroundingHead(nn.Module):
     def loss(self, tokens: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Tensor],
              image_sizes: Mapping[str, tuple[int, int]], target_object: torch.Tensor | None = None,
              mixup_lambda: torch.Tensor | float | None = None, mixup_perm: torch.Tensor | None = None,
-             shifts: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+             shifts: Mapping[str, torch.Tensor] | None = None,
+             warped: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Mean KL divergence of the score maps from the labels' targets, per map in view (0 when none is).
 
         ``labels {cam: (B, To, K, 3)}`` pixel (x, y, state) at ``image_sizes[cam]`` (H, W), the images' size
         as the batch holds them; ``target_object`` ``(B,)`` index or -1; ``shifts {cam: (B, 2)}`` integer
-        ``(dy, dx)`` of a translation; ``mixup_lambda`` / ``mixup_perm`` as the augmenter records them."""
+        ``(dy, dx)`` of a translation; ``warped {cam: (B, To)}`` bool marks frames a crop or rotation moved (their
+        labels are left out); ``mixup_lambda`` / ``mixup_perm`` as the augmenter records them."""
         total = None
         weight = None
         for cam, logits in self(tokens).items():
@@ -91,6 +94,8 @@ class GroundingHead(nn.Module):
                 dy, dx = shifts[cam].to(lab.device, torch.float32).unbind(-1)
                 xy = xy + torch.stack([dx, dy], dim=-1)[:, None, None, :]
             seen = (lab[..., 2] == 1.0) & (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
+            if warped is not None and cam in warped:
+                seen = seen & ~warped[cam].to(lab.device).bool()[:, :, None]
             xy = xy / torch.tensor([w, h], device=lab.device, dtype=torch.float32)
             if target_object is not None:
                 t = target_object.to(lab.device).long()

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from robobert.config import STAGES
 from robobert.policy.configuration import PolicyConfig
 from robobert.policy.diffusion import ActionDiffusion
 from robobert.policy.fusion import FusionDecoder
@@ -34,7 +35,6 @@ from robobert.policy.precision import Bfloat16Shadow, use_cpu_bf16
 from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
                                     default_normalization)
 
-STAGES = ("stage1", "stage2", "direct")
 COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
 _NO_DECAY = ("norm", "embed", "latents", "bias")
 
@@ -241,7 +241,7 @@ class RoboBERTPolicy(nn.Module):
         if grounded:
             g = self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
                                     batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
-                                    batch.get("translate_shift"))
+                                    batch.get("translate_shift"), batch.get("warped"))
             logs["grounding"] = float(g.detach())
             total = total + grounding_weight * g
         logs["loss"] = float(total.detach())
