@@ -147,3 +147,11 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert "2.50 +- 0.50" in text and "85.0 +- 5.0" in text and "0.150 +- 0.050" in text
     assert "3.79" in text and "1.25" in text
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
+
+
+def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget():
+    plain, grounded = plan(40), plan(40, grounding_weight=0.2)
+    assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0
+    steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
+    assert steps(grounded) < steps(plain) and steps(grounded) / steps(plain) == pytest.approx(1 / 1.02, abs=0.002)
+    assert abs(estimate_seconds(grounded)["train"] - estimate_seconds(plain)["train"]) < 5.0
