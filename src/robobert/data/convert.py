@@ -280,6 +280,7 @@ def finish_store(plan: ConversionPlan, tmp: Path, dst: Path) -> Store:
         "format": STORE_FORMAT, "version": STORE_VERSION, "complete": True, "plan_id": plan.plan_id,
         "source": {"format": source.format_name, "path": plan.src.name, "scenes": list(plan.scenes)},
         "cameras": list(source.cameras), "n_frames": n, "arrays": manifest_arrays,
+        "objects": list(source.label_objects() or ()),
         "action_stats": stats_to_json(stats), "episodes": [list(e) for e in source.episodes()],
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
         "annotations": plan.records,
