@@ -278,3 +278,21 @@ def playtable_model(supported: tuple[str, ...] | list[str]) -> SymbolicModel:
 
 UNSUPPORTED_ON_PLAYTABLE = ("push_into_drawer",)
 PLAYTABLE = playtable_model(tuple(t for t in CALVIN_TASK_ORDER if t not in UNSUPPORTED_ON_PLAYTABLE))
+
+
+# -- the objects instructions name (object labels and the grounding readout, robobert.policy.grounding) -------
+OBJECTS = ("red_block", "blue_block", "pink_block", "button", "switch", "drawer_handle", "slider_handle", "led",
+           "lightbulb")
+_FIXTURE_TASKS = {"move_slider_left": "slider_handle", "move_slider_right": "slider_handle",
+                  "open_drawer": "drawer_handle", "close_drawer": "drawer_handle",
+                  "turn_on_led": "button", "turn_off_led": "button",
+                  "turn_on_lightbulb": "switch", "turn_off_lightbulb": "switch"}
+
+
+def task_object(task: str) -> int:
+    """Index into ``OBJECTS`` of the object a task's instruction names (what the hand must reach), or -1:
+    a block task names its block, the LED tasks the button, the lightbulb tasks the switch, the drawer
+    and slider tasks their handles; ``place_in_*``, ``stack_block`` and ``unstack_block`` name none."""
+    blocks = [b for b in BLOCKS if f"_{b}_" in f"_{task}_"]
+    name = blocks[0] if len(blocks) == 1 else _FIXTURE_TASKS.get(task)
+    return -1 if name is None else OBJECTS.index(name)

@@ -5,7 +5,10 @@ atomically as soon as it is finished); :func:`write_split` then lays the units o
 folder: ``episode_XXXXXXX.npz`` per frame (7-digit global index), ``ep_start_end_ids.npy`` (inclusive
 frame range of each unit), ``scene_info.npy`` (``calvin_scene_X`` -> [first, last] frame) and
 ``lang_annotations/auto_lang_ann.npy`` (``info.indx``, ``language.ann`` / ``task`` / ``emb`` (N, 1, 384)) and
-``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions).
+``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions), and, outside
+CALVIN's format, the object labels of every frame (:mod:`robobert.data.labels`): ``object_labels_<camera>.npy``
+and ``object_layout.json`` (each unit's frame range, scene and fixture layout, ``null`` for units recorded
+before layouts were kept, and the object names).
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+from robobert.data.labels import LABEL_FILE, LAYOUT_FILE, LAYOUT_FORMAT, UNKNOWN
 
 EMB_DIM = 384
 
@@ -27,7 +32,8 @@ def save_unit(path: Path, result: dict | None) -> None:
     if result is None:
         np.savez(tmp, failed=np.array(1))
     else:
-        meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"]})
+        meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"],
+                           "layout": result.get("layout")})
         np.savez_compressed(tmp, meta=np.array(meta), **result["arrays"])
     os.replace(tmp, path)
 
@@ -79,7 +85,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
     root.mkdir(parents=True, exist_ok=True)
     manifest_path = root / ".written.json"
     written = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
-    ranges, scene_ranges, indx, anns, tasks, todo, layout = [], {}, [], [], [], [], {}
+    ranges, scene_ranges, indx, anns, tasks, todo, layout, fixtures, kept = [], {}, [], [], [], [], {}, [], []
     frame = 0
     for unit_file, scene in units:
         meta = unit_meta(Path(unit_file))
@@ -91,6 +97,8 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
         if written.get(name) != [frame, n]:
             todo.append((str(unit_file), str(root), frame))
         ranges.append((frame, frame + n - 1))
+        fixtures.append({"frames": [frame, frame + n - 1], "scene": scene, "layout": meta.get("layout")})
+        kept.append(Path(unit_file))
         key = f"calvin_scene_{scene}"
         scene_ranges[key] = (scene_ranges.get(key, (frame, frame))[0], frame + n - 1)
         for (s, e, task), sentence in zip(meta["annotations"], meta["sentences"]):
@@ -127,8 +135,44 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
             "language": {"ann": anns, "task": tasks, "emb": emb}}
     (root / "lang_annotations").mkdir(exist_ok=True)
     np.save(root / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
+    write_object_labels(root, kept, fixtures)
     manifest_path.write_text(json.dumps(layout))
     return root
+
+
+def write_object_labels(root: Path, unit_files: list[Path], fixtures: list[dict]) -> None:
+    """``object_labels_<camera>.npy`` ``(frames, K, 3)`` (:mod:`robobert.data.labels`) for both cameras, from
+    each unit's ``scene_obs`` / ``robot_obs`` and fixture layout (``fixtures``: frame range, scene, layout per
+    unit; a unit without a layout gets unknown labels), then ``object_layout.json`` with the layouts and the
+    object names (written last: the reader trusts the label files once it is there)."""
+    from robobert.sim.objects import LABEL_CAMERAS, recording_labels
+    from robobert.sim.scenes import get_scene, with_layout
+    from robobert.task_model import OBJECTS
+
+    (root / LAYOUT_FILE).unlink(missing_ok=True)
+    with np.load(unit_files[0], allow_pickle=False) as z:
+        sizes = {cam: tuple(int(v) for v in z[cam].shape[1:3]) for cam in LABEL_CAMERAS}
+    total = fixtures[-1]["frames"][1] + 1
+    labels = {cam: np.zeros((total, len(OBJECTS), 3), np.float32) for cam in LABEL_CAMERAS}
+    for arr in labels.values():
+        arr[..., 2] = UNKNOWN
+    for unit_file, fx in zip(unit_files, fixtures):
+        if fx["layout"] is None:
+            continue
+        spec = with_layout(get_scene(fx["scene"]), fx["layout"])
+        with np.load(unit_file, allow_pickle=False) as z:
+            scene_obs, robot_obs = z["scene_obs"], z["robot_obs"]
+        first = fx["frames"][0]
+        for cam, lab in recording_labels(spec, scene_obs, robot_obs, sizes).items():
+            labels[cam][first:first + len(lab)] = lab
+    for cam, arr in labels.items():
+        path = root / LABEL_FILE.format(camera=cam)
+        tmp = path.with_name("tmp-" + path.name)
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+        os.replace(tmp, path)
+    (root / LAYOUT_FILE).write_text(json.dumps({"format": LAYOUT_FORMAT, "version": 1, "objects": list(OBJECTS),
+                                                "cameras": {c: list(s) for c, s in sizes.items()}, "units": fixtures}))
 
 
 def write_statistics(path: Path, unit_files: list[Path]) -> None:
