@@ -247,10 +247,13 @@ def test_video_of_first_chains(tmp_path):
     videos = sorted((tmp_path / "videos").iterdir())
     assert [v.name for v in videos] == ["chain_0000.gif"]
     frames = iio.imread(videos[0], index=None)
-    assert frames.shape[0] == 10  # 5 subtask starts + 15 steps, one frame kept in 2
+    # per subtask: steps 0 and 2 of 0..3 (one step in 2), then its outcome held for 12 frames, which the GIF
+    # stores as one longer frame
+    assert frames.shape[0] == 5 * (2 + 1)
     cfg = _cfg(video=1, video_format="mp4")
     evaluate(cfg, tmp_path / "mp4", counting_env, solver_policy, chains=CHAINS[:1], progress=False)
-    assert (tmp_path / "mp4" / "videos" / "chain_0000.mp4").stat().st_size > 0
+    mp4 = iio.imread(tmp_path / "mp4" / "videos" / "chain_0000.mp4", index=None, plugin="pyav")
+    assert mp4.shape[0] == 5 * (2 + 12) and mp4.shape[1] % 2 == 0 and mp4.shape[2] % 2 == 0
 
 
 def test_config_validation():
@@ -271,3 +274,36 @@ def broken_env(cfg):
 def test_a_failing_worker_is_reported(tmp_path):
     with pytest.raises(RuntimeError, match="simulator failed to start"):
         evaluate(_cfg(workers=2), tmp_path, broken_env, solver_policy, chains=CHAINS[:2], progress=False)
+
+
+def test_per_task_figure_draws_one_bar_per_attempted_task_grouped_by_category(tmp_path):
+    from robobert.evaluate.report import per_task_bars, per_task_figure, plot_per_task
+
+    results = [_result(0, 0), _result(1, 1), _result(2, 5), _result(3, 3)]
+    summary = summarize(results)
+    bars = per_task_bars(summary)
+    # drawing order: categories in the play table's order (drawer, pushing, ..., led), counts from the chains
+    assert [(b.category, b.task, b.successes, b.attempts) for b in bars] == [
+        ("pushing", "push_into_drawer", 2, 3), ("slider", "move_slider_right", 1, 2),
+        ("drawer", "open_drawer", 3, 4), ("lift", "lift_red_block_drawer", 1, 1), ("led", "turn_on_led", 2, 2)]
+    fig, drawn = per_task_figure(summary, "t")
+    try:
+        ax = fig.axes[0]
+        widths = [round(p.get_width(), 6) for p in ax.patches]
+        # per task, bottom to top: the attempts bar (100) then the successes bar (100 * rate)
+        assert widths == [w for b in reversed(bars) for w in (100.0, round(100 * b.successes / b.attempts, 6))]
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        assert labels[::-1] == ["PUSHING", "push_into_drawer", "SLIDER", "move_slider_right", "DRAWER", "open_drawer",
+                                "LIFT", "lift_red_block_drawer", "LED", "turn_on_led"]
+        assert sorted(t.get_text() for t in ax.texts) == sorted(f"{b.successes}/{b.attempts}" for b in bars)
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    assert drawn == bars
+    assert plot_per_task(summary, tmp_path / "f.png") == bars
+    write_report(tmp_path / "r", results)
+    assert (tmp_path / "r" / "success_by_task.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    other = {"num_chains": 1, "per_task": {"fold_towel": {"attempts": 3, "successes": 1, "rate": 1 / 3},
+                                           "turn_on_led": {"attempts": 0, "successes": 0, "rate": 0.0}}}
+    assert [(b.category, b.task) for b in per_task_bars(other)] == [("other", "fold_towel")]

@@ -53,8 +53,9 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert len(summary["success_rates"]) == 5
     assert summary["per_task"], "per-task success counts are reported"
     assert set(PHASES[:-1]) <= set(results["quickstart"]["phase_seconds"])
-    for name in ("results.md", "success_by_length.png", "loss_curve_stage1.png", "loss_curve_stage2.png",
-                 "policy/config.json", "policy/model.safetensors"):
+    for name in ("results.md", "success_by_length.png", "success_by_task.png", "loss_curve_stage1.png",
+                 "loss_curve_stage2.png",
+                 "policy/config.json", "policy/model.safetensors", "policy/demonstrations.json"):
         assert (out / name).is_file(), name
     assert list(out.glob("rollout.*")), "a rollout video of the first chain"
     # cameras rendered at the sizes the tiny preset consumes, in collection and in evaluation alike

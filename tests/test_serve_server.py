@@ -302,3 +302,38 @@ def test_client_waits_for_a_server_that_comes_up_late(policy):
     finally:
         starter.join()
         server.stop()
+
+
+def test_expected_image_sizes_come_from_the_demonstrations_and_other_sizes_warn(policy, caplog):
+    import logging
+
+    from robobert.policy.demonstrations import DemoRecord
+    from robobert.serve.engine import expected_camera_sizes
+    from robobert.serve.session import PolicySpec, RobotSession
+
+    record = DemoRecord(camera_sizes={"rgb_static": (40, 40), "rgb_gripper": (24, 24)})
+    policy.demonstrations = record
+    try:
+        sizes = expected_camera_sizes(policy, {})
+        assert sizes.sizes == {"rgb_static": (40, 40), "rgb_gripper": (24, 24)} and not sizes.warnings
+        assert sizes.notes == ["camera sizes of the policy's demonstrations: rgb_static 40x40, rgb_gripper 24x24"]
+        told = expected_camera_sizes(policy, {"rgb_static": (64, 64)})
+        assert told.sizes["rgb_static"] == (64, 64) and told.sizes["rgb_gripper"] == (24, 24)
+        assert len(told.warnings) == 1 and "trained on 40x40 demonstrations" in told.warnings[0]
+        with pytest.raises(ValueError, match="rgb_wrist"):
+            expected_camera_sizes(policy, {"rgb_wrist": (8, 8)})
+        engine = InferenceEngine(policy, ServeConfig())
+        assert engine.spec.to_dict()["image_sizes"] == {"rgb_static": [40, 40], "rgb_gripper": [24, 24]}
+    finally:
+        policy.demonstrations = None
+    assert expected_camera_sizes(policy, {}).notes[0].startswith("the policy has no record of its demonstrations'")
+    spec = PolicySpec.from_policy_config(policy.config, image_sizes=record.camera_sizes)
+    session = RobotSession(spec, 1 / 30, "open the drawer")
+    rng = np.random.default_rng(0)
+    with caplog.at_level(logging.WARNING, logger="robobert.serve.session"):
+        session.add(P.parse_observation({"images": frame(rng)}, max_frames=2))
+        assert not caplog.records  # the demonstrations' sizes: nothing to say
+        session.reset()
+        for _ in range(3):
+            session.add(P.parse_observation({"images": frame(rng, size=(64, 64))}, max_frames=2))
+    assert len(caplog.records) == 1 and "sends 64x64 images, the policy expects 40x40" in caplog.records[0].message

@@ -94,16 +94,17 @@ def summarize(out: Path, rows: dict[str, list[dict[str, float]]]) -> str:
 def store_camera_sizes(store: Path) -> tuple[int, int]:
     """(static, gripper) image sizes of a store's cameras (square images, as the play table records)."""
     from robobert.data import Store
+    from robobert.policy.demonstrations import record_of_store
 
-    arrays = Store(store).manifest["arrays"]
+    record = record_of_store(Store(store))
     sizes = []
     for cam in ("rgb_static", "rgb_gripper"):
-        if cam not in arrays:
-            raise ConfigError(f"{store}: has no {cam} images (has {sorted(arrays)})")
-        h, w = arrays[cam]["shape"][1:3]
-        if h != w:
-            raise ConfigError(f"{store}: {cam} images are {h}x{w}; the play table renders square images")
-        sizes.append(int(h))
+        size = record.size_of(cam)
+        if size is None:
+            raise ConfigError(f"{store}: has no {cam} images (has {sorted(record.camera_sizes)})")
+        if size[0] != size[1]:
+            raise ConfigError(f"{store}: {cam} images are {size[0]}x{size[1]}; the play table renders square images")
+        sizes.append(size[0])
     return sizes[0], sizes[1]
 
 

@@ -9,7 +9,8 @@ Five phases, each resumable, each recorded in ``OUT/phases.json`` once finished:
                  with the paper's augmentations;
 4. ``evaluate``  CALVIN's long-horizon protocol in the unseen scene D with the held-out evaluation
                  sentences, plus a rollout video of the first chain;
-5. ``report``    the results table in the terminal and ``OUT/results.md``.
+5. ``report``    the results table in the terminal and ``OUT/results.md``, the success charts by chain
+                 length and by task, the loss curves and the first chain's video beside them.
 
 Re-running the same command skips finished phases and resumes an interrupted one (each phase's own
 resume: finished demonstrations, store chunks, training checkpoints and evaluated chains are kept).
@@ -306,7 +307,7 @@ def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Ph
     results["quickstart"] = {"config": cfg.to_dict(),
                              "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()}}
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    for name in ("success_by_length.png",):
+    for name in ("success_by_length.png", "success_by_task.png"):
         if (eval_dir / name).is_file():
             shutil.copy2(eval_dir / name, out / name)
     for stage in ("stage1", "stage2"):
@@ -322,7 +323,8 @@ def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Ph
     text = f"{table}\n\n| phase | wall time |\n|---|---|\n{timing}\n"
     (out / "results.md").write_text(text)
     log("\n" + text)
-    log(f"outputs in {out}: policy/, results.json, results.md, success_by_length.png, loss curves, rollout video")
+    log(f"outputs in {out}: policy/, results.json, results.md, success_by_length.png, success_by_task.png, "
+        f"loss curves, rollout video")
     return {}
 
 

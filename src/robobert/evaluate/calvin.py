@@ -175,6 +175,7 @@ class CalvinEvalEnv:
         return eval_sentence(task)
 
     def render(self) -> np.ndarray:
+        """The static camera's image (calvin_env has no separate view camera); videos scale it up."""
         obs = self._obs if self._obs is not None else self.get_obs()
         return np.asarray(obs["rgb_obs"]["rgb_static"])
 

@@ -38,10 +38,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--calvin-dataset", help="--env calvin: a CALVIN split folder (e.g. task_D_D/validation)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval-ENV-SCENE, or runs/eval-POLICY-ENV-SCENE)")
-    p.add_argument("--static-size", type=parse_image_size, default=(200, 200),
-                   help="play table: static camera HxW, as the training demonstrations (default 200x200)")
-    p.add_argument("--gripper-size", type=parse_image_size, default=(84, 84),
-                   help="play table: gripper camera HxW (default 84x84)")
+    p.add_argument("--static-size", type=parse_image_size, default=None,
+                   help="play table: static camera HxW (default: the size the checkpoint's demonstrations were "
+                        "recorded at, from its demonstrations.json; without that record CALVIN's 200x200)")
+    p.add_argument("--gripper-size", type=parse_image_size, default=None,
+                   help="play table: gripper camera HxW (default: the demonstrations' size, else 84x84)")
+    p.add_argument("--video-size", type=parse_image_size, default=(360, 480),
+                   help="play table: HxW of the render-only view in the videos (default 360x480)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
             torch_threads=args.threads,
             static_size=args.static_size,
             gripper_size=args.gripper_size,
+            video_size=args.video_size,
         )
     except ConfigError as e:
         print(f"robobert eval: {e}", file=sys.stderr)
@@ -101,5 +105,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"robobert eval: {e}", file=sys.stderr)
         return 1
     print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
-    print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
+    print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  charts: {out / 'success_by_length.png'}, "
+          f"{out / 'success_by_task.png'}")
     return 0

@@ -8,7 +8,9 @@ Any benchmark plugs into :func:`robobert.evaluate.rollout.run_chain` by offering
 - ``get_info() -> info``: what the task oracle compares;
 - ``task_success(task, start_info, info) -> bool``: the oracle's verdict for one task;
 - ``eval_sentence(task) -> str``: the instruction given to the policy for that task;
-- ``render() -> (H, W, 3) uint8``: a frame for rollout videos; ``close()``.
+- ``render() -> (H, W, 3) uint8``: the scene as a person would see it, for rollout videos (never given
+  to the policy; the play table renders a separate camera, CALVIN's adapter its static camera);
+  ``close()``.
 
 Observations follow CALVIN: ``{"rgb_obs": {"rgb_static": (200, 200, 3) uint8, "rgb_gripper":
 (84, 84, 3) uint8}, "robot_obs": (15,) float32, "scene_obs": (24,) float32}``; actions are
@@ -64,10 +66,11 @@ class PlayTableEvalEnv:
         scene: scene variant "A".."D" (evaluation conventionally runs on the unseen "D").
         seed: seed of the simulator (rendering noise, physics randomisation if any).
         static_size, gripper_size: camera image sizes (height, width), as the training data's.
+        view_size: (height, width) of :meth:`render`, the render-only camera of the videos.
     """
 
     def __init__(self, scene: str = "D", seed: int = 0, static_size: tuple[int, int] = (200, 200),
-                 gripper_size: tuple[int, int] = (84, 84)) -> None:
+                 gripper_size: tuple[int, int] = (84, 84), view_size: tuple[int, int] = (360, 480)) -> None:
         from robobert.sim import PlayTableEnv
         from robobert.sim.oracle import TaskOracle
         from robobert.sim import tasks as sim_tasks
@@ -76,6 +79,7 @@ class PlayTableEvalEnv:
         self.env = PlayTableEnv(scene=scene, seed=seed, static_size=tuple(static_size),
                                 gripper_size=tuple(gripper_size))
         self.oracle = TaskOracle()
+        self.view_size = tuple(view_size)
         self._tasks = sim_tasks
         self._obs: Obs | None = None
 
@@ -108,7 +112,8 @@ class PlayTableEvalEnv:
         return self._tasks.eval_sentence(task)
 
     def render(self) -> np.ndarray:
-        return np.asarray(self.get_obs()["rgb_obs"]["rgb_static"])
+        """The render-only view of the table (``view_size``); the observations are not touched."""
+        return self.env.render_view(self.view_size)
 
     def close(self) -> None:
         close = getattr(self.env, "close", None)

@@ -1,13 +1,18 @@
-"""Long-horizon metrics and their reports: ``results.json``, a Markdown table, a bar chart.
+"""Long-horizon metrics and their reports: ``results.json``, a Markdown table, two bar charts.
 
 For chains of length 5: success rate at chain length k (k = 1..5) is the fraction of chains with at
 least k consecutive successes; the average length is the mean number of consecutive successes
 (0..5). Per task: how often it was attempted and how often it succeeded.
+
+Both charts are functions of the summary alone (``plot_success``: by chain length,
+``plot_per_task``: by task, grouped by category), so results merged from several runs are drawn the
+same way.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -86,10 +91,113 @@ def plot_success(summary: Mapping[str, Any], path: str | Path, title: str = "") 
     return path
 
 
+@dataclass(frozen=True)
+class TaskBar:
+    """One bar of the per-task chart: a task, its category, and its counts (``rate`` = successes / attempts)."""
+
+    category: str
+    task: str
+    successes: int
+    attempts: int
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else 0.0
+
+
+OTHER_CATEGORY = "other"
+
+
+def task_group(task: str) -> str:
+    """The category a task's bar is grouped under: the play table's names (rotation, pushing, slider,
+    drawer, lift, place, stack, led, lightbulb) for CALVIN's tasks, "other" for any other benchmark's."""
+    from robobert.sim.tasks import UnknownTaskError, task_category
+
+    try:
+        return task_category(task)
+    except UnknownTaskError:
+        return OTHER_CATEGORY
+
+
+def per_task_bars(summary: Mapping[str, Any]) -> list[TaskBar]:
+    """The bars of :func:`plot_per_task`, in drawing order: categories in the play table's order (then
+    "other"), tasks within a category in CALVIN's task order (then by name). Only attempted tasks."""
+    from robobert.evaluate.symbolic import CALVIN_TASK_ORDER
+    from robobert.sim.tasks import CATEGORIES
+
+    groups = {c: i for i, c in enumerate((*CATEGORIES, OTHER_CATEGORY))}
+    order = {t: i for i, t in enumerate(CALVIN_TASK_ORDER)}
+    bars = [TaskBar(task_group(task), task, int(e["successes"]), int(e["attempts"]))
+            for task, e in summary["per_task"].items() if int(e["attempts"]) > 0]
+    return sorted(bars, key=lambda b: (groups[b.category], order.get(b.task, len(order)), b.task))
+
+
+def per_task_figure(summary: Mapping[str, Any], title: str = ""):
+    """The per-task chart as a matplotlib figure, and its bars (:func:`per_task_bars`).
+
+    One row per attempted task, under a heading row per category: a grey bar (its attempts, 100%), the
+    coloured part its successes, labelled ``successes/attempts``. The caller closes the figure.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    bars = per_task_bars(summary)
+    rows: list[TaskBar | str] = []  # category headings and bars, top to bottom
+    for bar in bars:
+        last = rows[-1] if rows else None
+        if not isinstance(last, TaskBar) or last.category != bar.category:
+            rows.append(bar.category)
+        rows.append(bar)
+    fig, ax = plt.subplots(figsize=(6.4, 0.9 + 0.2 * max(1, len(rows))), dpi=110)
+    palette = plt.get_cmap("tab10")
+    cats = list(dict.fromkeys(b.category for b in bars))
+    labels = []
+    for y, row in enumerate(reversed(rows)):
+        if isinstance(row, str):
+            labels.append(row.upper())
+            continue
+        labels.append(row.task)
+        ax.barh(y, 100, color="#e4e4e4", height=0.72)
+        ax.barh(y, 100 * row.rate, color=palette(cats.index(row.category) % 10), height=0.72)
+        ax.text(101.5, y, f"{row.successes}/{row.attempts}", va="center", fontsize=7)
+    ax.set_yticks(range(len(labels)), labels, fontsize=7)
+    for tick, row in zip(ax.get_yticklabels(), reversed(rows)):
+        if isinstance(row, str):
+            tick.set_fontweight("bold")
+    ax.set_xlim(0, 112)
+    ax.set_ylim(-0.6, len(labels) - 0.4)
+    ax.set_xticks([0, 25, 50, 75, 100])
+    ax.set_xlabel("successes / attempts (%)", fontsize=8)
+    ax.tick_params(axis="x", labelsize=7)
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
+    head = f"{title}: " if title else ""
+    attempts = sum(b.attempts for b in bars)
+    ax.set_title(f"{head}success by task ({attempts} subtasks attempted in {summary['num_chains']} chains)",
+                 fontsize=8)
+    fig.tight_layout()
+    return fig, bars
+
+
+def plot_per_task(summary: Mapping[str, Any], path: str | Path, title: str = "") -> list[TaskBar]:
+    """Write :func:`per_task_figure` to ``path`` (PNG); returns the bars drawn."""
+    import matplotlib.pyplot as plt
+
+    fig, bars = per_task_figure(summary, title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return bars
+
+
 def write_report(
     folder: str | Path, results: Iterable[ChainResult], meta: Mapping[str, Any] | None = None, title: str = ""
 ) -> dict[str, Any]:
-    """Write ``results.json`` (summary, meta, every chain), ``results.md`` and ``success_by_length.png``."""
+    """Write ``results.json`` (summary, meta, every chain), ``results.md``, ``success_by_length.png`` and
+    ``success_by_task.png``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     results = sorted(results, key=lambda r: r.index)
@@ -100,4 +208,5 @@ def write_report(
     tmp.replace(folder / "results.json")
     (folder / "results.md").write_text(markdown_table(summary, title))
     plot_success(summary, folder / "success_by_length.png", title)
+    plot_per_task(summary, folder / "success_by_task.png", title)
     return summary

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -27,7 +27,23 @@ from robobert.evaluate.sequences import EvalChain
 
 EP_LEN = 360
 
-FrameSink = Callable[[np.ndarray, str], None]
+
+
+@runtime_checkable
+class FrameSink(Protocol):
+    """What a rollout video hears from :func:`run_chain` (e.g. :class:`robobert.evaluate.video.VideoRecorder`):
+    ``begin_chain`` once, then per subtask ``begin_subtask``, ``frame`` at step 0 (before the first action)
+    and after every step, and ``end_subtask`` with the outcome. ``view`` is ``env.render()``, the scene
+    as a person would see it ``(H, W, 3) uint8``; ``obs`` is what the policy got (its cameras are in
+    ``obs["rgb_obs"]``)."""
+
+    def begin_chain(self, index: int, tasks: Sequence[str], sentences: Sequence[str]) -> None: ...
+
+    def begin_subtask(self, index: int, task: str, sentence: str) -> None: ...
+
+    def frame(self, view: np.ndarray, obs: Mapping[str, Any], step: int) -> None: ...
+
+    def end_subtask(self, success: bool, steps: int) -> None: ...
 
 
 @dataclass
@@ -95,18 +111,21 @@ def check_action(action: np.ndarray, task: str) -> np.ndarray:
 def run_subtask(
     env: EvalEnv, policy: EvalPolicy, task: str, max_steps: int = EP_LEN, frame_sink: FrameSink | None = None
 ) -> SubtaskResult:
-    """Roll out one subtask from the environment's current state (the protocol's steps 1-4)."""
+    """Roll out one subtask from the environment's current state (the protocol's steps 1-4).
+
+    ``frame_sink`` gets ``frame(env.render(), obs, step)`` before the first action and after every step
+    (the render is an extra picture: it never changes the observations)."""
     sentence = env.eval_sentence(task)
     obs = env.get_obs()
     policy.reset()
     start_info = env.get_info()
     if frame_sink is not None:
-        frame_sink(env.render(), sentence)
+        frame_sink.frame(env.render(), obs, 0)
     for step in range(1, max_steps + 1):
         action = check_action(policy.act(obs, sentence), task)
         obs, _, _, info = env.step(action)
         if frame_sink is not None:
-            frame_sink(env.render(), sentence)
+            frame_sink.frame(env.render(), obs, step)
         if env.task_success(task, start_info, info):
             return SubtaskResult(task, sentence, True, step)
     return SubtaskResult(task, sentence, False, max_steps)
@@ -124,16 +143,22 @@ def run_chain(
 
     Args:
         scene_seed: seed of the scene construction (block shuffle); defaults to the chain's index.
-        frame_sink: called with ``(frame (H, W, 3) uint8, sentence)`` after every step (videos).
+        frame_sink: told of the chain, its subtasks and every step (videos; see :class:`FrameSink`).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be positive, got {max_steps}")
     t0 = time.perf_counter()
     env.reset_to(chain.initial_state, chain.index if scene_seed is None else scene_seed)
     result = ChainResult(chain.index, dict(chain.initial_state), tuple(chain.tasks))
-    for task in chain.tasks:
+    if frame_sink is not None:
+        frame_sink.begin_chain(chain.index, tuple(chain.tasks), [env.eval_sentence(t) for t in chain.tasks])
+    for i, task in enumerate(chain.tasks):
+        if frame_sink is not None:
+            frame_sink.begin_subtask(i, task, env.eval_sentence(task))
         sub = run_subtask(env, policy, task, max_steps, frame_sink)
         result.subtasks.append(sub)
+        if frame_sink is not None:
+            frame_sink.end_subtask(sub.success, sub.steps)
         if not sub.success:
             break
     result.seconds = time.perf_counter() - t0

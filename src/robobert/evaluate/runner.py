@@ -18,6 +18,7 @@ import multiprocessing as mp
 import os
 import platform
 import queue
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -49,12 +50,16 @@ class EvalConfig(Config):
     total_chains: size of the fixed list (CALVIN: 1000, split evenly over the 192 initial states).
     workers: parallel worker processes (each builds its own environment and policy).
     max_steps: step limit per subtask (CALVIN's EP_LEN, 360).
-    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4".
+    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4";
+    video_size: (height, width) of the play table's render-only view in the videos (the policy's
+    cameras are shown beside it at their native sizes, scaled up).
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
     static_size, gripper_size: play-table camera sizes (height, width); render at the sizes the
-    training demonstrations were recorded at (CALVIN's are 200x200 and 84x84).
+    training demonstrations were recorded at. None: the checkpoint's record of them
+    (``demonstrations.json``), else CALVIN's 200x200 and 84x84 (``robobert.evaluate.defaults``);
+    :func:`evaluate` fills them in before anything runs.
     """
 
     env: Literal["playtable", "calvin"] = "playtable"
@@ -65,14 +70,15 @@ class EvalConfig(Config):
     max_steps: int = EP_LEN
     video: int = 0
     video_format: Literal["gif", "mp4"] = "gif"
+    video_size: tuple[int, int] = (360, 480)
     policy: Literal["checkpoint", "expert", "noop"] = "checkpoint"
     checkpoint: str | None = None
     calvin_dataset: str | None = None
     seed: int = 0
     device: str = "cpu"
     torch_threads: int = 1
-    static_size: tuple[int, int] = (200, 200)
-    gripper_size: tuple[int, int] = (84, 84)
+    static_size: tuple[int, int] | None = None
+    gripper_size: tuple[int, int] | None = None
 
     def validate(self) -> None:
         require(self.total_chains >= 1, f"total_chains must be positive, got {self.total_chains}")
@@ -80,9 +86,11 @@ class EvalConfig(Config):
         require(self.workers >= 1, f"workers must be at least 1, got {self.workers}")
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
         require(self.video >= 0, f"video must be >= 0, got {self.video}")
+        require_image_size("video_size", self.video_size)
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
-        require_image_size("static_size", self.static_size)
-        require_image_size("gripper_size", self.gripper_size)
+        for name in ("static_size", "gripper_size"):
+            if getattr(self, name) is not None:
+                require_image_size(name, getattr(self, name))
         if self.env == "playtable":
             require(self.scene in ("A", "B", "C", "D"), f"play-table scene must be one of A, B, C, D; got {self.scene!r}")
         if self.policy == "checkpoint":
@@ -100,10 +108,13 @@ PolicyFactory = Callable[[EvalConfig, EvalEnv], EvalPolicy]
 def build_env(cfg: EvalConfig) -> EvalEnv:
     """The environment ``cfg.env`` names."""
     if cfg.env == "playtable":
+        from robobert.evaluate.defaults import FALLBACK_SIZES
         from robobert.evaluate.envs import PlayTableEvalEnv
 
-        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
-                                gripper_size=tuple(cfg.gripper_size))
+        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed,
+                                static_size=tuple(cfg.static_size or FALLBACK_SIZES["static_size"]),
+                                gripper_size=tuple(cfg.gripper_size or FALLBACK_SIZES["gripper_size"]),
+                                view_size=tuple(cfg.video_size))
     from robobert.evaluate.calvin import CalvinEvalEnv
 
     return CalvinEvalEnv(cfg.calvin_dataset or "")
@@ -168,6 +179,27 @@ def _check_resume(out: Path, cfg: EvalConfig) -> None:
     cfg.save(path)
 
 
+def with_camera_sizes(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> EvalConfig:
+    """``cfg`` with its play-table camera sizes filled in from the checkpoint's demonstrations (see
+    :mod:`robobert.evaluate.defaults`); notes and mismatch warnings go to ``log`` (default: stderr)."""
+    if cfg.env != "playtable":
+        return cfg
+    from robobert.evaluate.defaults import checkpoint_camera_sizes
+
+    log = log or _stderr
+    given = {"static_size": cfg.static_size, "gripper_size": cfg.gripper_size}
+    resolved = checkpoint_camera_sizes(cfg.checkpoint if cfg.policy == "checkpoint" else None, given)
+    for note in resolved.notes:
+        log(f"note: {note}")
+    for warning in resolved.warnings:
+        log(f"warning: {warning}")
+    return cfg.replace(**resolved.sizes)
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
 def _seed_everything(seed: int) -> None:
     np.random.seed(seed % (2**32))
     try:
@@ -185,7 +217,8 @@ def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalCo
     if chain.index < cfg.video:
         from robobert.evaluate.video import VideoRecorder
 
-        recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}")
+        recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}",
+                                 max_steps=cfg.max_steps)
     try:
         result = run_chain(env, policy, chain, cfg.max_steps, frame_sink=recorder)
     finally:
@@ -241,6 +274,7 @@ def evaluate(
     policy_factory: PolicyFactory = build_policy,
     chains: list[EvalChain] | None = None,
     progress: bool = True,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) an evaluation and write its report; returns the summary.
 
@@ -250,6 +284,8 @@ def evaluate(
         env_factory, policy_factory: build an environment / policy inside each worker; with
             ``cfg.workers > 1`` they must be picklable (module-level functions).
         chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
+        log: where the notes on the camera sizes picked and the warnings on a mismatch with the
+            checkpoint's demonstrations go (default: stderr).
     """
     if cfg.env == "calvin" and env_factory is build_env:
         from robobert.evaluate.calvin import require_calvin_env
@@ -259,6 +295,9 @@ def evaluate(
         ckpt = Path(cfg.checkpoint or "")
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
+    cfg = with_camera_sizes(cfg, log)
+    if cfg.video and cfg.env == "calvin":
+        (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, cfg)

@@ -67,6 +67,9 @@ class RoboBERTPolicy(nn.Module):
         self._vision_bf16: Bfloat16Shadow | None = None
         self._head_bf16: Bfloat16Shadow | None = None
         self.stage = "direct"
+        # what the training demonstrations were (camera sizes, source); set by training, saved beside the
+        # weights as demonstrations.json (robobert.policy.demonstrations); None: not known
+        self.demonstrations = None
         self.apply_freezing("direct")
 
     # ------------------------------------------------------------------ basics

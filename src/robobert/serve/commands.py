@@ -29,6 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-message-mb", type=float, default=16.0, help="largest accepted request (MiB)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler's noise")
     p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
+    p.add_argument("--image-size", action="append", default=[], type=_camera_size, metavar="CAM=HxW",
+                   help="image size a camera's frames come at, where it differs from the policy's demonstrations "
+                        "(default: their sizes, from CHECKPOINT/demonstrations.json; a differing size is served "
+                        "with a warning); repeatable")
     p.set_defaults(func=_serve)
 
     # the robot-dataset options of the data area's `convert` verb live with the robot sources
@@ -37,6 +41,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     except ImportError:
         return
     extend_convert_verb(subparsers)
+
+
+def _camera_size(text: str) -> tuple[str, tuple[int, int]]:
+    """"CAM=HxW" (or "CAM=N") -> (camera, (height, width))."""
+    from robobert.sim.commands import parse_image_size
+
+    cam, sep, size = text.partition("=")
+    if not sep or not cam:
+        raise argparse.ArgumentTypeError(f"expected CAM=HxW, got {text!r}")
+    return cam, parse_image_size(size)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -54,7 +68,7 @@ def _serve(args: argparse.Namespace) -> int:
                           tls_cert=args.tls_cert, tls_key=args.tls_key,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
                           max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
-                          seed=args.seed, binarize_gripper=not args.raw_gripper)
+                          seed=args.seed, binarize_gripper=not args.raw_gripper, image_sizes=dict(args.image_size))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -65,9 +79,20 @@ def _serve(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
         return 1
+    from robobert.serve.engine import expected_camera_sizes
+
+    try:
+        expected_camera_sizes(policy, cfg.image_sizes)
+    except ValueError as e:
+        print(f"error: --image-size: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     def ready(server) -> None:
+        for note in server.engine.camera_sizes.notes:
+            print(f"note: {note}", flush=True)
+        for warning in server.engine.camera_sizes.warnings:
+            print(f"warning: {warning}", file=sys.stderr, flush=True)
         print(f"serving {args.checkpoint} on {server.url} "
               f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'})", flush=True)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from robobert.config import Config, require
+from robobert.config import Config, require, require_image_size
 
 
 @dataclasses.dataclass
@@ -28,6 +28,9 @@ class ServeConfig(Config):
         1 gives steadier latency: oversubscribed thread pools turned 45 ms chunks into seconds here.
     seed: seed of the diffusion sampler's noise (None: not seeded).
     tls_cert / tls_key: PEM certificate chain and private key: serve ``wss://`` (TLS) instead of ``ws://``.
+    image_sizes: camera -> (H, W) the robots send, where it differs from the sizes of the policy's
+        demonstrations (``demonstrations.json``); the other cameras are expected at those. A size that
+        differs from the demonstrations' is served with a warning.
     """
 
     host: str = "127.0.0.1"
@@ -46,6 +49,7 @@ class ServeConfig(Config):
     seed: int | None = 0
     tls_cert: str | None = None
     tls_key: str | None = None
+    image_sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)
 
     @property
     def scheme(self) -> str:
@@ -69,3 +73,5 @@ class ServeConfig(Config):
         require(0 <= self.batch_wait_s <= 1, "ServeConfig.batch_wait_s must be in [0, 1] s")
         require(self.threads is None or self.threads >= 1, "ServeConfig.threads must be >= 1 or None")
         require((self.tls_cert is None) == (self.tls_key is None), "ServeConfig: give both tls_cert and tls_key, or neither")
+        for cam, size in self.image_sizes.items():
+            require_image_size(f"ServeConfig.image_sizes[{cam!r}]", size)

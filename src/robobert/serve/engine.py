@@ -16,7 +16,7 @@ import logging
 import queue
 import threading
 import time
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -36,6 +36,20 @@ class _Job:
     def signature(self) -> tuple:
         shapes = tuple(sorted((cam, img.shape) for cam, img in self.images.items()))
         return shapes, self.proprio is None
+
+
+def expected_camera_sizes(policy: Any, given: Mapping[str, tuple[int, int]]) -> Any:
+    """The image sizes robots are expected to send (:class:`robobert.policy.demonstrations.CameraSizes`): the
+    policy's demonstrations' (``policy.demonstrations``) unless ``given`` says otherwise, with notes and
+    mismatch warnings for the server to print."""
+    from robobert.policy.demonstrations import resolve_camera_sizes
+
+    unknown = sorted(set(given) - set(policy.config.cameras))
+    if unknown:
+        raise ValueError(f"image sizes given for camera(s) {unknown} the policy does not have "
+                         f"(it has {list(policy.config.cameras)})")
+    return resolve_camera_sizes(getattr(policy, "demonstrations", None), tuple(policy.config.cameras), given,
+                                where="the policy", options={c: f"--image-size {c}=HxW" for c in given})
 
 
 def chunk_slice(spec: PolicySpec, chunk_actions: str) -> slice:
@@ -65,7 +79,8 @@ class InferenceEngine:
         self.cfg = cfg or ServeConfig()
         if self.cfg.threads is not None:
             torch.set_num_threads(self.cfg.threads)
-        self.spec = PolicySpec.from_policy_config(policy.config)
+        self.camera_sizes = expected_camera_sizes(policy, self.cfg.image_sizes)
+        self.spec = PolicySpec.from_policy_config(policy.config, image_sizes=self.camera_sizes.sizes)
         self.device = torch.device(self.cfg.device)
         self.policy.to(self.device)
         self.policy.eval()

@@ -9,14 +9,16 @@ from __future__ import annotations
 import collections
 import dataclasses
 import itertools
+import logging
 import time
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
 from robobert.serve.protocol import BAD_REQUEST, Observation, ProtocolError
 
 _session_ids = itertools.count(1)
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +29,9 @@ class PolicySpec:
     action_dim: A; n_obs_steps: To; horizon: T; n_action_steps: Ta.
     proprio_dim: P (0 when the policy takes no proprioception).
     gripper_index: action dimension binarised to +-1 (None: none).
+    image_sizes: camera -> (H, W) the policy expects, the sizes of its demonstrations unless the server
+        was told otherwise; other sizes are served (the policy resizes) with a warning in the log, once
+        per session and camera. Empty: not known, not checked.
     """
 
     cameras: tuple[str, ...]
@@ -36,10 +41,12 @@ class PolicySpec:
     n_action_steps: int
     proprio_dim: int = 0
     gripper_index: int | None = -1
+    image_sizes: Mapping[str, tuple[int, int]] = dataclasses.field(default_factory=dict)
 
     @classmethod
-    def from_policy_config(cls, cfg: Any) -> "PolicySpec":
-        """Read the fields from a ``PolicyConfig`` (``robobert.policy``)."""
+    def from_policy_config(cls, cfg: Any, image_sizes: Mapping[str, tuple[int, int]] | None = None) -> "PolicySpec":
+        """Read the fields from a ``PolicyConfig`` (``robobert.policy``); ``image_sizes`` as resolved by
+        :func:`robobert.policy.demonstrations.resolve_camera_sizes`."""
         return cls(
             cameras=tuple(cfg.cameras),
             action_dim=int(cfg.action_dim),
@@ -48,10 +55,12 @@ class PolicySpec:
             n_action_steps=int(cfg.n_action_steps),
             proprio_dim=int(getattr(cfg, "proprio_dim", 0) or 0),
             gripper_index=getattr(cfg, "gripper_index", -1),
+            image_sizes={k: (int(v[0]), int(v[1])) for k, v in (image_sizes or {}).items()},
         )
 
     def to_dict(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "cameras": list(self.cameras)}
+        return {**dataclasses.asdict(self), "cameras": list(self.cameras),
+                "image_sizes": {k: list(v) for k, v in self.image_sizes.items()}}
 
 
 def _bad(message: str) -> ProtocolError:
@@ -81,6 +90,7 @@ class RobotSession:
         self.history: collections.deque[_Frame] = collections.deque(maxlen=spec.n_obs_steps)
         self.queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self.image_shapes: dict[str, tuple[int, int]] = {}
+        self.size_warnings: dict[str, tuple[int, int]] = {}  # camera -> the other size it was warned about
         self.chunks_served = 0
         self.requests = 0
 
@@ -121,6 +131,12 @@ class RobotSession:
             if known is not None and known != hw:
                 raise _bad(f"camera {cam!r} sends {hw[0]}x{hw[1]} images but this session started with "
                            f"{known[0]}x{known[1]}; send 'reset' to change resolution")
+            expected = self.spec.image_sizes.get(cam)
+            if expected is not None and hw != tuple(expected) and cam not in self.size_warnings:
+                self.size_warnings[cam] = hw
+                log.warning("session %d: camera %r sends %dx%d images, the policy expects %dx%d (its "
+                            "demonstrations'): it resizes them, but they are not the pictures it learned from",
+                            self.id, cam, hw[0], hw[1], expected[0], expected[1])
         if self.spec.proprio_dim:
             if obs.proprio is None:
                 raise _bad(f"the policy needs 'observation.proprio' with {self.spec.proprio_dim} values per frame")

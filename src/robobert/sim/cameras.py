@@ -3,6 +3,10 @@
 ``rgb_static``: fixed, in front of the table looking back at the robot (default 200x200).
 ``rgb_gripper``: rides on the hand, looking along the fingers (default 84x84, fov 75 deg).
 Images are ``(H, W, 3) uint8``; depth maps ``(H, W) float32`` in metres.
+
+A third, render-only camera (:meth:`Cameras.view`) shows the table as a person standing across from
+the robot, a little to its right, would see it (for rollout videos, default 480x360). It is never part
+of an observation, so rendering it changes neither what a policy sees nor what demonstrations record.
 """
 
 from __future__ import annotations
@@ -14,6 +18,10 @@ STATIC_TARGET = (0.0, 0.38, 0.0)
 STATIC_FOV = 58.0
 GRIPPER_FOV = 75.0
 NEAR, FAR = 0.02, 3.0
+VIEW_EYE = (0.70, 1.50, 1.22)
+VIEW_TARGET = (0.0, 0.36, 0.12)
+VIEW_FOV = 46.0
+VIEW_SIZE = (360, 480)  # (height, width) of the render-only view
 
 
 def _render(p, client: int, width: int, height: int, view, proj, depth: bool):
@@ -37,6 +45,17 @@ class Cameras:
         self._static_proj = p.computeProjectionMatrixFOV(STATIC_FOV, w / h, NEAR, FAR)
         gh, gw = gripper_size
         self._gripper_proj = p.computeProjectionMatrixFOV(GRIPPER_FOV, gw / gh, 0.01, 2.0)
+
+    def view(self, size: tuple[int, int] = VIEW_SIZE) -> np.ndarray:
+        """The render-only view ``(H, W, 3) uint8`` of the whole table (``size`` = (H, W)); see the module
+        docstring."""
+        h, w = size
+        key = (h, w)
+        if getattr(self, "_view_key", None) != key:
+            self._view_matrices = (self.p.computeViewMatrix(VIEW_EYE, VIEW_TARGET, (0, 0, 1)),
+                                   self.p.computeProjectionMatrixFOV(VIEW_FOV, w / h, NEAR, FAR + 1.0))
+            self._view_key = key
+        return _render(self.p, self.client, w, h, *self._view_matrices, False)[0]
 
     def static(self, depth: bool = False):
         h, w = self.static_size

@@ -23,7 +23,7 @@ import numpy as np
 from robobert.config import Config, require, require_image_size
 from robobert.sim import symbolic
 from robobert.sim.assets import (BULB_OFF, BULB_ON, LED_OFF, LED_ON, SceneHandles, build_scene)
-from robobert.sim.cameras import Cameras
+from robobert.sim.cameras import VIEW_SIZE, Cameras
 from robobert.sim.robot import DOWN_EULER, FINGER_OPEN, PandaArm
 from robobert.sim.scenes import BLOCKS, BUTTON_TRAVEL, SWITCH_RANGE, SceneSpec, get_scene, same_look
 
@@ -225,6 +225,13 @@ class PlayTableEnv:
         static, _ = self.cameras.static()
         gripper, _ = self.cameras.gripper(*self.arm.hand_pose())
         return {"rgb_static": static, "rgb_gripper": gripper}
+
+    def render_view(self, size: tuple[int, int] = VIEW_SIZE) -> np.ndarray:
+        """The table as a person would see it, ``(H, W, 3) uint8`` for ``size`` = (H, W): a render-only
+        camera (:meth:`robobert.sim.cameras.Cameras.view`) that no observation contains."""
+        self._check_open()
+        require_image_size("size", size)
+        return self.cameras.view(tuple(size))
 
     def get_info(self) -> dict:
         """What the task oracle needs (plain Python values):

@@ -22,16 +22,19 @@ class MicroSetup:
     clip: Path
 
 
-def micro_setup(folder: str | Path, n_episodes: int = 4, frames_per_episode: int = 40) -> MicroSetup:
-    """Write a small synthetic CALVIN-format dataset, convert it to a store, save a tiny random BERT
-    and a tiny random CLIP ViT (for ``micro_run_config(..., vision="clip")``)."""
+def micro_setup(folder: str | Path, n_episodes: int = 4, frames_per_episode: int = 40, static_size: int = 32,
+                gripper_size: int = 24) -> MicroSetup:
+    """Write a small synthetic CALVIN-format dataset (square cameras of ``static_size`` / ``gripper_size``
+    pixels), convert it to a store, save a tiny random BERT and a tiny random CLIP ViT (for
+    ``micro_run_config(..., vision="clip")``)."""
     from robobert.data import SyntheticSpec, convert, make_calvin_dataset
     from robobert.policy.testing import make_tiny_bert, make_tiny_clip
 
     folder = Path(folder)
     src = make_calvin_dataset(folder / "calvin", SyntheticSpec(n_episodes=n_episodes,
                                                                frames_per_episode=frames_per_episode,
-                                                               static_size=32, gripper_size=24, full_keys=False))
+                                                               static_size=static_size, gripper_size=gripper_size,
+                                                               full_keys=False))
     convert(src, folder / "store", progress=False, workers=1)
     return MicroSetup(store=folder / "store", bert=make_tiny_bert(folder / "bert"),
                       clip=make_tiny_clip(folder / "clip"))

@@ -158,6 +158,9 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         p = policy.config.proprio_dim
         stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
     policy.set_action_stats(stats)
+    from robobert.policy.demonstrations import record_of_store
+
+    policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
     policy.apply_freezing(stage.freeze)
     groups = policy.parameter_groups(tc)
     policy.to(device)
