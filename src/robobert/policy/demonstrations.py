@@ -78,16 +78,14 @@ def save_record(record: DemoRecord, folder: str | Path) -> Path:
 
 def load_record(folder: str | Path) -> DemoRecord | None:
     """The record in a policy folder; None for a folder written without one. A damaged record is an error
-    (``CheckpointError`` naming the file) rather than silently ignored."""
-    from robobert.policy.checkpoint import CheckpointError
-
+    (:class:`~robobert.config.ConfigError` naming the file) rather than silently ignored."""
     path = Path(folder) / RECORD_NAME
     if not path.is_file():
         return None
     try:
         return DemoRecord.load(path)
     except (ConfigError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path} is not a valid record of the demonstrations: {e}") from e
+        raise ConfigError(f"{path} is not a valid record of the demonstrations: {e}") from e
 
 
 @dataclasses.dataclass
