@@ -19,7 +19,7 @@ from robobert.evaluate.report import markdown_table, summarize, write_report
 from robobert.evaluate.rollout import ChainResult, SubtaskResult, run_chain
 from robobert.evaluate.runner import RESULTS_FILE, EvalConfig, evaluate, load_finished
 from robobert.evaluate.sequences import EvalChain
-from robobert.evaluate.symbolic import CALVIN_TASK_ORDER
+from robobert.task_model import CALVIN_TASK_ORDER
 
 CODES = {t: i + 1 for i, t in enumerate(CALVIN_TASK_ORDER)}
 
@@ -89,8 +89,20 @@ TASKS = ("open_drawer", "push_into_drawer", "turn_on_led", "move_slider_right", 
 
 
 def test_protocol_types():
-    assert isinstance(CountingEnv(), EvalEnv)
-    assert isinstance(SolverPolicy(), EvalPolicy) and isinstance(NoopPolicy(), EvalPolicy)
+    """The real environments and policies satisfy the protocols the loop is written against."""
+    from robobert.evaluate.calvin import CalvinEvalEnv
+    from robobert.evaluate.envs import PlayTableEvalEnv
+    from robobert.evaluate.policies import CheckpointPolicy, ExpertPolicy
+
+    for env in (PlayTableEvalEnv, CalvinEvalEnv):
+        assert issubclass(env, EvalEnv), env
+    for policy in (CheckpointPolicy, ExpertPolicy, NoopPolicy):
+        assert issubclass(policy, EvalPolicy), policy
+
+    class Incomplete:  # a policy without reset/act is refused
+        def step(self, obs, instruction): ...
+
+    assert not issubclass(Incomplete, EvalPolicy)
 
 
 def test_full_chain_resets_policy_before_every_subtask():
@@ -282,10 +294,11 @@ def test_per_task_figure_draws_one_bar_per_attempted_task_grouped_by_category(tm
     results = [_result(0, 0), _result(1, 1), _result(2, 5), _result(3, 3)]
     summary = summarize(results)
     bars = per_task_bars(summary)
-    # drawing order: categories in the play table's order (drawer, pushing, ..., led), counts from the chains
+    # drawing order: CALVIN's categories in their order, counts from the chains
     assert [(b.category, b.task, b.successes, b.attempts) for b in bars] == [
-        ("pushing", "push_into_drawer", 2, 3), ("slider", "move_slider_right", 1, 2),
-        ("drawer", "open_drawer", 3, 4), ("lift", "lift_red_block_drawer", 1, 1), ("led", "turn_on_led", 2, 2)]
+        ("slider", "move_slider_right", 1, 2), ("drawer", "open_drawer", 3, 4),
+        ("lift from drawer", "lift_red_block_drawer", 1, 1), ("lights", "turn_on_led", 2, 2),
+        ("push into drawer", "push_into_drawer", 2, 3)]
     fig, drawn = per_task_figure(summary, "t")
     try:
         ax = fig.axes[0]
@@ -293,8 +306,8 @@ def test_per_task_figure_draws_one_bar_per_attempted_task_grouped_by_category(tm
         # per task, bottom to top: the attempts bar (100) then the successes bar (100 * rate)
         assert widths == [w for b in reversed(bars) for w in (100.0, round(100 * b.successes / b.attempts, 6))]
         labels = [t.get_text() for t in ax.get_yticklabels()]
-        assert labels[::-1] == ["PUSHING", "push_into_drawer", "SLIDER", "move_slider_right", "DRAWER", "open_drawer",
-                                "LIFT", "lift_red_block_drawer", "LED", "turn_on_led"]
+        assert labels[::-1] == ["SLIDER", "move_slider_right", "DRAWER", "open_drawer", "LIFT FROM DRAWER",
+                                "lift_red_block_drawer", "LIGHTS", "turn_on_led", "PUSH INTO DRAWER", "push_into_drawer"]
         assert sorted(t.get_text() for t in ax.texts) == sorted(f"{b.successes}/{b.attempts}" for b in bars)
     finally:
         import matplotlib.pyplot as plt

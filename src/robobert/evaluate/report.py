@@ -106,26 +106,25 @@ class TaskBar:
 
 
 OTHER_CATEGORY = "other"
+# CALVIN's 11 task categories (robobert.task_model.calvin_task_category), as the chart names them
+CATEGORY_NAMES = {1: "rotate / push", 2: "slider", 3: "drawer", 4: "lift from table", 5: "lift from slider",
+                  6: "lift from drawer", 7: "place", 8: "lights", 9: "push into drawer", 10: "stack", 11: "unstack"}
 
 
 def task_group(task: str) -> str:
-    """The category a task's bar is grouped under: the play table's names (rotation, pushing, slider,
-    drawer, lift, place, stack, led, lightbulb) for CALVIN's tasks, "other" for any other benchmark's."""
-    from robobert.sim.tasks import UnknownTaskError, task_category
+    """The category a task's bar is grouped under: CALVIN's (:data:`CATEGORY_NAMES`) for CALVIN's tasks,
+    "other" for any other benchmark's."""
+    from robobert.task_model import CALVIN_TASK_ORDER, calvin_task_category
 
-    try:
-        return task_category(task)
-    except UnknownTaskError:
-        return OTHER_CATEGORY
+    return CATEGORY_NAMES[calvin_task_category(task)] if task in CALVIN_TASK_ORDER else OTHER_CATEGORY
 
 
 def per_task_bars(summary: Mapping[str, Any]) -> list[TaskBar]:
-    """The bars of :func:`plot_per_task`, in drawing order: categories in the play table's order (then
+    """The bars of :func:`plot_per_task`, in drawing order: CALVIN's categories in their order (then
     "other"), tasks within a category in CALVIN's task order (then by name). Only attempted tasks."""
-    from robobert.evaluate.symbolic import CALVIN_TASK_ORDER
-    from robobert.sim.tasks import CATEGORIES
+    from robobert.task_model import CALVIN_TASK_ORDER
 
-    groups = {c: i for i, c in enumerate((*CATEGORIES, OTHER_CATEGORY))}
+    groups = {c: i for i, c in enumerate((*CATEGORY_NAMES.values(), OTHER_CATEGORY))}
     order = {t: i for i, t in enumerate(CALVIN_TASK_ORDER)}
     bars = [TaskBar(task_group(task), task, int(e["successes"]), int(e["attempts"]))
             for task, e in summary["per_task"].items() if int(e["attempts"]) > 0]
