@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-message-mb", type=float, default=16.0, help="largest accepted request (MiB)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler's noise")
     p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
-    p.add_argument("--image-size", action="append", default=[], type=_camera_size, metavar="CAM=HxW",
+    p.add_argument("--image-size", action="append", default=[], metavar="CAM=HxW",
                    help="image size a camera's frames come at, where it differs from the policy's demonstrations "
                         "(default: their sizes, from CHECKPOINT/demonstrations.json; a differing size is served "
                         "with a warning); repeatable")
@@ -43,16 +43,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     extend_convert_verb(subparsers)
 
 
-def _camera_size(text: str) -> tuple[str, tuple[int, int]]:
-    """"CAM=HxW" (or "CAM=N") -> (camera, (height, width))."""
-    from robobert.sim.commands import parse_image_size
-
-    cam, sep, size = text.partition("=")
-    if not sep or not cam:
-        raise argparse.ArgumentTypeError(f"expected CAM=HxW, got {text!r}")
-    return cam, parse_image_size(size)
-
-
 def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import logging
@@ -62,13 +52,16 @@ def _serve(args: argparse.Namespace) -> int:
     from robobert.serve.config import ServeConfig
     from robobert.serve.server import serve_forever
 
+    from robobert.data.robot_sources.base import RobotSourceOptions
+
     token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
     try:
+        image_sizes = RobotSourceOptions.parse_size_args(args.image_size)  # the CAM=HxW form convert takes
         cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device, threads=args.threads,
                           tls_cert=args.tls_cert, tls_key=args.tls_key,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
                           max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
-                          seed=args.seed, binarize_gripper=not args.raw_gripper, image_sizes=dict(args.image_size))
+                          seed=args.seed, binarize_gripper=not args.raw_gripper, image_sizes=image_sizes)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
