@@ -246,11 +246,12 @@ class VideoRecorder:
     Args:
         path: ``.gif`` or ``.mp4`` file to write.
         fps: playback rate of the kept frames.
-        stride: keep one simulator step in ``stride`` (the simulator runs at 30 Hz; GIFs get large).
+        stride: keep one simulator step in ``stride`` (the simulator runs at 30 Hz: 3 at 10 fps plays in real
+            time, and a GIF stores exactly 1/10 s per frame).
         max_steps: the step limit per subtask, shown beside the step.
     """
 
-    def __init__(self, path: str | Path, fps: int = 15, stride: int = 2, max_steps: int | None = None) -> None:
+    def __init__(self, path: str | Path, fps: int = 10, stride: int = 3, max_steps: int | None = None) -> None:
         self.path = Path(path)
         suffix = self.path.suffix.lower()
         if suffix not in (".gif", ".mp4"):
