@@ -26,6 +26,16 @@ def _median_ms(fn, repeats: int) -> float:
     return 1000 * statistics.median(times)
 
 
+def _cpu() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=30)
@@ -57,7 +67,7 @@ def main() -> None:
         palette = _median_ms(lambda: _palette_frame(frame), args.repeats)
     finally:
         env.close()
-    print(f"machine: {platform.processor() or platform.machine()}, {platform.platform()}")
+    print(f"machine: {_cpu()}, {platform.platform()}")
     print(f"env.step with cameras {args.static_size} + {args.gripper_size}: {step:.1f} ms (median of {args.repeats})")
     print(f"render-only view {view_size[0]}x{view_size[1]}: {render:.1f} ms")
     print(f"compose one {layout.width}x{layout.height} frame: {compose:.1f} ms; GIF palette: {palette:.1f} ms")
