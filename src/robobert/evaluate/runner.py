@@ -9,6 +9,11 @@ torch and NumPy with ``seed + chain index``, so its result does not depend on wh
 At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
 selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
 ``OUT/videos/``.
+
+Over ranks (``shard``, see :mod:`robobert.ranks`) each rank evaluates every N-th chain and appends to
+its own ``OUT/parts/rank-I-of-N.jsonl``; every rank reads all the parts, so no chain is run twice
+even when the rank count changes between runs, and the rank that finds every selected chain done
+writes the report (:func:`merge`), the same one a single process writes.
 """
 
 from __future__ import annotations
@@ -32,9 +37,12 @@ from robobert.evaluate.envs import EvalEnv
 from robobert.evaluate.policies import EvalPolicy
 from robobert.evaluate.report import write_report
 from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
+from robobert.evaluate.chain_store import (  # noqa: F401  (PARTS_DIR, RESULTS_FILE, load_finished: re-exported)
+    PARTS_DIR, RESULTS_FILE, already_merged, append_result, load_all_finished, load_finished, mark_merged,
+    missing_hint, own_results_file)
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
+from robobert.ranks import Shard, folder_lock, rank_device
 
-RESULTS_FILE = "chains.jsonl"
 CONFIG_FILE = "eval_config.json"
 # settings that change what a chain's result means; the others (chains, workers, video) may change on resume
 RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset")
@@ -143,29 +151,6 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
     return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
 
-def load_finished(path: Path) -> dict[int, ChainResult]:
-    """Finished chains stored in a ``chains.jsonl``; a torn last line (interrupted write) is dropped."""
-    if not path.is_file():
-        return {}
-    lines = path.read_text().splitlines()
-    done: dict[int, ChainResult] = {}
-    kept = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            result = ChainResult.from_dict(json.loads(line))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            if n == len(lines):  # the write of the last chain was cut: run it again
-                break
-            raise ValueError(f"{path}, line {n}: not a chain result ({e}); remove the line or the file") from e
-        done[result.index] = result
-        kept.append(line)
-    if len(kept) != sum(1 for line in lines if line.strip()):
-        path.write_text("".join(k + "\n" for k in kept))
-    return done
-
-
 def _check_resume(out: Path, cfg: EvalConfig) -> None:
     path = out / CONFIG_FILE
     if path.is_file():
@@ -248,13 +233,6 @@ def _worker_main(cfg_dict, env_factory, policy_factory, out, tasks, results) -> 
         results.put(("error", traceback.format_exc()))
 
 
-def _append(path: Path, result: ChainResult) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(result.to_dict()) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _progress(total: int, initial: int, show: bool):
     from tqdm.auto import tqdm
 
@@ -274,8 +252,9 @@ def evaluate(
     policy_factory: PolicyFactory = build_policy,
     chains: list[EvalChain] | None = None,
     progress: bool = True,
+    shard: Shard = Shard(),
     log: Callable[[str], None] | None = None,
-) -> dict[str, Any]:
+) -> dict[str, Any] | None:
     """Run (or resume) an evaluation and write its report; returns the summary.
 
     Args:
@@ -284,6 +263,8 @@ def evaluate(
         env_factory, policy_factory: build an environment / policy inside each worker; with
             ``cfg.workers > 1`` they must be picklable (module-level functions).
         chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
+        shard: evaluate only this rank's share (:meth:`Shard.take`) into ``OUT/parts/``; the rank that
+            completes the set writes the report, the others return None.
         log: where the notes on the camera sizes picked and the warnings on a mismatch with the
             checkpoint's demonstrations go (default: stderr).
     """
@@ -300,29 +281,41 @@ def evaluate(
         (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _check_resume(out, cfg)
+    with folder_lock(out):  # ranks starting together write eval_config.json one at a time
+        _check_resume(out, cfg)
     selected = chains if chains is not None else chains_for(cfg)
-    store = out / RESULTS_FILE
-    finished = load_finished(store)
-    by_index = {c.index: c for c in selected}
-    for idx, res in finished.items():
-        if idx in by_index and tuple(res.tasks) != tuple(by_index[idx].tasks):
-            raise ValueError(
-                f"{store}: chain {idx} was stored with tasks {res.tasks}, the fixed list now has "
-                f"{by_index[idx].tasks}; the stored results belong to another chain list"
-            )
-    done = {i: r for i, r in finished.items() if i in by_index}
-    todo = [c for c in selected if c.index not in done]
+    store = own_results_file(out, shard)
+    store.parent.mkdir(parents=True, exist_ok=True)
+    mine = shard.take(selected)
+    mine_ids = {c.index for c in mine}
+    done = {i: r for i, r in load_all_finished(out, selected, own=store).items() if i in mine_ids}
+    todo = [c for c in mine if c.index not in done]
     t0 = time.perf_counter()
-    bar = _progress(len(selected), len(done), progress)
+    bar = _progress(len(mine), len(done), progress)
     _postfix(bar, done)
+    run_cfg = cfg.replace(device=rank_device(cfg.device, shard))
     try:
         if todo and cfg.workers == 1:
-            _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+            _run_inline(run_cfg, out, env_factory, policy_factory, todo, store, done, bar)
         elif todo:
-            _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar)
+            _run_workers(run_cfg, out, env_factory, policy_factory, todo, store, done, bar)
     finally:
         bar.close()
+    if not shard.sharded:
+        return report(cfg, out, done, selected, time.perf_counter() - t0, len(todo))
+    with folder_lock(out):  # the rank that finds every chain done merges (once, when two finish together)
+        finished = load_all_finished(out, selected)
+        if len(finished) < len(selected) or already_merged(out):
+            return None
+        summary = report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo))
+        mark_merged(out)
+        return summary
+
+
+def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: list[EvalChain],
+           wall_seconds: float, chains_run: int) -> dict[str, Any]:
+    """Write ``results.json`` / ``results.md`` / the plots of the ``selected`` chains; the one report of
+    a single process and of a merge of ranks."""
     meta = {
         "config": cfg.to_dict(),
         "protocol": {
@@ -332,10 +325,32 @@ def evaluate(
             "chains": f"first {len(selected)} of {cfg.total_chains} fixed chains",
         },
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "wall_seconds_this_run": round(time.perf_counter() - t0, 2),
-        "chains_run_this_run": len(todo),
+        "wall_seconds_this_run": round(wall_seconds, 2),
+        "chains_run_this_run": chains_run,
     }
     return write_report(out, done.values(), meta, title=f"{cfg.env} {cfg.scene} ({cfg.policy})")
+
+
+def merge(out_dir: str | Path, chains: list[EvalChain] | None = None) -> dict[str, Any]:
+    """The report of the evaluation in ``out_dir`` from all its ranks' parts (``robobert eval --merge``).
+
+    Raises ValueError naming the missing chains, and the ranks to re-run, when a part is incomplete.
+    """
+    out = Path(out_dir)
+    if not (out / CONFIG_FILE).is_file():
+        raise FileNotFoundError(f"{out / CONFIG_FILE} not found: {out} is not an evaluation output folder")
+    cfg = EvalConfig.load(out / CONFIG_FILE)
+    selected = chains if chains is not None else chains_for(cfg)
+    t0 = time.perf_counter()
+    with folder_lock(out):
+        done = load_all_finished(out, selected)
+        missing = [(pos, c.index) for pos, c in enumerate(selected) if c.index not in done]
+        if missing:
+            raise ValueError(f"{out}: {len(missing)} of {len(selected)} chains not evaluated yet "
+                             f"({missing_hint(out, missing)})")
+        summary = report(cfg, out, done, selected, time.perf_counter() - t0, 0)
+        mark_merged(out)
+        return summary
 
 
 def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -> None:
@@ -344,7 +359,7 @@ def _run_inline(cfg, out, env_factory, policy_factory, todo, store, done, bar) -
         policy = policy_factory(cfg, env)
         for chain in todo:
             result = evaluate_one(env, policy, chain, cfg, out)
-            _append(store, result)
+            append_result(store, result)
             done[result.index] = result
             bar.update(1)
             _postfix(bar, done)
@@ -383,7 +398,7 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
             if kind == "error":
                 raise RuntimeError(f"an evaluation worker failed:\n{payload}")
             result = ChainResult.from_dict(payload)
-            _append(store, result)
+            append_result(store, result)
             done[result.index] = result
             remaining -= 1
             bar.update(1)
