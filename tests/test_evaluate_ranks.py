@@ -94,7 +94,7 @@ def test_two_rank_processes_give_the_one_process_report(tmp_path):
     assert not (two / RESULTS_FILE).exists()
     # the last rank to finish merged: the same chains, summary, settings, table and chart as one process
     assert _doc(two) == _doc(tmp_path / "one")
-    for name in ("results.md", "success_by_length.png"):
+    for name in ("results.md", "success_by_length.png", "success_by_task.png"):
         assert (two / name).read_bytes() == (tmp_path / "one" / name).read_bytes(), name
     # an explicit merge (a SLURM job after the array) writes the same report again
     (two / "results.json").unlink()
