@@ -23,6 +23,7 @@ import multiprocessing as mp
 import os
 import platform
 import queue
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -57,15 +58,18 @@ class EvalConfig(Config):
     total_chains: size of the fixed list (CALVIN: 1000, split evenly over the 192 initial states).
     workers: parallel worker processes (each builds its own environment and policy).
     max_steps: step limit per subtask (CALVIN's EP_LEN, 360).
-    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4".
+    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4";
+    video_size: (height, width) of the play table's render-only view in the videos (the policy's
+    cameras are shown beside it at their native sizes, scaled up).
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
     backend: inference backend of a checkpoint policy: "auto" (the fastest available, see
     :mod:`robobert.policy.backend`), "torch" or "onnxruntime"; graphs are kept in ``CHECKPOINT/onnx``.
     static_size, gripper_size: camera sizes (height, width) the policy was trained on: the play
-    table renders at them; with ``env="calvin"`` they are checked against the split's cameras
-    (CALVIN's are 200x200 and 84x84).
+    table renders at them; with ``env="calvin"`` they are checked against the split's cameras. None:
+    the checkpoint's record of them (``demonstrations.json``), else CALVIN's 200x200 and 84x84
+    (``robobert.evaluate.defaults``); :func:`evaluate` fills them in before anything runs.
     """
 
     env: Literal["playtable", "calvin"] = "playtable"
@@ -76,6 +80,7 @@ class EvalConfig(Config):
     max_steps: int = EP_LEN
     video: int = 0
     video_format: Literal["gif", "mp4"] = "gif"
+    video_size: tuple[int, int] = (360, 480)
     policy: Literal["checkpoint", "expert", "noop"] = "checkpoint"
     checkpoint: str | None = None
     calvin_dataset: str | None = None
@@ -83,8 +88,8 @@ class EvalConfig(Config):
     device: str = "cpu"
     torch_threads: int = 1
     backend: Literal["auto", "torch", "onnxruntime"] = "auto"
-    static_size: tuple[int, int] = (200, 200)
-    gripper_size: tuple[int, int] = (84, 84)
+    static_size: tuple[int, int] | None = None
+    gripper_size: tuple[int, int] | None = None
 
     def validate(self) -> None:
         require(self.total_chains >= 1, f"total_chains must be positive, got {self.total_chains}")
@@ -92,9 +97,11 @@ class EvalConfig(Config):
         require(self.workers >= 1, f"workers must be at least 1, got {self.workers}")
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
         require(self.video >= 0, f"video must be >= 0, got {self.video}")
+        require_image_size("video_size", self.video_size)
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
-        require_image_size("static_size", self.static_size)
-        require_image_size("gripper_size", self.gripper_size)
+        for name in ("static_size", "gripper_size"):
+            if getattr(self, name) is not None:
+                require_image_size(name, getattr(self, name))
         if self.env == "playtable":
             require(self.scene in ("A", "B", "C", "D"), f"play-table scene must be one of A, B, C, D; got {self.scene!r}")
         if self.policy == "checkpoint":
@@ -112,10 +119,13 @@ PolicyFactory = Callable[[EvalConfig, EvalEnv], EvalPolicy]
 def build_env(cfg: EvalConfig) -> EvalEnv:
     """The environment ``cfg.env`` names."""
     if cfg.env == "playtable":
+        from robobert.evaluate.defaults import FALLBACK_SIZES
         from robobert.evaluate.envs import PlayTableEvalEnv
 
-        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
-                                gripper_size=tuple(cfg.gripper_size))
+        return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed,
+                                static_size=tuple(cfg.static_size or FALLBACK_SIZES["static_size"]),
+                                gripper_size=tuple(cfg.gripper_size or FALLBACK_SIZES["gripper_size"]),
+                                view_size=tuple(cfg.video_size))
     from robobert.evaluate.calvin import build_calvin_env
 
     return build_calvin_env(cfg)
@@ -157,6 +167,27 @@ def _check_resume(out: Path, cfg: EvalConfig) -> None:
     cfg.save(path)
 
 
+def with_camera_sizes(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> EvalConfig:
+    """``cfg`` with its play-table camera sizes filled in from the checkpoint's demonstrations (see
+    :mod:`robobert.evaluate.defaults`); notes and mismatch warnings go to ``log`` (default: stderr)."""
+    if cfg.env != "playtable":
+        return cfg
+    from robobert.evaluate.defaults import checkpoint_camera_sizes
+
+    log = log or _stderr
+    given = {"static_size": cfg.static_size, "gripper_size": cfg.gripper_size}
+    resolved = checkpoint_camera_sizes(cfg.checkpoint if cfg.policy == "checkpoint" else None, given)
+    for note in resolved.notes:
+        log(f"note: {note}")
+    for warning in resolved.warnings:
+        log(f"warning: {warning}")
+    return cfg.replace(**resolved.sizes)
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
 def _seed_everything(seed: int) -> None:
     np.random.seed(seed % (2**32))
     try:
@@ -174,7 +205,8 @@ def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalCo
     if chain.index < cfg.video:
         from robobert.evaluate.video import VideoRecorder
 
-        recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}")
+        recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}",
+                                 max_steps=cfg.max_steps)
     try:
         result = run_chain(env, policy, chain, cfg.max_steps, frame_sink=recorder)
     finally:
@@ -224,6 +256,7 @@ def evaluate(
     chains: list[EvalChain] | None = None,
     progress: bool = True,
     shard: Shard = Shard(),
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any] | None:
     """Run (or resume) an evaluation and write its report; returns the summary.
 
@@ -235,11 +268,16 @@ def evaluate(
         chains: override the chains to evaluate (default: the first ``cfg.chains`` of the fixed list).
         shard: evaluate only this rank's share (:meth:`Shard.take`) into ``OUT/parts/``; the rank that
             completes the set writes the report, the others return None.
+        log: where the notes on the camera sizes picked and the warnings on a mismatch with the
+            checkpoint's demonstrations go (default: stderr).
     """
     if cfg.policy == "checkpoint" and policy_factory is build_policy:
         ckpt = Path(cfg.checkpoint or "")
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
+    cfg = with_camera_sizes(cfg, log)
+    if cfg.video and cfg.env == "calvin":
+        (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     calvin_setup = None
     if cfg.env == "calvin" and env_factory is build_env:
         from robobert.evaluate.calvin import check_setup

@@ -71,6 +71,9 @@ class RoboBERTPolicy(nn.Module):
         self._backend = self._eager  # see use_backend
         self._backends: dict[tuple[str, str | None], Any] = {}  # (name, onnx_dir) -> backend, kept for reuse
         self.stage = "direct"
+        # what the training demonstrations were (camera sizes, source); set by training, saved beside the
+        # weights as demonstrations.json (robobert.policy.demonstrations); None: not known
+        self.demonstrations = None
         self.apply_freezing("direct")
 
     # ------------------------------------------------------------------ basics

@@ -32,6 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="inference backend (default auto: onnxruntime when installed, unless the CPU runs the "
                         "config's bf16 natively); graphs kept in CHECKPOINT/onnx")
     p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
+    p.add_argument("--image-size", action="append", default=[], metavar="CAM=HxW",
+                   help="image size a camera's frames come at, where it differs from the policy's demonstrations "
+                        "(default: their sizes, from CHECKPOINT/demonstrations.json; a differing size is served "
+                        "with a warning); repeatable")
     p.set_defaults(func=_serve)
 
     # the robot-dataset options of the data area's `convert` verb live with the robot sources
@@ -64,13 +68,16 @@ def _serve(args: argparse.Namespace) -> int:
     from robobert.serve.config import ServeConfig
     from robobert.serve.server import serve_forever
 
+    from robobert.data.robot_sources.base import RobotSourceOptions
+
     token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
     try:
+        image_sizes = RobotSourceOptions.parse_size_args(args.image_size)  # the CAM=HxW form convert takes
         cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device, threads=args.threads,
                           tls_cert=args.tls_cert, tls_key=args.tls_key,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
                           max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
-                          seed=args.seed, binarize_gripper=not args.raw_gripper)
+                          seed=args.seed, binarize_gripper=not args.raw_gripper, image_sizes=image_sizes)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -81,6 +88,13 @@ def _serve(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
         return 1
+    from robobert.serve.engine import expected_camera_sizes
+
+    try:
+        expected_camera_sizes(policy, cfg.image_sizes)
+    except ValueError as e:
+        print(f"error: --image-size: {e}", file=sys.stderr)
+        return 2
     if args.threads is not None:  # before the onnxruntime sessions are made: they take torch's thread count
         import torch
 
@@ -94,6 +108,10 @@ def _serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     def ready(server) -> None:
+        for note in server.engine.camera_sizes.notes:
+            print(f"note: {note}", flush=True)
+        for warning in server.engine.camera_sizes.warnings:
+            print(f"warning: {warning}", file=sys.stderr, flush=True)
         print(f"serving {args.checkpoint} on {server.url} "
               f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'}; "
               f"inference backend {policy.backend_description()})", flush=True)

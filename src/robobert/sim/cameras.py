@@ -10,6 +10,10 @@ one home: rendering (:class:`Cameras`) and the object labels of :mod:`robobert.s
 
 Pixel coordinates are continuous: ``(0, 0)`` is the top-left corner of the image, pixel column ``i``
 covers ``[i, i + 1)``, so a point at ``x`` lies in column ``floor(x)`` and the image spans ``[0, W]``.
+
+A third, render-only camera (:meth:`Cameras.view`) shows the table as a person standing across from
+the robot, a little to its right, would see it (for rollout videos, default 480x360). It is never part
+of an observation, so rendering it changes neither what a policy sees nor what demonstrations record.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ GRIPPER_NEAR, GRIPPER_FAR = 0.01, 2.0
 HAND_TO_TCP = 0.105  # metres from the hand link to the TCP (panda_grasptarget) along the hand's z axis
 CAMERA_UP_OFFSET = 0.05  # the wrist camera sits this far along the hand's x axis ...
 CAMERA_FORWARD_OFFSET = 0.02  # ... and this far along its z axis (the fingers' direction)
+VIEW_EYE = (0.70, 1.50, 1.22)
+VIEW_TARGET = (0.0, 0.36, 0.12)
+VIEW_FOV = 46.0
+VIEW_SIZE = (360, 480)  # (height, width) of the render-only view
 
 
 def _pybullet():
@@ -96,6 +104,17 @@ class Cameras:
         self._static_view = static_view()
         self._static_proj = static_projection(static_size)
         self._gripper_proj = gripper_projection(gripper_size)
+
+    def view(self, size: tuple[int, int] = VIEW_SIZE) -> np.ndarray:
+        """The render-only view ``(H, W, 3) uint8`` of the whole table (``size`` = (H, W)); see the module
+        docstring."""
+        h, w = size
+        key = (h, w)
+        if getattr(self, "_view_key", None) != key:
+            self._view_matrices = (self.p.computeViewMatrix(VIEW_EYE, VIEW_TARGET, (0, 0, 1)),
+                                   self.p.computeProjectionMatrixFOV(VIEW_FOV, w / h, NEAR, FAR + 1.0))
+            self._view_key = key
+        return _render(self.p, self.client, w, h, *self._view_matrices, False, NEAR, FAR + 1.0)[0]
 
     def static(self, depth: bool = False):
         h, w = self.static_size
