@@ -8,11 +8,13 @@ A split folder holds ``episode_XXXXXXX.npz`` (one compressed npz per frame, 7-di
 
 from __future__ import annotations
 
+import hashlib
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from robobert.data.pickles import load_pickled_npy
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -28,13 +30,7 @@ def frame_path(root: Path, frame_id: int) -> Path:
 
 
 def _load_pickled_dict(path: Path) -> dict:
-    if not path.is_file():
-        raise DataError(f"missing file: {path}")
-    try:
-        obj = np.load(path, allow_pickle=True)
-        obj = obj.item() if isinstance(obj, np.ndarray) and obj.dtype == object and obj.shape == () else obj
-    except Exception as e:  # numpy raises several types on corrupt pickles
-        raise DataError(f"{path}: cannot be read as a pickled dict ({type(e).__name__}: {e})") from e
+    obj = load_pickled_npy(path)  # builds only plain values and numpy arrays: no code runs from the file
     if not isinstance(obj, dict):
         raise DataError(f"{path}: expected a pickled dict, got {type(obj).__name__}")
     return obj

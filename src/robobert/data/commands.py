@@ -39,7 +39,7 @@ def _convert(args: argparse.Namespace) -> int:
                         workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     print(f"store {store.path}: {store.n_frames} frames, {len(store.annotations)} annotated windows, "
           f"cameras {', '.join(store.cameras)}")
     return 0
@@ -53,6 +53,6 @@ def _preview(args: argparse.Namespace) -> int:
         path = write_preview(args.store, args.out, index=args.index, seed=args.seed)
     except (DataError, IndexError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     print(f"wrote {path}")
     return 0
