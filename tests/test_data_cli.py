@@ -43,11 +43,11 @@ def test_convert_errors_exit_nonzero_naming_the_file(calvin, tmp_path, capsys):
 
     shutil.copytree(calvin, bad)
     (bad / "episode_0000005.npz").write_bytes(b"garbage")
-    assert main(["convert", str(bad), str(tmp_path / "st"), "--quiet"]) == 1
+    assert main(["convert", str(bad), str(tmp_path / "st"), "--quiet"]) == 2
     assert "episode_0000005.npz" in capsys.readouterr().err
-    assert main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "st2"), "--quiet"]) == 1
+    assert main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "st2"), "--quiet"]) == 2
     assert "nowhere" in capsys.readouterr().err
-    assert main(["augment-preview", str(tmp_path / "st"), "--out", str(tmp_path / "g.png")]) == 1
+    assert main(["augment-preview", str(tmp_path / "st"), "--out", str(tmp_path / "g.png")]) == 2
     assert "interrupted" in capsys.readouterr().err
-    assert main(["convert", str(calvin), str(tmp_path / "st3"), "--scenes", "Q", "--quiet"]) == 1
+    assert main(["convert", str(calvin), str(tmp_path / "st3"), "--scenes", "Q", "--quiet"]) == 2
     assert "scene 'Q'" in capsys.readouterr().err

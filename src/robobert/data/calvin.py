@@ -140,10 +140,18 @@ class CalvinSource(Source):
         return frame
 
     def fingerprint(self) -> str:
-        ids = self.path / "ep_start_end_ids.npy"
-        ann = self.path / ANNOTATION_FILE
-        return (f"calvin:{self.path.resolve()}:{ids.stat().st_size}:{ids.stat().st_mtime_ns}:"
-                f"{ann.stat().st_size}:{ann.stat().st_mtime_ns}:{','.join(self._cameras)}")
+        """Changes when any file the conversion reads changes: ``ep_start_end_ids.npy``, the annotations,
+        ``scene_info.npy`` and every frame file inside an annotated window (size and mtime of each)."""
+        digest = hashlib.sha256()
+        frames = sorted({f for a in self._annotations for f in range(a.start, a.end + 1)})
+        extra = [self.path / "ep_start_end_ids.npy", self.path / ANNOTATION_FILE, self.path / "scene_info.npy"]
+        for path in [*extra, *(frame_path(self.path, f) for f in frames)]:
+            try:
+                st = path.stat()
+                digest.update(f"{path.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+            except FileNotFoundError:
+                digest.update(f"{path.name}:missing\n".encode())
+        return f"calvin:{self.path.resolve()}:{','.join(self._cameras)}:files-{digest.hexdigest()}"
 
 
 def is_calvin_folder(path: Path) -> bool:

@@ -3,7 +3,8 @@
 The store is written into ``DST.partial`` chunk by chunk (``progress.json`` lists the finished
 chunks), validated (frame counts, shapes, finite actions, SHA-256 of every array), given its
 manifest and only then renamed to ``DST``. An interrupted conversion resumes from its last
-finished chunk; an error leaves any existing ``DST`` untouched.
+finished chunk; an error leaves any existing ``DST`` untouched. ``DST.partial`` carries a
+``.robobert`` marker: a folder of that name the tool did not write is never deleted.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,9 +23,11 @@ from numpy.lib.format import open_memmap
 
 from robobert.data.sources import Annotation, DataError, Source, match_scenes, open_source
 from robobert.data.stats import action_stats, stats_to_json
+from robobert.files import MARKER, atomic_write_json, is_owned, mark_owned
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
 
 PROGRESS = "progress.json"
+PARTIAL_KIND = "convert-partial"
 
 
 def _scene_of(frame: int, scenes: dict[str, tuple[int, int]] | None) -> str | None:
@@ -67,13 +71,26 @@ def plan_conversion(source: Source, scenes: tuple[str, ...] = ()) -> tuple[np.nd
     return frame_ids.astype(np.int64), records
 
 
-def _atomic_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+def _describe_store(path: Path) -> str:
+    try:
+        m = json.loads((path / MANIFEST).read_text())
+        return f"{m['n_frames']} frames from {m['source']['path']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unreadable manifest"
+
+
+def _is_own_partial(tmp: Path) -> bool:
+    """Whether ``tmp`` is an unfinished conversion of this tool: its marker, or (folders of earlier
+    versions) a progress.json / manifest.json carrying a plan id."""
+    if is_owned(tmp, PARTIAL_KIND):
+        return True
+    for name in (PROGRESS, MANIFEST):
+        try:
+            if "plan_id" in json.loads((tmp / name).read_text()):
+                return True
+        except (OSError, ValueError, TypeError):
+            continue
+    return False
 
 
 def _resumable_chunks(tmp: Path, plan_id: str, n_chunks: int, keys: list[str]) -> set[int]:
@@ -106,6 +123,8 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     (after the new one is complete). ``source`` overrides opening ``src``;
     ``on_chunk(i)`` is called after chunk ``i`` is durable.
     """
+    if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
+        raise DataError(f"chunk_frames (--chunk-frames) must be a positive number of frames, got {chunk_frames!r}")
     dst = Path(dst)
     if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
         raise DataError(f"{dst} exists and is not a store; refusing to replace it")
@@ -126,14 +145,24 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         if not overwrite:
             raise DataError(f"{dst} already exists (converted from another source or with other options); "
                             "pass overwrite=True (--overwrite) to replace it")
+        if progress and is_store(dst):
+            print(f"note: --overwrite: the store {dst} ({_describe_store(dst)}) is replaced once the new one is "
+                  "complete", file=sys.stderr)
     tmp = dst.parent / (dst.name + ".partial")
     done: set[int] = set()
     n_chunks = (n + chunk_frames - 1) // chunk_frames
     if tmp.exists():
+        if not _is_own_partial(tmp):
+            raise DataError(f"{tmp} exists and was not written by robobert convert; it is left alone: move it "
+                            f"away or convert to another destination")
         done = _resumable_chunks(tmp, plan_id, n_chunks, list(spec))
         if not done:
+            if progress:
+                print(f"note: {tmp} holds an unfinished conversion of another source or with other options; "
+                      "starting over", file=sys.stderr)
             shutil.rmtree(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
+    mark_owned(tmp, PARTIAL_KIND)
     files = {}  # key -> (fd, data offset, bytes per row); rows are written with pwrite, not mmap
     for key, s in spec.items():
         path = tmp / f"{key}.npy"
@@ -145,7 +174,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
             raise DataError(f"{path}: unexpected shape {header.shape} while resuming; delete {tmp}")
         files[key] = (os.open(path, os.O_RDWR), header.offset, header.itemsize * int(np.prod(s.shape)))
         del header
-    _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+    atomic_write_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
 
     from tqdm.auto import tqdm
 
@@ -175,7 +204,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
                     written += os.pwrite(fd, data[written:], offset + lo * row_bytes + written)
                 os.fdatasync(fd)
             done.add(c)
-            _atomic_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
+            atomic_write_json(tmp / PROGRESS, {"plan_id": plan_id, "plan": plan, "done": sorted(done)})
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(c)
@@ -206,7 +235,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
         "annotations": records,
     }
-    _atomic_json(tmp / MANIFEST, manifest)
+    atomic_write_json(tmp / MANIFEST, manifest)
     (tmp / PROGRESS).unlink()  # a complete manifest of the same plan also lets a re-run finish
     store = Store(tmp)  # checks every array against the manifest just written
     _install(tmp, dst)
@@ -215,14 +244,19 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
 
 
 def _install(tmp: Path, dst: Path) -> None:
-    """Rename the finished ``tmp`` to ``dst``; an existing ``dst`` is removed only after the swap."""
+    """Rename the finished ``tmp`` to ``dst``; an existing store at ``dst`` is removed only after the swap.
+
+    The replaced store is parked under a hidden name of this process (``.DST.replaced-PID``), never
+    under a name a user may have chosen (``DST.old``); parked stores of killed runs are removed."""
+    (tmp / MARKER).unlink(missing_ok=True)  # the finished store carries no partial marker
     old = None
     if dst.exists():
         if not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
             raise DataError(f"{dst} exists and is not a store; refusing to replace it")
-        old = dst.parent / (dst.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
+        for stale in dst.parent.glob(f".{dst.name}.replaced-*"):
+            if is_store(stale) or (stale.is_dir() and not any(stale.iterdir())):
+                shutil.rmtree(stale)
+        old = dst.parent / f".{dst.name}.replaced-{os.getpid()}"
         dst.rename(old)
     tmp.rename(dst)
     if old is not None:
