@@ -92,4 +92,4 @@ def pickled_checkpoint(folder: Path) -> Path:
 def test_serve_refuses_bad_checkpoints_with_a_clear_error(tmp_path, make, message):
     r = subprocess.run([sys.executable, "-m", "robobert.cli", "serve", str(make(tmp_path)), "--port", "0"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1 and message in r.stderr
+    assert r.returncode == 2 and message in r.stderr

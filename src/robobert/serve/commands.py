@@ -27,6 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batch", type=int, default=8, help="robots' requests run together in one forward pass")
     p.add_argument("--max-sessions", type=int, default=64, help="robots connected at once")
     p.add_argument("--max-message-mb", type=float, default=16.0, help="largest accepted request (MiB)")
+    p.add_argument("--max-pending", type=int, default=16,
+                   help="connections that have not said hello yet, at once (each may send at most 64 KiB "
+                        "frames and must say hello within --hello-timeout seconds)")
+    p.add_argument("--hello-timeout", type=float, default=10.0, help="seconds a new connection has to say hello")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler's noise")
     p.add_argument("--raw-gripper", action="store_true", help="do not binarise the gripper action to +-1")
     p.set_defaults(func=_serve)
@@ -48,12 +52,18 @@ def _serve(args: argparse.Namespace) -> int:
     from robobert.serve.config import ServeConfig
     from robobert.serve.server import serve_forever
 
-    token = args.token or os.environ.get("ROBOBERT_SERVE_TOKEN") or None
+    token = args.token if args.token is not None else os.environ.get("ROBOBERT_SERVE_TOKEN")
+    if token is not None and not token.strip():
+        where = "--token" if args.token is not None else "ROBOBERT_SERVE_TOKEN"
+        print(f"error: {where} is empty (an unset variable in --token \"$SECRET\"?): give a non-empty secret, "
+              "or leave the option out to serve without authentication", file=sys.stderr)
+        return 2
     try:
         cfg = ServeConfig(host=args.host, port=args.port, token=token, device=args.device, threads=args.threads,
                           tls_cert=args.tls_cert, tls_key=args.tls_key,
                           control_period=args.control_period, chunk_actions=args.chunk, max_batch=args.max_batch,
-                          max_sessions=args.max_sessions, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
+                          max_sessions=args.max_sessions, max_pending=args.max_pending,
+                          hello_timeout_s=args.hello_timeout, max_message_bytes=int(args.max_message_mb * 1024 * 1024),
                           seed=args.seed, binarize_gripper=not args.raw_gripper)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -64,7 +74,7 @@ def _serve(args: argparse.Namespace) -> int:
         policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: cannot load {args.checkpoint}: {e}", file=sys.stderr)
-        return 1
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     def ready(server) -> None:
@@ -75,5 +85,5 @@ def _serve(args: argparse.Namespace) -> int:
         asyncio.run(serve_forever(policy, cfg, ready=ready))
     except OSError as e:
         print(f"error: cannot listen on {cfg.host}:{cfg.port}: {e}", file=sys.stderr)
-        return 1
+        return 2
     return 0

@@ -16,6 +16,10 @@ class ServeConfig(Config):
     max_message_bytes: requests larger than this get a ``too_large`` error reply; a frame larger than
         ``transport_limit_factor`` times it is refused by the websocket layer (connection closed, code 1009).
     max_sessions: robots connected at once; further ones get a ``busy`` error and are closed.
+    max_pending: connections that have not (yet) said a valid ``hello``, at once; further ones are closed
+        at once (code 1013). Until its hello a connection may send frames of at most ``hello_max_bytes``
+        (larger ones close it, code 1009) and must say hello within ``hello_timeout_s`` (else code 1008),
+        so strangers cannot make the server hold ``max_message_bytes`` for each of many connections.
     control_period: seconds between two actions on the robot (default 1/30 s, CALVIN's 30 Hz); a robot
         may send its own in ``hello``. Chunk timestamps are ``obs_timestamp + i * control_period``.
     chunk_actions: actions returned per chunk: "n_action_steps" (Ta, the receding-horizon default) or
@@ -36,6 +40,9 @@ class ServeConfig(Config):
     max_message_bytes: int = 16 * 1024 * 1024
     transport_limit_factor: int = 4
     max_sessions: int = 64
+    max_pending: int = 16
+    hello_max_bytes: int = 64 * 1024
+    hello_timeout_s: float = 10.0
     control_period: float = 1.0 / 30.0
     chunk_actions: str = "n_action_steps"
     max_batch: int = 8
@@ -58,10 +65,15 @@ class ServeConfig(Config):
     def validate(self) -> None:
         require(bool(self.host), "ServeConfig.host is empty")
         require(0 <= self.port <= 65535, f"ServeConfig.port must be in 0..65535, got {self.port}")
-        require(self.token is None or len(self.token) >= 1, "ServeConfig.token must be non-empty or None")
+        require(self.token is None or len(self.token.strip()) >= 1,
+                "ServeConfig.token is empty: give a non-empty secret, or None for no authentication")
         require(self.max_message_bytes >= 1024, "ServeConfig.max_message_bytes must be at least 1024")
         require(self.transport_limit_factor >= 1, "ServeConfig.transport_limit_factor must be >= 1")
         require(self.max_sessions >= 1, "ServeConfig.max_sessions must be >= 1")
+        require(self.max_pending >= 1, "ServeConfig.max_pending must be >= 1")
+        require(1024 <= self.hello_max_bytes <= self.max_message_bytes,
+                "ServeConfig.hello_max_bytes must lie between 1024 and max_message_bytes")
+        require(0 < self.hello_timeout_s <= 600, "ServeConfig.hello_timeout_s must be in (0, 600] s")
         require(0 < self.control_period <= 10, f"ServeConfig.control_period must be in (0, 10] s, got {self.control_period}")
         require(self.chunk_actions in ("n_action_steps", "horizon"),
                 f"ServeConfig.chunk_actions must be 'n_action_steps' or 'horizon', got {self.chunk_actions!r}")

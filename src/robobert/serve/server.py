@@ -40,6 +40,8 @@ class PolicyServer:
         self.spec = self.engine.spec
         self.sessions: dict[int, RobotSession] = {}
         self.errors_sent = 0
+        self.pending = 0        # connections that have not said a valid hello yet
+        self.pending_refused = 0
         self._server = None
         self.port: int | None = None
 
@@ -63,7 +65,7 @@ class PolicyServer:
         self.engine.start()
         self._server = await serve(
             self._handle, self.cfg.host, self.cfg.port, ssl=context,
-            max_size=self.cfg.max_message_bytes * self.cfg.transport_limit_factor,
+            max_size=self.cfg.hello_max_bytes,  # raised to the full limit once a connection said hello
             compression=None, ping_interval=20, ping_timeout=60,
         )
         self.port = self._server.sockets[0].getsockname()[1]
@@ -95,10 +97,19 @@ class PolicyServer:
 
     # -- one connection ------------------------------------------------------------------------
     async def _handle(self, ws) -> None:
+        if self.pending >= self.cfg.max_pending:
+            self.pending_refused += 1
+            await ws.close(1013, "too many connections waiting to say hello")
+            return
+        self.pending += 1
         session: RobotSession | None = None
         auth_failures = 0
+        deadline = asyncio.get_running_loop().time() + self.cfg.hello_timeout_s
         try:
-            async for raw in ws:
+            while True:
+                raw = await self._next_message(ws, None if session else deadline)
+                if raw is None:
+                    break
                 rid = None
                 try:
                     msg = P.decode(raw, max_bytes=self.cfg.max_message_bytes)
@@ -120,6 +131,8 @@ class PolicyServer:
                             session = RobotSession(self.spec, req.control_period or self.cfg.control_period,
                                                    req.instruction)
                             self.sessions[session.id] = session
+                            self.pending -= 1
+                            ws.protocol.max_message_size = self.cfg.max_message_bytes * self.cfg.transport_limit_factor
                             log.info("session %d opened from %s", session.id, ws.remote_address)
                         else:
                             session.reset(req.instruction)
@@ -150,6 +163,25 @@ class PolicyServer:
             if session is not None:
                 self.sessions.pop(session.id, None)
                 log.info("session %d closed", session.id)
+            else:
+                self.pending -= 1
+
+    async def _next_message(self, ws, deadline: float | None) -> Any:
+        """The next message, or None when the connection closed; before hello (``deadline`` set) a
+        connection that stays silent past the deadline is closed (code 1008)."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            if deadline is None:
+                return await ws.recv()
+            timeout = max(0.0, deadline - asyncio.get_running_loop().time())
+            try:
+                return await asyncio.wait_for(ws.recv(), timeout)
+            except asyncio.TimeoutError:
+                await ws.close(1008, f"no hello within {self.cfg.hello_timeout_s:g} s")
+                return None
+        except ConnectionClosed:
+            return None
 
     async def _dispatch(self, session: RobotSession, req: P.Request) -> dict[str, Any]:
         if req.type == "ping":
