@@ -183,3 +183,23 @@ def test_a_unit_being_written_never_looks_like_a_finished_unit(tmp_path, monkeyp
         calvin_format.save_unit(tmp_path / "C_0003.npz", None)
     assert [p.name for p in tmp_path.iterdir()] == ["tmp-C_0003.npz"]
     assert not list(tmp_path.glob("C_*.npz"))
+
+
+def test_collect_refuses_a_split_folder_it_did_not_write(tmp_path, capsys):
+    from robobert.data import SyntheticSpec, make_calvin_dataset
+
+    split = make_calvin_dataset(tmp_path / "data" / "training", SyntheticSpec(n_episodes=1, frames_per_episode=12,
+                                                                            window=8, static_size=16, gripper_size=12))
+    before = {p: p.read_bytes() for p in split.rglob("*") if p.is_file()}
+    proc = _run_collect(tmp_path / "data")
+    assert proc.returncode == 2 and "did not write" in proc.stderr and "--overwrite" in proc.stderr
+    assert {p: p.read_bytes() for p in split.rglob("*") if p.is_file()} == before
+    cfg = CollectConfig(out=str(tmp_path / "data"), scenes=("A",), tasks=("open_drawer",), episodes_per_task=1,
+                        static_size=(32, 32), gripper_size=(16, 16))
+    with pytest.raises(ValueError, match="holds a CALVIN split this recorder did not write"):
+        collect(cfg, progress=False)
+    root = collect(cfg, progress=False, overwrite=True)
+    assert "--overwrite: deleting" in capsys.readouterr().err and (root / ".written.json").is_file()
+    with np.load(root / "episode_0000000.npz") as npz:
+        assert "rgb_tactile" not in npz.files and npz["rgb_static"].shape == (32, 32, 3)  # recorded anew
+    assert collect(cfg, progress=False) == root  # its own folder: resumes without --overwrite

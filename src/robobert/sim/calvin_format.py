@@ -16,7 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from robobert.files import atomic_write_json
+
 EMB_DIM = 384
+WRITTEN_MANIFEST = ".written.json"  # the recorder's own list of units laid out in a split folder
 
 
 def save_unit(path: Path, result: dict | None) -> None:
@@ -77,7 +80,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    manifest_path = root / ".written.json"
+    manifest_path = root / WRITTEN_MANIFEST
     written = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     ranges, scene_ranges, indx, anns, tasks, todo, layout = [], {}, [], [], [], [], {}
     frame = 0
@@ -102,7 +105,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
         raise RuntimeError("no successful demonstration was recorded")
     # The manifest only lists units whose frames are all on disk: forget the ones about to be rewritten.
     keep = {k: v for k, v in layout.items() if written.get(k) == v}
-    manifest_path.write_text(json.dumps(keep))
+    atomic_write_json(manifest_path, keep, indent=None)
     bar = tqdm(total=len(todo), desc=f"write {root.name}", unit="demo", disable=not progress or not todo)
     if workers > 1 and len(todo) > 1:
         import multiprocessing as mp
@@ -127,7 +130,7 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
             "language": {"ann": anns, "task": tasks, "emb": emb}}
     (root / "lang_annotations").mkdir(exist_ok=True)
     np.save(root / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
-    manifest_path.write_text(json.dumps(layout))
+    atomic_write_json(manifest_path, layout, indent=None)
     return root
 
 

@@ -46,6 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=0.0, metavar="PROB",
                    help="let the button and the switch of a demonstration trade places with probability PROB "
                         "(not in CALVIN; default 0)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete an OUT/<split> folder this recorder did not write (e.g. a downloaded CALVIN split)")
     p.set_defaults(func=_collect)
 
     q = subparsers.add_parser("sim-preview", help="PNGs of both cameras for each play-table scene variant")
@@ -75,7 +77,7 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
                         seed=args.seed, noise=args.noise, static_size=args.static_size,
                         gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb,
                         fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap)
-    root = collect(cfg)
+    root = collect(cfg, overwrite=args.overwrite)
     print(f"wrote {root}")
     return 0
 

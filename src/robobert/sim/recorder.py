@@ -25,13 +25,16 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from robobert.config import Config, require
-from robobert.sim.calvin_format import save_unit, write_split
+from robobert.files import describe_entries
+from robobert.sim.calvin_format import WRITTEN_MANIFEST, save_unit, write_split
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, random_layout
 from robobert.sim.tasks import TASKS, check_task, task_precondition, train_sentences
 
@@ -257,14 +260,29 @@ def _check_resume(cfg: CollectConfig, path: Path) -> None:
                              f"now {name}={now!r}: use another output folder, or delete {cfg.out} to start over")
 
 
-def collect(cfg: CollectConfig, progress: bool = True) -> Path:
+def _check_split_folder(root: Path, overwrite: bool) -> None:
+    """Refuse to write into ``root`` when it holds files the recorder did not write (a downloaded CALVIN
+    split, anything else) unless ``overwrite``; then say what goes and remove it."""
+    if not root.is_dir() or not any(root.iterdir()) or (root / WRITTEN_MANIFEST).is_file():
+        return
+    what = "a CALVIN split" if (root / "ep_start_end_ids.npy").is_file() else "files"
+    if not overwrite:
+        raise ValueError(f"{root} holds {what} this recorder did not write ({describe_entries(root)}); "
+                         "collect into another folder, or pass --overwrite to delete it and record anew")
+    print(f"--overwrite: deleting {root} ({what}: {describe_entries(root)})", file=sys.stderr)
+    shutil.rmtree(root)
+
+
+def collect(cfg: CollectConfig, progress: bool = True, overwrite: bool = False) -> Path:
     """Record every pending unit (in ``cfg.workers`` processes), then write the split folder -> its path.
 
     Re-running with the same settings resumes (finished units are kept); more scenes, tasks or
-    episodes per task add units."""
+    episodes per task add units. A split folder holding files the recorder did not write is refused
+    unless ``overwrite`` (which deletes it, saying so)."""
     from tqdm import tqdm
 
     out = Path(cfg.out)
+    _check_split_folder(out / cfg.split, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / f"collect_config_{cfg.split}.json"
     _check_resume(cfg, config_path)
