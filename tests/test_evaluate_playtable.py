@@ -106,10 +106,10 @@ def test_cli_rejects_bad_input(tmp_path):
 
     assert main(["eval", str(tmp_path / "missing")]) == 2
     (tmp_path / "empty").mkdir()
-    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e"), "--no-progress"]) == 1
+    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e"), "--no-progress"]) == 2
     (tmp_path / "empty" / "config.json").write_text("{}")
     (tmp_path / "empty" / "model.safetensors").write_bytes(b"\x80\x04 a pickle, not safetensors")
-    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e2"), "--no-progress"]) == 1
+    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e2"), "--no-progress"]) == 2
     assert main(["eval", "--policy", "noop", "--scene", "Q", "--out", str(tmp_path / "q")]) == 2
     assert main(["eval", "--policy", "noop", "--chains", "0", "--out", str(tmp_path / "z")]) == 2
 

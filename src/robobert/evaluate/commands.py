@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         summary = evaluate(cfg, out, progress=not args.no_progress)
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"robobert eval: {e}", file=sys.stderr)
-        return 1
+        return 2
     print(markdown_table(summary, f"{cfg.env} {cfg.scene} ({cfg.policy})"))
     print(f"results: {out / 'results.json'}  table: {out / 'results.md'}  chart: {out / 'success_by_length.png'}")
     return 0

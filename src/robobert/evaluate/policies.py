@@ -45,26 +45,31 @@ class NoopPolicy:
         return action
 
 
+class ObservationMismatch(ValueError):
+    """The environment's observations lack what the policy needs (a camera, proprioception)."""
+
+
 def env_obs_to_policy_obs(
     obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio_dim: int | None
 ) -> dict[str, Any]:
     """CALVIN's observation -> the policy's: ``{"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}``.
 
-    Raises KeyError naming the missing camera, ValueError when ``robot_obs`` is shorter than ``proprio_dim``.
+    Raises :class:`ObservationMismatch` (a ValueError) naming a camera the environment lacks, or when
+    ``robot_obs`` is shorter than ``proprio_dim``.
     """
     rgb = obs.get("rgb_obs")
     if not isinstance(rgb, Mapping):
-        raise KeyError("the environment's observation has no 'rgb_obs' dict of camera images")
+        raise ObservationMismatch("the environment's observation has no 'rgb_obs' dict of camera images")
     images = {}
     for cam in cameras:
         if cam not in rgb:
-            raise KeyError(f"the policy expects camera {cam!r}; the environment offers {sorted(rgb)}")
+            raise ObservationMismatch(f"the policy expects camera {cam!r}; the environment offers {sorted(rgb)}")
         images[cam] = np.asarray(rgb[cam])
     out: dict[str, Any] = {"images": images}
     if proprio_dim:
         robot_obs = np.asarray(obs.get("robot_obs"), dtype=np.float32).reshape(-1)
         if robot_obs.size < proprio_dim:
-            raise ValueError(f"the policy expects {proprio_dim} proprio values, robot_obs has {robot_obs.size}")
+            raise ObservationMismatch(f"the policy expects {proprio_dim} proprio values, robot_obs has {robot_obs.size}")
         out["proprio"] = robot_obs[:proprio_dim]
     return out
 

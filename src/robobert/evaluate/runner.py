@@ -4,7 +4,8 @@ Every finished chain is appended as one JSON line to ``OUT/chains.jsonl`` the mo
 a re-run with the same output folder reads it back and never re-runs a finished chain, so an
 interrupted evaluation (Ctrl-C, a killed job) resumes where it stopped, and ``--chains`` can grow
 from one run to the next. The settings that change results (environment, scene, step limit,
-policy, seeds) are stored in ``OUT/eval_config.json`` and must match on resume. Each chain seeds
+policy, seeds, camera sizes, device type, and a SHA-256 of the checkpoint's weights) form the resume key in
+``OUT/eval_key.json``; finished chains are reused only under the same key. Each chain seeds
 torch and NumPy with ``seed + chain index``, so its result does not depend on which worker ran it.
 At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
 selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
@@ -13,6 +14,7 @@ selected chains (``robobert.evaluate.report``); rollout videos of the first ``vi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -27,6 +29,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from robobert.config import Config, ConfigError, require, require_image_size
+from robobert.files import atomic_write_json
 from robobert.evaluate.envs import EvalEnv
 from robobert.evaluate.policies import EvalPolicy
 from robobert.evaluate.report import write_report
@@ -35,8 +38,11 @@ from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
 
 RESULTS_FILE = "chains.jsonl"
 CONFIG_FILE = "eval_config.json"
-# settings that change what a chain's result means; the others (chains, workers, video) may change on resume
-RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset")
+KEY_FILE = "eval_key.json"
+# settings that change what a chain's result means; the others (chains, workers, video, threads) may change
+# on resume. The resume key adds the device type and a SHA-256 of the checkpoint's weights and config.
+RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset",
+               "static_size", "gripper_size")
 
 
 @dataclass
@@ -155,17 +161,49 @@ def load_finished(path: Path) -> dict[int, ChainResult]:
     return done
 
 
+def checkpoint_digest(folder: str | Path | None) -> str | None:
+    """SHA-256 over a policy folder's ``config.json`` and ``model.safetensors`` (None: no such files)."""
+    if not folder:
+        return None
+    digest = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        path = Path(folder) / name
+        if not path.is_file():
+            return None
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def result_key(cfg: EvalConfig) -> dict[str, Any]:
+    """Everything that changes a chain's result: the settings of :data:`RESULT_KEYS`, the device type
+    (CPU and CUDA draw different noise) and, for a checkpoint, the digest of its weights and config."""
+    data = cfg.to_dict()
+    key = {k: data[k] for k in RESULT_KEYS}
+    key["device_type"] = str(cfg.device).split(":")[0]
+    key["weights_sha256"] = checkpoint_digest(cfg.checkpoint) if cfg.policy == "checkpoint" else None
+    return key
+
+
 def _check_resume(out: Path, cfg: EvalConfig) -> None:
-    path = out / CONFIG_FILE
-    if path.is_file():
-        old = json.loads(path.read_text())
-        diff = {k: (old.get(k), getattr(cfg, k)) for k in RESULT_KEYS if old.get(k) != getattr(cfg, k)}
+    key = result_key(cfg)
+    key_path = out / KEY_FILE
+    if (out / RESULTS_FILE).is_file() and (out / RESULTS_FILE).stat().st_size > 0:
+        if not key_path.is_file():
+            raise ConfigError(f"{out} holds chain results without a resume key (written by an earlier version): "
+                              "their weights and settings cannot be checked; use another output folder, or delete "
+                              f"{out / RESULTS_FILE} to evaluate anew")
+        old = json.loads(key_path.read_text())
+        diff = {k: (old.get(k), v) for k, v in key.items() if old.get(k) != v}
         if diff:
+            named = {k: ("<other weights>", "<these weights>") if k == "weights_sha256" else v for k, v in diff.items()}
             raise ConfigError(
-                f"{out} holds an evaluation with other settings {diff} (stored, now); "
+                f"{out} holds an evaluation with other settings {named} (stored, now); "
                 "use another output folder or the same settings to resume"
             )
-    cfg.save(path)
+    atomic_write_json(key_path, key)
+    atomic_write_json(out / CONFIG_FILE, cfg.to_dict())
 
 
 def _seed_everything(seed: int) -> None:
@@ -211,6 +249,8 @@ def _worker_main(cfg_dict, env_factory, policy_factory, out, tasks, results) -> 
         env.close()
     except KeyboardInterrupt:
         pass
+    except ValueError as e:  # a mismatch of settings or observations: its message says it all
+        results.put(("invalid", f"{e}"))
     except BaseException:
         results.put(("error", traceback.format_exc()))
 
@@ -341,6 +381,8 @@ def _run_workers(cfg, out, env_factory, policy_factory, todo, store, done, bar) 
                 if not any(p.is_alive() for p in procs):
                     raise RuntimeError(f"all evaluation workers exited with {remaining} chains left") from None
                 continue
+            if kind == "invalid":
+                raise ConfigError(payload)
             if kind == "error":
                 raise RuntimeError(f"an evaluation worker failed:\n{payload}")
             result = ChainResult.from_dict(payload)
