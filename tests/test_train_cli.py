@@ -48,13 +48,13 @@ def test_cli_two_stage_tiny_preset(setup, tmp_path, capsys):
 
 
 def test_cli_names_bad_input(setup, tmp_path, capsys):
-    assert main(["train", "--out", str(tmp_path / "r1")]) == 1
+    assert main(["train", "--out", str(tmp_path / "r1")]) == 2
     assert "--data" in capsys.readouterr().err
-    assert main(["train", "--out", str(tmp_path / "r2"), "--resume"]) == 1
+    assert main(["train", "--out", str(tmp_path / "r2"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
-    assert main(["train", "--out", str(tmp_path / "r3"), "--data", str(tmp_path / "missing"), "--quiet"]) == 1
+    assert main(["train", "--out", str(tmp_path / "r3"), "--data", str(tmp_path / "missing"), "--quiet"]) == 2
     assert "missing" in capsys.readouterr().err
-    assert main(["train", "--out", str(tmp_path / "r4"), "--recipe", "stage2", "--data", str(setup.store)]) == 1
+    assert main(["train", "--out", str(tmp_path / "r4"), "--recipe", "stage2", "--data", str(setup.store)]) == 2
     assert "init_from" in capsys.readouterr().err
 
 

@@ -30,6 +30,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from robobert.files import atomic_write_json
 from robobert.train.ema import EMA
 from robobert.train.sampler import DataPosition
 
@@ -76,15 +77,6 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path} is not a readable safetensors file ({e}); the checkpoint is corrupt") from e
-
-
-def _atomic_write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def reloaded_prefixes(model: torch.nn.Module) -> tuple[str, ...]:
@@ -216,7 +208,7 @@ def save_checkpoint(root: str | Path, step: int, *, model: torch.nn.Module, ema:
     accelerator.wait_for_everyone()
     rng_meta, rng_tensors = capture_rng(generators)
     save_file(_saveable(rng_tensors), str(tmp / "state" / f"rng_rank{rank}.safetensors"))
-    _atomic_write_json(tmp / "state" / f"rng_rank{rank}.json", rng_meta)
+    atomic_write_json(tmp / "state" / f"rng_rank{rank}.json", rng_meta)
     if main:
         ema.model.save_pretrained(tmp / "policy")
         skip = reloaded_prefixes(model)
@@ -236,16 +228,33 @@ def save_checkpoint(root: str | Path, step: int, *, model: torch.nn.Module, ema:
             "scheduler": _scheduler_meta(scheduler),
             "extra": extra or {},
         }
-        _atomic_write_json(tmp / "state" / "trainer.json", trainer)
+        atomic_write_json(tmp / "state" / "trainer.json", trainer)
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
-        _atomic_write_json(root / LATEST, {"path": final.name, "step": int(step)})
+        atomic_write_json(root / LATEST, {"path": final.name, "step": int(step)})
         olds = sorted(p for p in root.glob("step_*") if p != final)
         for old in olds[: max(0, len(olds) - (keep - 1))]:
             shutil.rmtree(old, ignore_errors=True)
     accelerator.wait_for_everyone()
     return final
+
+
+def read_trainer_state(path: str | Path) -> dict[str, Any]:
+    """``state/trainer.json`` of the checkpoint at ``path`` (step, data position, extra metadata)."""
+    tj = Path(path) / "state" / "trainer.json"
+    if not tj.is_file():
+        raise CheckpointError(f"{path} is not a training checkpoint (no state/trainer.json)")
+    try:
+        return json.loads(tj.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{tj} is not valid JSON: {e}") from e
+
+
+def read_extra(path: str | Path) -> dict[str, Any]:
+    """The ``extra`` metadata a checkpoint was saved with (the run's config, the log window, ...)."""
+    extra = read_trainer_state(path).get("extra")
+    return extra if isinstance(extra, dict) else {}
 
 
 def load_checkpoint(path: str | Path, *, model: torch.nn.Module, ema: EMA, optimizer: torch.optim.Optimizer,
@@ -255,12 +264,7 @@ def load_checkpoint(path: str | Path, *, model: torch.nn.Module, ema: EMA, optim
     path = Path(path)
     state_dir = path / "state"
     tj = state_dir / "trainer.json"
-    if not tj.is_file():
-        raise CheckpointError(f"{path} is not a training checkpoint (no state/trainer.json)")
-    try:
-        trainer = json.loads(tj.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{tj} is not valid JSON: {e}") from e
+    trainer = read_trainer_state(path)
     if trainer.get("format") != STATE_FORMAT:
         raise CheckpointError(f"{tj}: unsupported checkpoint format {trainer.get('format')!r}")
     if trainer["world_size"] != accelerator.num_processes:
@@ -270,7 +274,12 @@ def load_checkpoint(path: str | Path, *, model: torch.nn.Module, ema: EMA, optim
     device = next(model.parameters()).device
     skip = reloaded_prefixes(model)
     for target, name in ((model, "model.safetensors"), (ema.model, "ema.safetensors")):
-        missing, unexpected = target.load_state_dict(_load_tensors(state_dir / name), strict=False)
+        try:
+            missing, unexpected = target.load_state_dict(_load_tensors(state_dir / name), strict=False)
+        except RuntimeError as e:  # size mismatches: the policy config was edited since the checkpoint
+            first = next((line.strip() for line in str(e).splitlines() if "size mismatch" in line), str(e)[:200])
+            raise CheckpointError(f"{path}/state/{name}: the weights do not fit the policy built from the "
+                                  f"configuration ({first}); the architecture cannot change on resume") from e
         missing = [k for k in missing if not k.startswith(skip)] if skip else missing
         if missing or unexpected:
             raise CheckpointError(f"{path}/state/{name}: weights do not match the policy (missing {missing[:5]}, "

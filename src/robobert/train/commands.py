@@ -22,7 +22,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "folder per stage (checkpoints, metrics.csv, loss_curve.png, policy/) and RUN/policy. "
                     "Interrupt with Ctrl-C (a checkpoint is written) and continue with --resume.")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its run_config.json")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its run_config.json; may change only stage lengths "
+                        "(--steps, --epochs: extend), learning rates (--lr, --encoder-lr) and bookkeeping "
+                        "options, and refuses the rest (seed, batch size, data, policy)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start a new run in an --out that holds a run or other files (removes only what a run "
+                        "writes: run_config.json, stage folders, the policy's files; says what goes)")
     p.add_argument("--config", help="a run_config.json to start from (other options override it)")
     p.add_argument("--preset", default=None,
                    help="policy preset: tiny or paper (default: tiny); paper also takes the official optimisation "
@@ -73,10 +79,10 @@ def build_run_config(args: argparse.Namespace):
     from robobert.data import AugmentConfig
     from robobert.policy import make_preset
     from robobert.train.config import RunConfig, paper_stages
-    from robobert.train.recipe import align_data_with_policy
+    from robobert.train.recipe import align_data_with_policy, load_run_config
 
-    if args.config:
-        cfg = RunConfig.load(args.config)
+    if args.resume or args.config:  # on resume: the run's own config, the options given change it (checked)
+        cfg = load_run_config(args.out) if args.resume else RunConfig.load(args.config)
         if args.preset:
             cfg = align_data_with_policy(cfg.replace(policy=make_preset(args.preset)))
     else:
@@ -124,22 +130,19 @@ def _train(args: argparse.Namespace) -> int:
     from robobert.config import ConfigError
     from robobert.data import DataError
     from robobert.train.checkpoint import CheckpointError
-    from robobert.train.recipe import load_run_config, train
+    from robobert.files import FolderBusyError
+    from robobert.train.recipe import train
     from robobert.train.trainer import NonFiniteLossError
 
     try:
-        if args.resume:
-            if args.config or args.data or args.preset:
-                print("note: --resume continues with RUN/run_config.json; --config/--data/--preset are ignored",
-                      file=sys.stderr)
-            cfg = load_run_config(args.out)
-        else:
-            cfg = build_run_config(args)
-        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu)
+        if args.resume and args.config:
+            raise ConfigError("--resume continues RUN/run_config.json; --config starts a new run (drop one)")
+        cfg = build_run_config(args)
+        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, overwrite=args.overwrite)
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError,
-            ImportError) as e:
+            ImportError, FolderBusyError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     if not result.main_process:
         return 0 if result.completed else 130
     for stage in result.stages:

@@ -16,16 +16,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
 from robobert.config import ConfigError
-from robobert.train.config import RunConfig
+from robobert.files import LOCK_FILE, MARKER, FolderLock, describe_entries, is_owned, mark_owned, move_files_into
+from robobert.train.config import STAGE_NAMES, RunConfig
+from robobert.train.checkpoint import latest_checkpoint
+from robobert.train.resume import check_length, check_resume, stage_length
 from robobert.train.trainer import DONE, StageResult, run_stage
 
 RUN_CONFIG = "run_config.json"
+RUN_KIND = "training-run"
 
 
 @dataclasses.dataclass
@@ -75,13 +79,13 @@ def make_accelerator(run_cfg: RunConfig, cpu: bool = False) -> Any:
 
 
 def _copy_policy(src: Path, dst: Path) -> None:
+    """Install the files of the policy folder ``src`` into ``dst`` (each atomically), keeping whatever
+    else ``dst`` holds, such as the evaluations written into it (``dst/eval-*/``)."""
     tmp = dst.with_name(f".tmp-{dst.name}")
     if tmp.exists():
         shutil.rmtree(tmp)
     shutil.copytree(src, tmp)
-    if dst.exists():
-        shutil.rmtree(dst)
-    os.replace(tmp, dst)
+    move_files_into(tmp, dst)
 
 
 def _done_result(name: str, folder: Path) -> StageResult:
@@ -92,39 +96,134 @@ def _done_result(name: str, folder: Path) -> StageResult:
 
 
 def load_run_config(out: str | Path) -> RunConfig:
-    """The RunConfig saved in a run folder (what ``--resume`` continues)."""
+    """The RunConfig saved in a run folder (what ``--resume`` continues), with ``out`` set to that
+    folder (a run folder that was moved continues where it is now)."""
     path = Path(out) / RUN_CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: {out} is not a robobert training run (nothing to resume)")
-    return RunConfig.load(path)
+    return RunConfig.load(path).replace(out=str(out))
+
+
+def is_run_folder(out: Path) -> bool:
+    """Whether ``out`` is a training run folder this tool wrote (its marker, or a run_config.json)."""
+    return is_owned(out, RUN_KIND) or (out / RUN_CONFIG).is_file()
+
+
+def _own_entries(out: Path) -> list[Path]:
+    """What a training run writes into its folder (stage folders, run_config.json, the policy's files)."""
+    names = [RUN_CONFIG, MARKER, *STAGE_NAMES]
+    own = [out / n for n in names if (out / n).exists()]
+    policy = out / "policy"
+    if policy.is_dir():
+        own += [p for p in policy.iterdir() if p.is_file()]
+    return own
+
+
+def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
+    """Before a new run writes into ``out``: refuse a run folder or any non-empty folder unless
+    ``overwrite``; with it, remove what an earlier run wrote and say what goes. Entries a run does not
+    write (``policy/eval-*/``, a user's files) are never removed."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"{out} exists and is not a folder")
+    entries = [p for p in out.iterdir() if p.name != LOCK_FILE]
+    if not entries:
+        return
+    ours = is_run_folder(out)
+    if not overwrite:
+        if ours:
+            raise ConfigError(f"{out} holds a training run ({describe_entries(out)}): continue it with --resume, "
+                              "start another run folder, or pass --overwrite to replace its checkpoints and policy")
+        raise ConfigError(f"{out} is not empty and is not a training run ({describe_entries(out)}): use another "
+                          "run folder, or pass --overwrite to train into it anyway")
+    own = _own_entries(out)
+    if own:
+        print(f"--overwrite: deleting {', '.join(str(p.relative_to(out)) for p in own)} in {out}", file=sys.stderr)
+    for p in own:
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    kept = [p for p in out.rglob("*") if p.is_file() and p.name != LOCK_FILE]
+    if kept:
+        print(f"--overwrite: keeping {len(kept)} file(s) this run does not write ({describe_entries(out)})",
+              file=sys.stderr)
+
+
+def _stage_done(folder: Path, stage: Any, last: bool, name: str) -> bool:
+    """Whether a finished stage is skipped on resume: yes unless its length changed. A changed length
+    continues the stage from its final checkpoint when it is the recipe's last stage; earlier stages
+    cannot change (the next stage already started from them)."""
+    if not ((folder / DONE).is_file() and (folder / "policy").is_dir()):
+        return False
+    try:
+        info = json.loads((folder / DONE).read_text())
+    except (OSError, ValueError):
+        return False
+    recorded = info.get("length")
+    now = stage_length(stage.train)
+    if recorded is None:  # written by an earlier version: only a step count to compare
+        same = stage.train.epochs is not None or int(info.get("steps", -1)) == stage.train.steps
+    else:
+        same = recorded == now
+    if same:
+        return True
+    if not last:
+        raise ConfigError(f"{name} is finished with length {recorded or info.get('steps')}; its length cannot change "
+                          f"to {now} on resume because the next stage started from it: start a new run folder")
+    return False
 
 
 def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = None, progress: bool = True,
-          cpu: bool = False, accelerator: Any | None = None) -> TrainResult:
+          cpu: bool = False, accelerator: Any | None = None, overwrite: bool = False) -> TrainResult:
     """Run ``run_cfg``'s recipe into ``run_cfg.out``; the function the CLI and the quickstart call.
 
     ``resume``: stages with ``DONE.json`` are skipped, an unfinished stage continues from its newest
     checkpoint. ``stop_after``: stop (checkpointed, resumable) after that many optimizer steps in
     this call, over all stages. ``cpu``: train on the CPU even when a GPU is present.
+
+    A new run (``resume=False``) refuses a folder holding a run or anything else unless ``overwrite``
+    (which removes only what a run writes, saying so). A resume may change what
+    :mod:`robobert.train.resume` allows and refuses the rest. The folder is locked while training:
+    a second training on it fails at once (:class:`robobert.files.FolderBusyError`).
     """
     check_run_config(run_cfg)
     out = Path(run_cfg.out)
     accelerator = accelerator or make_accelerator(run_cfg, cpu=cpu)
+    main = accelerator.is_main_process
     saved = out / RUN_CONFIG
-    if resume and saved.is_file() and RunConfig.load(saved).to_dict() != run_cfg.to_dict():
-        raise ConfigError(f"{saved} differs from the configuration given: resume with the saved one "
-                          f"(robobert train --out {out} --resume) or start a new run folder")
-    if accelerator.is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        run_cfg.save(saved)
-    accelerator.wait_for_everyone()
+    lock = FolderLock(out, "training")
+    if main:
+        if resume and saved.is_file():  # refused changes are refused before anything is written
+            check_resume(RunConfig.load(saved).replace(out=str(out)), run_cfg, str(saved))
+            for name in run_cfg.stage_names():
+                found = latest_checkpoint(out / name / "checkpoints")
+                if found is not None and run_cfg.stage(name).train.epochs is None:
+                    check_length(found, name, run_cfg.stage(name).train.steps)
+        elif not resume:
+            _prepare_fresh_run(out, overwrite)
+        lock.acquire()
+    try:
+        if main:
+            mark_owned(out, RUN_KIND)
+            run_cfg.save(saved)
+        accelerator.wait_for_everyone()
+        return _run_recipe(run_cfg, out, accelerator, resume, stop_after, progress)
+    finally:
+        lock.release()
+
+
+def _run_recipe(run_cfg: RunConfig, out: Path, accelerator: Any, resume: bool, stop_after: int | None,
+                progress: bool) -> TrainResult:
     results: list[StageResult] = []
     previous: Path | None = None
     budget = stop_after
-    for name in run_cfg.stage_names():
+    names = run_cfg.stage_names()
+    for name in names:
         stage = run_cfg.stage(name)
         folder = out / name
-        if resume and (folder / DONE).is_file() and (folder / "policy").is_dir():
+        if resume and _stage_done(folder, stage, name == names[-1], name):
             results.append(_done_result(name, folder))
             previous = folder / "policy"
             continue

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
-import os
 import shutil
 import signal
 import threading
@@ -30,12 +28,14 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from robobert.config import ConfigError
+from robobert.files import atomic_write_json, move_files_into
 from robobert.train.batches import TrainStep, check_batch, to_device
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from robobert.train.config import RunConfig, StageConfig
 from robobert.train.ema import EMA
 from robobert.train.logging import CSV_NAME, PNG_NAME, MetricsLogger, plot_loss_curve
 from robobert.train.optim import build_optimizer, build_scheduler
+from robobert.train.resume import apply_rates, check_against_checkpoint, configured_rates, stage_length
 from robobert.train.sampler import BatchStream, DataPosition, SeededSamples
 from robobert.train.validation import validate
 
@@ -101,14 +101,13 @@ class _StopFlag:
 
 
 def export_policy(policy: Any, folder: Path) -> Path:
-    """``policy.save_pretrained`` into ``folder`` atomically (temporary folder, then rename)."""
+    """``policy.save_pretrained`` into ``folder``: written into a temporary folder, then each file moved
+    in atomically; whatever else ``folder`` holds (evaluations, notes) is kept."""
     tmp = folder.with_name(f".tmp-{folder.name}")
     if tmp.exists():
         shutil.rmtree(tmp)
     policy.save_pretrained(tmp)
-    if folder.exists():
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
+    move_files_into(tmp, folder)
     return folder
 
 
@@ -168,13 +167,21 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     step_module = TrainStep(policy, augmenter, aug_gen)
     step_module, optimizer = accelerator.prepare(step_module, optimizer)
     ema = EMA(policy, tc.ema)
+    rates = configured_rates(optimizer)
 
-    start_step, position, resumed_from = 0, DataPosition(), None
+    start_step, position, resumed_from, window_loss = 0, DataPosition(), None, []
     found = latest_checkpoint(ckpt_root) if resume else None
     if found is not None:
+        notes = check_against_checkpoint(found, run_cfg, name, tc)  # before loading: an edited policy is named
         state = load_checkpoint(found, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
                                 accelerator=accelerator, generators=generators)
         start_step, position, resumed_from = state.step, state.position, state.step
+        apply_rates(optimizer, scheduler, rates, tc)
+        # the losses since the last log line, so the first line after a resume averages the same steps
+        window_loss = [float(v) for v in state.extra.get("window_loss", [])]
+        if main and notes:
+            print(f"[robobert] {name}: resuming at step {start_step} of {tc.steps} with {'; '.join(notes)}",
+                  flush=True)
     elif main and ckpt_root.exists() and not resume:
         shutil.rmtree(ckpt_root)
     accelerator.wait_for_everyone()
@@ -216,11 +223,12 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     def checkpoint(step: int) -> Path:
         return save_checkpoint(ckpt_root, step, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
                                position=stream.position, accelerator=accelerator, keep=tc.keep_checkpoints,
-                               generators=generators, extra={"stage": name, "run": str(run_cfg.out)})
+                               generators=generators, extra={"stage": name, "run": str(run_cfg.out),
+                                                             "run_config": run_cfg.to_dict(),
+                                                             "window_loss": list(window_loss)})
 
     step = start_step
     last_saved = start_step if found is not None else -1
-    window_loss: list[float] = []
     t_compute = t_data = 0.0
     samples = 0
     val_metrics: dict[str, float] = {}
@@ -303,12 +311,11 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         export_policy(ema.model, policy_dir)
         logger.close()
         plot_loss_curve(stage_dir / CSV_NAME, stage_dir / PNG_NAME, title=f"{name}: {Path(run_cfg.out).name}")
-        summary = {"stage": name, "steps": step, "policy": "policy", "validation": val_metrics,
+        summary = {"stage": name, "steps": step, "length": stage_length(stage.train), "policy": "policy",
+                   "validation": val_metrics,
                    "samples_per_s": _rate(samples, t_compute + t_data),
                    "data_wait_share": _share(t_data, t_compute + t_data)}
-        tmp = stage_dir / f".{DONE}.tmp"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        tmp.replace(stage_dir / DONE)
+        atomic_write_json(stage_dir / DONE, summary)
     else:
         logger.close()
     accelerator.wait_for_everyone()
@@ -329,4 +336,4 @@ def _nonfinite_message(stage: str, what: str, value: float, step: int, ckpt_root
     last = latest_checkpoint(ckpt_root)
     keep = f"the last good checkpoint is {last}" if last else "no checkpoint had been written yet"
     return (f"{stage}: the {what} is {value} at optimizer step {step}; training stopped ({keep}). "
-            f"Lower the learning rate or check the data, then re-run with --resume.")
+            f"Lower the learning rate or check the data, then re-run with --resume (e.g. --resume --lr SMALLER).")

@@ -1,0 +1,44 @@
+"""The shared file mechanics: atomic writes, installing a folder's files, ownership markers."""
+
+import json
+
+import pytest
+
+from robobert.files import (FolderBusyError, FolderLock, atomic_write_json, is_owned, mark_owned,
+                            move_files_into)
+
+
+def test_atomic_write_replaces_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "sub" / "a.json"
+    atomic_write_json(path, {"x": 1})
+    atomic_write_json(path, {"x": 2})
+    assert json.loads(path.read_text()) == {"x": 2} and [p.name for p in path.parent.iterdir()] == ["a.json"]
+
+
+def test_move_files_into_keeps_what_the_source_lacks(tmp_path):
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    (src / "nested").mkdir(parents=True)
+    (src / "model.safetensors").write_text("new")
+    (src / "nested" / "x.json").write_text("n")
+    (dst / "eval-playtable-D").mkdir(parents=True)
+    (dst / "eval-playtable-D" / "results.json").write_text("keep")
+    (dst / "model.safetensors").write_text("old")
+    assert move_files_into(src, dst) == ["model.safetensors", "nested/x.json"]
+    assert (dst / "model.safetensors").read_text() == "new" and (dst / "nested" / "x.json").read_text() == "n"
+    assert (dst / "eval-playtable-D" / "results.json").read_text() == "keep" and not src.exists()
+
+
+def test_markers_name_their_kind(tmp_path):
+    mark_owned(tmp_path, "convert-partial")
+    assert is_owned(tmp_path, "convert-partial") and not is_owned(tmp_path, "training-run")
+    (tmp_path / ".robobert").write_text("not json")
+    assert not is_owned(tmp_path, "convert-partial")
+
+
+def test_a_lock_is_exclusive_until_released(tmp_path):
+    first = FolderLock(tmp_path, "training").acquire()
+    with pytest.raises(FolderBusyError, match="in use by another training process"):
+        FolderLock(tmp_path, "training").acquire()
+    first.release()
+    with FolderLock(tmp_path, "training"):
+        pass
