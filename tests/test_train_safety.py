@@ -85,6 +85,12 @@ def test_resume_keeps_evaluations_in_the_policy_folder_and_extends_the_last_stag
     assert json.loads((run / "stage2" / "DONE.json").read_text())["steps"] == 4
     rc = main(["train", "--out", str(run), "--resume", "--quiet", "--steps", "6"])  # stage 1 is done
     assert rc == 2 and "stage1 is finished" in capsys.readouterr().err
+    # --lr applies to every stage; the finished stage 1 keeps the record of what it was trained with
+    assert main(["train", "--out", str(run), "--resume", "--quiet", "--steps-stage2", "5", "--lr", "0.005"]) == 0
+    captured = capsys.readouterr()
+    assert "note: stage1 is finished" in captured.err and "stage2.train.lr: 0.001 -> 0.005" in captured.out
+    saved = load_run_config(run)
+    assert saved.stage1.train.lr == 0.001 and saved.stage2.train.lr == 0.005 and saved.stage2.train.steps == 5
 
 
 def test_resume_applies_a_new_learning_rate_and_refuses_what_changes_the_run(setup, tmp_path, capsys):

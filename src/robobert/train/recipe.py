@@ -151,6 +151,25 @@ def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
               file=sys.stderr)
 
 
+def _keep_finished_stages(saved: RunConfig, run_cfg: RunConfig, out: Path, report: bool) -> RunConfig:
+    """``run_cfg`` with the stage configs of finished stages that a resume skips put back as saved, so
+    that run_config.json keeps recording what they were trained with (options such as --lr apply to
+    every stage; on a finished one they would change nothing). Says so when it puts one back; a changed
+    length of a finished stage that is not the last is refused here, before anything is written."""
+    names = run_cfg.stage_names()
+    kept = {}
+    for name in names:
+        folder = out / name
+        if name not in saved.stage_names() or run_cfg.stage(name) == saved.stage(name) or not (folder / DONE).is_file():
+            continue
+        if _stage_done(folder, run_cfg.stage(name), name == names[-1], name):  # raises on a refused length
+            kept[name] = saved.stage(name)
+            if report:
+                print(f"note: {name} is finished; the changed settings apply only to the stages still to train",
+                      file=sys.stderr)
+    return run_cfg.replace(**kept) if kept else run_cfg
+
+
 def _stage_done(folder: Path, stage: Any, last: bool, name: str) -> bool:
     """Whether a finished stage is skipped on resume: yes unless its length changed. A changed length
     continues the stage from its final checkpoint when it is the recipe's last stage; earlier stages
@@ -194,6 +213,8 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
     main = accelerator.is_main_process
     saved = out / RUN_CONFIG
     lock = FolderLock(out, "training")
+    if resume and saved.is_file():
+        run_cfg = _keep_finished_stages(RunConfig.load(saved).replace(out=str(out)), run_cfg, out, report=main)
     if main:
         if resume and saved.is_file():  # refused changes are refused before anything is written
             check_resume(RunConfig.load(saved).replace(out=str(out)), run_cfg, str(saved))
