@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import base64
 import os
-import platform
 import socket
 import struct
 import subprocess
@@ -28,16 +27,12 @@ import threading
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_line  # noqa: E402
+
 HOST = "127.0.0.1"
 DECLARED = 64 * 1024 * 1024
 PIECE = 64 * 1024
-
-
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    load = os.getloadavg()[0]
-    return f"{platform.platform()} | {cpu} | {os.cpu_count()} CPUs | load {load:.1f} | python {platform.python_version()}"
 
 
 def rss_mb(pid: int) -> float:
@@ -148,7 +143,7 @@ def main() -> None:
     counts_n = [int(v) for v in args.n.split(",")]
     if any(not 1 <= n <= 200 for n in counts_n) or not 0 < args.seconds <= 30:
         raise SystemExit("--n values must lie in 1..200 and --seconds in (0, 30]")
-    print(machine())
+    print(machine_line())
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = make_checkpoint(Path(tmp))
         env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -135,7 +135,7 @@ def test_calvin_guard_names_how_to_install(tmp_path):
     from robobert.cli import main
 
     assert main(["eval", "--env", "calvin", "--policy", "noop", "--calvin-dataset", str(tmp_path),
-                 "--out", str(tmp_path / "cli")]) == 1
+                 "--out", str(tmp_path / "cli")]) == 2
 
 
 def test_fnv1_matches_the_reference_values():
@@ -173,7 +173,7 @@ def test_checkpoint_policy_on_the_table(tmp_path):
     summary = evaluate(EvalConfig(policy="checkpoint", checkpoint=str(ckpt), chains=1, max_steps=12), tmp_path / "ev",
                        progress=False)
     assert summary["num_chains"] == 1 and 0 <= summary["avg_len"] <= 5
-    with pytest.raises(KeyError, match="rgb_gripper"):
+    with pytest.raises(ValueError, match="rgb_gripper"):
         env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), None)
 
 

@@ -34,7 +34,7 @@ def test_cli_two_stage_tiny_preset(setup, tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     assert "policy:" in capsys.readouterr().out
     cfg = load_run_config(out)
-    assert cfg.policy.name == "tiny" and cfg.stage1.train.steps == 2 and cfg.stage2.language == "natural"
+    assert cfg.policy.name == "tiny" and cfg.stage1.train.steps == 2 and cfg.stage2.language == "natural+standard"
     policy = RoboBERTPolicy.from_pretrained(out / "policy")
     assert policy.config.name == "tiny"
     assert json.loads((out / "stage2" / "DONE.json").read_text())["steps"] == 2

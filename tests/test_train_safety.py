@@ -189,3 +189,12 @@ def _saved(cfg, tmp_path) -> str:
     path = tmp_path / "cfg.json"
     cfg.save(path)
     return str(path)
+
+
+def test_a_run_that_never_wrote_a_checkpoint_starts_anew_without_overwrite(setup, tmp_path):
+    run = tmp_path / "run"
+    cfg = micro_run_config(setup, run, recipe="stage1", steps=1)
+    cfg.save(run / "run_config.json")  # what a run that failed while loading its encoders leaves
+    (run / "notes.txt").write_text("keep")
+    assert train(cfg, progress=False).completed
+    assert (run / "notes.txt").read_text() == "keep"

@@ -119,16 +119,18 @@ class FolderBusyError(RuntimeError):
 class FolderLock:
     """An exclusive advisory lock on ``folder`` (``with FolderLock(run, "training"): ...``).
 
-    Taking it fails at once with :class:`FolderBusyError`, naming the holder's process id and command,
+    With ``wait`` it blocks until free (the meeting point of ranks, :func:`robobert.ranks.folder_lock`).
+    Without, taking it fails at once with :class:`FolderBusyError`, naming the holder's process id and command,
     while another live process holds it. A lock file left by a process that died is not held by
     anyone (the kernel drops ``flock`` locks with their process) and is taken over. Platforms without
     ``fcntl`` get no lock.
     """
 
-    def __init__(self, folder: str | Path, what: str) -> None:
+    def __init__(self, folder: str | Path, what: str, name: str = LOCK_FILE, wait: bool = False) -> None:
         self.folder = Path(folder)
         self.what = what
-        self.path = self.folder / LOCK_FILE
+        self.path = self.folder / name
+        self.wait = wait  # block until the holder releases it, instead of failing at once
         self._fd: int | None = None
 
     def acquire(self) -> "FolderLock":
@@ -139,7 +141,7 @@ class FolderLock:
         self.folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX if self.wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             try:
                 holder = json.loads(os.pread(fd, 4096, 0).decode() or "{}")

@@ -119,6 +119,12 @@ def _own_entries(out: Path) -> list[Path]:
     return own
 
 
+def _has_trained(out: Path) -> bool:
+    """Whether the run folder ``out`` holds anything trained: a checkpoint, a finished stage, a policy."""
+    return (out / "policy" / "model.safetensors").is_file() or any(
+        any((out / n / "checkpoints").glob("step_*")) or (out / n / DONE).is_file() for n in STAGE_NAMES)
+
+
 def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
     """Before a new run writes into ``out``: refuse a run folder or any non-empty folder unless
     ``overwrite``; with it, remove what an earlier run wrote and say what goes. Entries a run does not
@@ -131,6 +137,9 @@ def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
     if not entries:
         return
     ours = is_run_folder(out)
+    quiet = False
+    if ours and not overwrite and not _has_trained(out):  # a run that stopped before its first checkpoint:
+        overwrite = quiet = True                              # nothing trained to lose, start it anew
     if not overwrite:
         if ours:
             raise ConfigError(f"{out} holds a training run ({describe_entries(out)}): continue it with --resume, "
@@ -138,7 +147,7 @@ def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
         raise ConfigError(f"{out} is not empty and is not a training run ({describe_entries(out)}): use another "
                           "run folder, or pass --overwrite to train into it anyway")
     own = _own_entries(out)
-    if own:
+    if own and not quiet:
         print(f"--overwrite: deleting {', '.join(str(p.relative_to(out)) for p in own)} in {out}", file=sys.stderr)
     for p in own:
         if p.is_dir():
@@ -183,9 +192,9 @@ def _stage_done(folder: Path, stage: Any, last: bool, name: str) -> bool:
     recorded = info.get("length")
     now = stage_length(stage.train)
     if recorded is None:  # written by an earlier version: only a step count to compare
-        same = stage.train.epochs is not None or int(info.get("steps", -1)) == stage.train.steps
+        same = stage.train.epochs is not None or int(info.get("steps", -1)) == stage.train.resolve_steps(0).steps
     else:
-        same = recorded == now
+        same = {k: recorded.get(k) for k in now} == now
     if same:
         return True
     if not last:
@@ -221,7 +230,7 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
             for name in run_cfg.stage_names():
                 found = latest_checkpoint(out / name / "checkpoints")
                 if found is not None and run_cfg.stage(name).train.epochs is None:
-                    check_length(found, name, run_cfg.stage(name).train.steps)
+                    check_length(found, name, run_cfg.stage(name).train.resolve_steps(0).steps)
         elif not resume:
             _prepare_fresh_run(out, overwrite)
         lock.acquire()

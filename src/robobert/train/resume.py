@@ -3,7 +3,7 @@
 A checkpoint records the full ``RunConfig`` it was trained with. On ``--resume`` the configuration
 given (``run_config.json``, possibly edited, plus command-line options) is compared with it:
 
-- **May change** (applied, and reported): a stage's length (``steps`` / ``epochs``: the cosine
+- **May change** (applied, and reported): a stage's length (``steps`` / ``epochs`` / ``max_steps``: the cosine
   schedule is laid over the new length from the resumed step on; a finished last stage is extended
   from its final checkpoint), its learning rates (``lr``, ``encoder_lr``: written into the optimizer's
   parameter groups and the schedule's base rates), and what only changes bookkeeping
@@ -27,7 +27,7 @@ from robobert.train.checkpoint import read_extra, read_trainer_state
 from robobert.train.config import RunConfig, TrainConfig
 from robobert.train.optim import lr_factor
 
-LENGTH = ("steps", "epochs")
+LENGTH = ("steps", "epochs", "max_steps")
 RATES = ("lr", "encoder_lr")
 BOOKKEEPING = ("checkpoint_every", "keep_checkpoints", "val_every", "val_batches", "log_every", "num_workers",
                "tensorboard", "wandb", "precision")
@@ -73,7 +73,7 @@ def check_resume(old: RunConfig, new: RunConfig, where: str) -> list[str]:
 
 def stage_length(tc: TrainConfig) -> dict[str, Any]:
     """The length fields of a stage's config as written (``epochs`` not yet resolved to steps)."""
-    return {"steps": tc.steps, "epochs": tc.epochs}
+    return {"steps": tc.steps, "epochs": tc.epochs, "max_steps": tc.max_steps}
 
 
 def check_against_checkpoint(path: Path, run_cfg: RunConfig, stage: str, tc: TrainConfig) -> list[str]:

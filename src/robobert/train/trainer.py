@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from robobert.config import ConfigError
 from robobert.files import atomic_write_json, move_files_into
+from robobert.policy.normalize import check_raw_action_range
 from robobert.train.batches import TrainStep, check_batch, to_device
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from robobert.train.config import RunConfig, StageConfig
@@ -153,6 +154,8 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
         raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
                           f"{policy.config.action_dim}; set policy.action_dim to {action_dim}")
     stats = dict(train_ds.action_stats)
+    check_raw_action_range(policy.config.normalization, stats,
+                           policy.config.diffusion.clip_sample_range if policy.config.diffusion.clip_sample else None)
     if policy.config.proprio_dim:  # the policy standardises its proprioception with the data's statistics
         p = policy.config.proprio_dim
         stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
@@ -162,7 +165,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     policy.to(device)
     optimizer = build_optimizer(groups, tc)
     scheduler = build_scheduler(optimizer, tc)
-    augmenter, aug_gen = make_augmenter(run_cfg.data.augment, device, tc.seed * 1000 + rank + 1)
+    augmenter, aug_gen = make_augmenter(run_cfg.data.augment.for_stage(name), device, tc.seed * 1000 + rank + 1)
     generators = {"augment": aug_gen}
     step_module = TrainStep(policy, augmenter, aug_gen)
     step_module, optimizer = accelerator.prepare(step_module, optimizer)
@@ -256,10 +259,12 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
                             loss, logs = step_module(batch)
                         value = float(loss.detach())
                         bad = not math.isfinite(value)
-                        if world > 1:
-                            flags = torch.tensor([float(bad), float(stop_flag.requested)], device=device)
+                        if world > 1:  # one all-reduce: any rank's NaN or Ctrl-C, and the global mean loss
+                            flags = torch.tensor([float(bad), float(stop_flag.requested), 0.0 if bad else value],
+                                                 device=device, dtype=torch.float64)
                             flags = accelerator.reduce(flags, reduction="sum")
                             bad, stop_flag.requested = bool(flags[0] > 0), bool(flags[1] > 0)
+                            value = value if bad else float(flags[2]) / world
                         if bad:
                             raise NonFiniteLossError(_nonfinite_message(name, "loss", value, step + 1, ckpt_root))
                         accelerator.backward(loss / tc.grad_accum)
