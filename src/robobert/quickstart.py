@@ -44,6 +44,8 @@ SECONDS_PER_CONVERTED_FRAME = 0.0013  # one frame into the store (cameras 96 + 8
 FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.42   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
                                 # on, checkpoints and validation included (FiLM + keypoints: 4436 in 1861 s)
+GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
+                                # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
 SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
                                 # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
@@ -79,6 +81,9 @@ class QuickstartConfig(Config):
     not in CALVIN); 0: the scenes' own layouts."""
     fixture_swap: float = 0.0
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
+    grounding_weight: float = 0.0
+    """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
+    not in the paper); 0: off."""
     chains: int = 20
     max_steps: int = 360
     workers: int = 2
@@ -102,6 +107,7 @@ class QuickstartConfig(Config):
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(self.workers >= 1, "workers must be >= 1")
@@ -132,7 +138,8 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
     chain = overrides.get("chain", 1)
     demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    steps = max(20, int(seconds * SHARE_TRAIN / SECONDS_PER_TRAIN_STEP))
+    step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if overrides.get("grounding_weight", 0) > 0 else 1.0)
+    steps = max(20, int(seconds * SHARE_TRAIN / step_s))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
                   steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
@@ -150,7 +157,8 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     return {
         "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.chain) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.chain) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
-        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32,
+        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32
+                 * (GROUNDING_STEP_FACTOR if cfg.grounding_weight > 0 else 1.0),
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }
@@ -273,7 +281,8 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
 
         def stage_train(stage, steps: int, seed: int):
             return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed, lr=LEARNING_RATE,
-                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10))
+                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10),
+                                       grounding_weight=cfg.grounding_weight)
 
         run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
@@ -352,6 +361,9 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
                         "PROB (not in CALVIN; default 0)")
+    p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
+                   help="train the vision encoder to locate the named objects too, with this weight beside the action "
+                        "loss (robobert.policy.grounding; not in the paper; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 

@@ -239,7 +239,9 @@ class Augmenter:
 
         Order: translation, resized crop, rotation, colour jitter, salt-and-pepper (so impulses stay
         pure black/white).
-        Other keys are passed through untouched.
+        Other keys are passed through untouched. For object labels that must follow the pixels, a
+        translation records its shifts as ``translate_shift`` {camera: ``(B, 2)`` long ``(dy, dx)``} and a
+        resized crop or rotation the frames it warped as ``warped`` {camera: ``(B, To)`` bool}.
         """
         cfg = self.cfg
         images = {c: to_float_images(x) for c, x in batch["images"].items()}
@@ -249,6 +251,7 @@ class Augmenter:
         if first.dim() != 5 or first.shape[-1] != 3:
             raise ValueError(f"images must be (B, To, H, W, 3), got {tuple(first.shape)}")
         bsz, dev = first.shape[0], first.device
+        shifts = {}
         if cfg.translate and cfg.translate_amplitude > 0:
             for c, x in images.items():
                 h, w = x.shape[2:4]
@@ -256,16 +259,20 @@ class Augmenter:
                 size = torch.tensor([h, w], device=dev, dtype=torch.float32)
                 shift = torch.round(u * cfg.translate_amplitude * size).long()
                 images[c] = translate(x, shift, cfg.translate_padding)
+                shifts[c] = shift
+        warped = {}
         if cfg.resized_crop and cfg.resized_crop_scale < 1.0:
             for c, x in images.items():
                 lead = tuple(x.shape[:2])
                 apply = _rand(lead, generator, dev) < cfg.resized_crop_prob
+                warped[c] = apply
                 area = cfg.resized_crop_scale + (1.0 - cfg.resized_crop_scale) * _rand(lead, generator, dev)
                 images[c] = warp(x, crop_theta(area, _rand(lead + (2,), generator, dev)), apply, "bilinear", "border")
         if cfg.rotate and cfg.rotate_degrees > 0:
             for c, x in images.items():
                 lead = tuple(x.shape[:2])
                 apply = _rand(lead, generator, dev) < cfg.rotate_prob
+                warped[c] = warped[c] | apply if c in warped else apply
                 degrees = (_rand(lead, generator, dev) * 2.0 - 1.0) * cfg.rotate_degrees
                 images[c] = warp(x, rotation_theta(degrees, x.shape[2], x.shape[3]), apply, "nearest")
         if cfg.color_jitter:
@@ -280,6 +287,10 @@ class Augmenter:
                 images[c] = salt_and_pepper(x, cfg.salt_pepper_snr, apply, u)
         out = dict(batch)
         out["images"] = images
+        if shifts:
+            out["translate_shift"] = shifts  # {camera: (B, 2) (dy, dx)}: object labels move with the pixels
+        if warped:
+            out["warped"] = warped  # {camera: (B, To) bool}: frames whose object labels no longer hold
         return out
 
     def mixup(self, batch: dict, generator: torch.Generator | None = None) -> dict:

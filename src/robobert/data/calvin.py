@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robobert.data.labels import LAYOUT_FILE, CalvinStaticLabeller, RecordedLabels, label_key
 from robobert.data.pickles import load_pickled_npy
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
@@ -58,11 +59,14 @@ def read_annotations(root: Path) -> list[Annotation]:
 
 
 class CalvinSource(Source):
-    """One CALVIN split folder (``training/`` or ``validation/``) or a play-table recording."""
+    """One CALVIN split folder (``training/`` or ``validation/``) or a play-table recording.
+
+    ``labels``: derive the object labels of every frame (``labels_<camera>``, :mod:`robobert.data.labels`);
+    False: frames carry none."""
 
     format_name = "calvin"
 
-    def __init__(self, path: str | Path, cameras: tuple[str, ...] = CALVIN_CAMERAS) -> None:
+    def __init__(self, path: str | Path, cameras: tuple[str, ...] = CALVIN_CAMERAS, labels: bool = True) -> None:
         super().__init__(path)
         root = self.path
         if not root.is_dir():
@@ -86,6 +90,15 @@ class CalvinSource(Source):
         if scene_path.is_file():
             raw = _load_pickled_dict(scene_path)
             self._scenes = {str(k): (int(v[0]), int(v[1])) for k, v in raw.items()}
+        # play-table recordings: every label; official CALVIN folders: the blocks in the static camera
+        self._labeller = None
+        if labels:
+            recorded = (root / LAYOUT_FILE).is_file()
+            self._labeller = RecordedLabels(root, self._cameras) if recorded else CalvinStaticLabeller()
+
+    def label_objects(self) -> tuple[str, ...] | None:
+        """The named objects of the ``labels_<camera>`` arrays (unknown ones marked, robobert.data.labels)."""
+        return self._labeller.objects if self._labeller is not None else None
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -132,6 +145,10 @@ class CalvinSource(Source):
             raise DataError(f"{path}: corrupt npz ({type(e).__name__}: {e})") from e
         if "actions" in out:
             out["actions"] = out["actions"].astype(np.float32, copy=False)
+        if self._labeller is not None and "scene_obs" in out and "robot_obs" in out:
+            sizes = {c: tuple(out[c].shape[:2]) for c in self._cameras}
+            for cam, lab in self._labeller.labels(frame_id, out["scene_obs"], out["robot_obs"], sizes).items():
+                out[label_key(cam)] = lab
         return out
 
     def read_frame(self, frame_id: int) -> dict[str, np.ndarray]:
@@ -140,11 +157,14 @@ class CalvinSource(Source):
         return frame
 
     def fingerprint(self) -> str:
-        """Changes when any file the conversion reads changes: ``ep_start_end_ids.npy``, the annotations,
-        ``scene_info.npy`` and every frame file inside an annotated window (size and mtime of each)."""
+        """Changes when any file the conversion reads changes: the annotations, every file beside the
+        frames (``ep_start_end_ids.npy``, ``scene_info.npy``, the object layout and label files) and every
+        frame file inside an annotated window (size and mtime of each); and with the labels option."""
         digest = hashlib.sha256()
         frames = sorted({f for a in self._annotations for f in range(a.start, a.end + 1)})
-        extra = [self.path / "ep_start_end_ids.npy", self.path / ANNOTATION_FILE, self.path / "scene_info.npy"]
+        beside = sorted(p for p in self.path.iterdir() if p.is_file() and not p.name.startswith("episode_"))
+        extra = [self.path / ANNOTATION_FILE, self.path / "scene_info.npy", *beside]
+        digest.update(f"labels:{self._labeller is not None}\n".encode())
         for path in [*extra, *(frame_path(self.path, f) for f in frames)]:
             try:
                 st = path.stat()
