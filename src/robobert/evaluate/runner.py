@@ -67,8 +67,11 @@ class EvalConfig(Config):
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
     seed: base seed; chain i samples its diffusion noise from ``seed + i``.
     torch_threads: intra-op threads per worker process.
-    static_size, gripper_size: play-table camera sizes (height, width); render at the sizes the
-    training demonstrations were recorded at (CALVIN's are 200x200 and 84x84).
+    backend: inference backend of a checkpoint policy: "auto" (the fastest available, see
+    :mod:`robobert.policy.backend`), "torch" or "onnxruntime"; graphs are kept in ``CHECKPOINT/onnx``.
+    static_size, gripper_size: camera sizes (height, width) the policy was trained on: the play
+    table renders at them; with ``env="calvin"`` they are checked against the split's cameras
+    (CALVIN's are 200x200 and 84x84).
     """
 
     env: Literal["playtable", "calvin"] = "playtable"
@@ -85,6 +88,7 @@ class EvalConfig(Config):
     seed: int = 0
     device: str = "cpu"
     torch_threads: int = 1
+    backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     static_size: tuple[int, int] = (200, 200)
     gripper_size: tuple[int, int] = (84, 84)
 
@@ -118,9 +122,9 @@ def build_env(cfg: EvalConfig) -> EvalEnv:
 
         return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed, static_size=tuple(cfg.static_size),
                                 gripper_size=tuple(cfg.gripper_size))
-    from robobert.evaluate.calvin import CalvinEvalEnv
+    from robobert.evaluate.calvin import build_calvin_env
 
-    return CalvinEvalEnv(cfg.calvin_dataset or "")
+    return build_calvin_env(cfg)
 
 
 def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
@@ -131,7 +135,7 @@ def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
         return policies.NoopPolicy()
     if cfg.policy == "expert":
         return policies.ExpertPolicy.for_env(env)
-    return policies.CheckpointPolicy.from_pretrained(cfg.checkpoint or "", device=cfg.device)
+    return policies.CheckpointPolicy.from_pretrained(cfg.checkpoint or "", device=cfg.device, backend=cfg.backend)
 
 
 def chains_for(cfg: EvalConfig) -> list[EvalChain]:
@@ -272,14 +276,17 @@ def evaluate(
         shard: evaluate only this rank's share (:meth:`Shard.take`) into ``OUT/parts/``; the rank that
             completes the set writes the report, the others return None.
     """
-    if cfg.env == "calvin" and env_factory is build_env:
-        from robobert.evaluate.calvin import require_calvin_env
-
-        require_calvin_env()  # fail here, with the install hint, rather than inside a worker
     if cfg.policy == "checkpoint" and policy_factory is build_policy:
         ckpt = Path(cfg.checkpoint or "")
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
+    calvin_setup = None
+    if cfg.env == "calvin" and env_factory is build_env:
+        from robobert.evaluate.calvin import check_setup
+
+        calvin_setup = check_setup(cfg)  # fail here, with the reason, rather than inside a worker
+        if chains is not None:
+            calvin_setup["chains"] = "given by the caller"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with folder_lock(out):  # ranks starting together write eval_config.json one at a time
@@ -303,20 +310,21 @@ def evaluate(
     finally:
         bar.close()
     if not shard.sharded:
-        return report(cfg, out, done, selected, time.perf_counter() - t0, len(todo))
+        return report(cfg, out, done, selected, time.perf_counter() - t0, len(todo), calvin_setup)
     with folder_lock(out):  # the rank that finds every chain done merges (once, when two finish together)
         finished = load_all_finished(out, selected)
         if len(finished) < len(selected) or already_merged(out):
             return None
-        summary = report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo))
+        summary = report(cfg, out, finished, selected, time.perf_counter() - t0, len(todo), calvin_setup)
         mark_merged(out)
         return summary
 
 
 def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: list[EvalChain],
-           wall_seconds: float, chains_run: int) -> dict[str, Any]:
+           wall_seconds: float, chains_run: int, calvin_setup: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write ``results.json`` / ``results.md`` / the plots of the ``selected`` chains; the one report of
-    a single process and of a merge of ranks."""
+    a single process and of a merge of ranks. ``calvin_setup``: what ``--env calvin`` ran with
+    (:func:`robobert.evaluate.calvin.check_setup`), kept as ``meta.calvin``."""
     meta = {
         "config": cfg.to_dict(),
         "protocol": {
@@ -329,7 +337,18 @@ def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: l
         "wall_seconds_this_run": round(wall_seconds, 2),
         "chains_run_this_run": chains_run,
     }
-    return write_report(out, done.values(), meta, title=f"{cfg.env} {cfg.scene} ({cfg.policy})")
+    if calvin_setup is not None:
+        meta["calvin"] = calvin_setup
+    return write_report(out, done.values(), meta, title=report_title(cfg))
+
+
+def report_title(cfg: EvalConfig) -> str:
+    """The results table's title: environment and scene (play table) or split (CALVIN), and the policy."""
+    if cfg.env == "calvin":
+        from robobert.evaluate.calvin import split_name
+
+        return f"calvin {split_name(cfg.calvin_dataset or '')} ({cfg.policy})"
+    return f"{cfg.env} {cfg.scene} ({cfg.policy})"
 
 
 def merge(out_dir: str | Path, chains: list[EvalChain] | None = None) -> dict[str, Any]:
