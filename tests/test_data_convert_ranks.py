@@ -97,6 +97,6 @@ def test_merge_by_hand_after_the_ranks(calvin, one, tmp_path, capsys):
         write_chunks(plan, parts_dir(dst) / Shard(r, 2).name, part_chunks(plan.n_chunks, Shard(r, 2)), progress=False)
     assert main(_cli(calvin, dst, "--merge")) == 0
     assert _files(dst) == _files(one)
-    assert main(_cli(calvin, tmp_path / "nothing", "--merge")) == 1
+    assert main(_cli(calvin, tmp_path / "nothing", "--merge")) == 2
     assert "no rank parts" in capsys.readouterr().err
     assert main(_cli(calvin, tmp_path / "x", "--shard", "3/2")) == 2

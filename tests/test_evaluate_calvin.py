@@ -273,7 +273,7 @@ def test_missing_calvin_env_names_the_install_commands(split, tmp_path):
     from robobert.cli import main
 
     assert main(["eval", "--env", "calvin", "--policy", "noop", "--calvin-dataset", str(split),
-                 "--out", str(tmp_path / "cli"), "--no-progress"]) == 1
+                 "--out", str(tmp_path / "cli"), "--no-progress"]) == 2
 
 
 @pytest.mark.skipif(not _calvin_env_missing(), reason="calvin_env is installed here")

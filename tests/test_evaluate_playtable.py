@@ -108,10 +108,10 @@ def test_cli_rejects_bad_input(tmp_path):
 
     assert main(["eval", str(tmp_path / "missing")]) == 2
     (tmp_path / "empty").mkdir()
-    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e"), "--no-progress"]) == 1
+    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e"), "--no-progress"]) == 2
     (tmp_path / "empty" / "config.json").write_text("{}")
     (tmp_path / "empty" / "model.safetensors").write_bytes(b"\x80\x04 a pickle, not safetensors")
-    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e2"), "--no-progress"]) == 1
+    assert main(["eval", str(tmp_path / "empty"), "--out", str(tmp_path / "e2"), "--no-progress"]) == 2
     assert main(["eval", "--policy", "noop", "--scene", "Q", "--out", str(tmp_path / "q")]) == 2
     assert main(["eval", "--policy", "noop", "--chains", "0", "--out", str(tmp_path / "z")]) == 2
 
@@ -142,7 +142,7 @@ def test_checkpoint_policy_on_the_table(tmp_path):
     summary = evaluate(EvalConfig(policy="checkpoint", checkpoint=str(ckpt), chains=1, max_steps=12), tmp_path / "ev",
                        progress=False)
     assert summary["num_chains"] == 1 and 0 <= summary["avg_len"] <= 5
-    with pytest.raises(KeyError, match="rgb_gripper"):
+    with pytest.raises(ValueError, match="rgb_gripper"):
         env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), None)
 
 

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TypeVar
+
+from robobert.files import FolderLock
 
 T = TypeVar("T")
 
@@ -105,14 +106,7 @@ def rank_device(device: str, shard: Shard) -> str:
 
 @contextlib.contextmanager
 def folder_lock(folder: str | Path, name: str = ".lock") -> Iterator[None]:
-    """An exclusive ``flock`` on ``folder/name`` for the block: the ranks' meeting point (local disks
-    and NFS v4 / Lustre mounted with locking honour it)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder / name, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+    """An exclusive ``flock`` on ``folder/name`` for the block, waiting for it: the ranks' meeting point
+    (local disks and NFS v4 / Lustre mounted with locking honour it). A :class:`robobert.files.FolderLock`."""
+    with FolderLock(folder, "rank", name=name, wait=True):
         yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)

@@ -8,12 +8,14 @@ A split folder holds ``episode_XXXXXXX.npz`` (one compressed npz per frame, 7-di
 
 from __future__ import annotations
 
+import hashlib
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from robobert.data.labels import LAYOUT_FILE, CalvinStaticLabeller, RecordedLabels, label_key
+from robobert.data.pickles import load_pickled_npy
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -29,13 +31,7 @@ def frame_path(root: Path, frame_id: int) -> Path:
 
 
 def _load_pickled_dict(path: Path) -> dict:
-    if not path.is_file():
-        raise DataError(f"missing file: {path}")
-    try:
-        obj = np.load(path, allow_pickle=True)
-        obj = obj.item() if isinstance(obj, np.ndarray) and obj.dtype == object and obj.shape == () else obj
-    except Exception as e:  # numpy raises several types on corrupt pickles
-        raise DataError(f"{path}: cannot be read as a pickled dict ({type(e).__name__}: {e})") from e
+    obj = load_pickled_npy(path)  # builds only plain values and numpy arrays: no code runs from the file
     if not isinstance(obj, dict):
         raise DataError(f"{path}: expected a pickled dict, got {type(obj).__name__}")
     return obj
@@ -161,10 +157,21 @@ class CalvinSource(Source):
         return frame
 
     def fingerprint(self) -> str:
-        ids = self.path / "ep_start_end_ids.npy"
-        ann = self.path / ANNOTATION_FILE
-        return (f"calvin:{self.path.resolve()}:{ids.stat().st_size}:{ids.stat().st_mtime_ns}:"
-                f"{ann.stat().st_size}:{ann.stat().st_mtime_ns}:{','.join(self._cameras)}")
+        """Changes when any file the conversion reads changes: the annotations, every file beside the
+        frames (``ep_start_end_ids.npy``, ``scene_info.npy``, the object layout and label files) and every
+        frame file inside an annotated window (size and mtime of each); and with the labels option."""
+        digest = hashlib.sha256()
+        frames = sorted({f for a in self._annotations for f in range(a.start, a.end + 1)})
+        beside = sorted(p for p in self.path.iterdir() if p.is_file() and not p.name.startswith("episode_"))
+        extra = [self.path / ANNOTATION_FILE, self.path / "scene_info.npy", *beside]
+        digest.update(f"labels:{self._labeller is not None}\n".encode())
+        for path in [*extra, *(frame_path(self.path, f) for f in frames)]:
+            try:
+                st = path.stat()
+                digest.update(f"{path.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+            except FileNotFoundError:
+                digest.update(f"{path.name}:missing\n".encode())
+        return f"calvin:{self.path.resolve()}:{','.join(self._cameras)}:files-{digest.hexdigest()}"
 
 
 def is_calvin_folder(path: Path) -> bool:

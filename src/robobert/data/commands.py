@@ -55,7 +55,7 @@ def _convert(args: argparse.Namespace) -> int:
                                   progress=not args.quiet)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     if store is None:
         print(f"rank {shard.index} of {shard.count}: its part is written; the last rank to finish merges "
               f"(or run: robobert convert SRC DST --merge)")
@@ -73,6 +73,6 @@ def _preview(args: argparse.Namespace) -> int:
         path = write_preview(args.store, args.out, index=args.index, seed=args.seed)
     except (DataError, IndexError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     print(f"wrote {path}")
     return 0

@@ -3,7 +3,8 @@
 The store is written into ``DST.partial`` chunk by chunk (``progress.json`` lists the finished
 chunks), validated (frame counts, shapes, finite actions, SHA-256 of every array), given its
 manifest and only then renamed to ``DST``. An interrupted conversion resumes from its last
-finished chunk; an error leaves any existing ``DST`` untouched.
+finished chunk; an error leaves any existing ``DST`` untouched. ``DST.partial`` carries a
+``.robobert`` marker: a folder of that name the tool did not write is never deleted.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -23,9 +25,11 @@ from numpy.lib.format import open_memmap
 from robobert.data.formats import open_source
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, match_scenes
 from robobert.data.stats import action_stats, stats_to_json
+from robobert.files import MARKER, atomic_write_json, is_owned, mark_owned
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
 
 PROGRESS = "progress.json"
+PARTIAL_KIND = "convert-partial"
 
 
 def _scene_of(frame: int, scenes: dict[str, tuple[int, int]] | None) -> str | None:
@@ -69,13 +73,42 @@ def plan_conversion(source: Source, scenes: tuple[str, ...] = ()) -> tuple[np.nd
     return frame_ids.astype(np.int64), records
 
 
-def _atomic_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+def _describe_store(path: Path) -> str:
+    try:
+        m = json.loads((path / MANIFEST).read_text())
+        return f"{m['n_frames']} frames from {m['source']['path']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unreadable manifest"
+
+
+def is_own_partial(folder: Path) -> bool:
+    """Whether ``folder`` is an unfinished conversion (or part) of this tool: its marker, or (folders of
+    earlier versions) a progress.json / manifest.json carrying a plan id."""
+    if is_owned(folder, PARTIAL_KIND):
+        return True
+    for name in (PROGRESS, MANIFEST):
+        try:
+            if "plan_id" in json.loads((folder / name).read_text()):
+                return True
+        except (OSError, ValueError, TypeError):
+            continue
+    return False
+
+
+def prepare_partial(folder: Path, resumable: bool, progress: bool = True) -> None:
+    """Make ``folder`` an empty (or, when ``resumable``, the kept) unfinished conversion carrying the
+    marker; a folder of that name this tool did not write is refused, never deleted."""
+    if folder.exists():
+        if not is_own_partial(folder):
+            raise DataError(f"{folder} exists and was not written by robobert convert; it is left alone: move it "
+                            f"away or convert to another destination")
+        if not resumable:
+            if progress:
+                print(f"note: {folder} holds an unfinished conversion of another source or with other options; "
+                      "starting over", file=sys.stderr)
+            shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    mark_owned(folder, PARTIAL_KIND)
 
 
 def _resumable_chunks(tmp: Path, plan_id: str, n_chunks: int, keys: list[str]) -> set[int]:
@@ -130,6 +163,8 @@ class ConversionPlan:
 def make_plan(src: str | Path, format: str = "auto", scenes: tuple[str, ...] = (), chunk_frames: int = 256,
               source: Source | None = None) -> ConversionPlan:
     """Open the source (unless given) and plan its conversion; raises :class:`DataError`."""
+    if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
+        raise DataError(f"chunk_frames (--chunk-frames) must be a positive number of frames, got {chunk_frames!r}")
     source = source or open_source(src, format)
     spec = source.frame_spec()
     missing = [c for c in source.cameras if c not in spec] + [k for k in ("actions",) if k not in spec]
@@ -148,9 +183,9 @@ def holds_plan(dst: Path, plan: ConversionPlan) -> bool:
     return is_store(dst) and json.loads((dst / MANIFEST).read_text()).get("plan_id") == plan.plan_id
 
 
-def check_destination(dst: Path, plan: ConversionPlan, overwrite: bool) -> Store | None:
+def check_destination(dst: Path, plan: ConversionPlan, overwrite: bool, quiet: bool = False) -> Store | None:
     """The finished store at ``dst`` when it holds this plan (nothing to do), else None; raises when
-    ``dst`` is something else and may not be replaced."""
+    ``dst`` is something else and may not be replaced. With ``overwrite`` it says which store goes."""
     if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
         raise DataError(f"{dst} exists and is not a store; refusing to replace it")
     if dst.exists():
@@ -159,6 +194,9 @@ def check_destination(dst: Path, plan: ConversionPlan, overwrite: bool) -> Store
         if not overwrite:
             raise DataError(f"{dst} already exists (converted from another source or with other options); "
                             "pass overwrite=True (--overwrite) to replace it")
+        if not quiet and is_store(dst):
+            print(f"note: --overwrite: the store {dst} ({_describe_store(dst)}) is replaced once the new one is "
+                  "complete", file=sys.stderr)
     return None
 
 
@@ -177,7 +215,7 @@ def convert(src: str | Path, dst: str | Path, format: str = "auto", scenes: tupl
     """
     dst = Path(dst)
     plan = make_plan(src, format, tuple(scenes), chunk_frames, source)
-    existing = check_destination(dst, plan, overwrite)
+    existing = check_destination(dst, plan, overwrite, quiet=not progress)
     if existing is not None:
         return existing
     tmp = dst.parent / (dst.name + ".partial")
@@ -193,13 +231,11 @@ def write_chunks(plan: ConversionPlan, folder: Path, chunks: range, workers: int
     row_lo = plan.chunk_rows(chunks.start)[0] if len(chunks) else 0
     n = plan.chunk_rows(chunks.stop - 1)[1] - row_lo if len(chunks) else 0
     done: set[int] = set()
-    if folder.exists():
+    if folder.exists() and is_own_partial(folder):
         done = _resumable_chunks(folder, plan.plan_id, plan.n_chunks, list(spec)) & set(chunks)
-        if not done:
-            shutil.rmtree(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    prepare_partial(folder, resumable=bool(done), progress=progress)
     if n == 0:  # a rank with no chunks (more ranks than chunks) has an empty part
-        _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": []})
+        atomic_write_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": []})
         return
     files = {}  # key -> (fd, data offset, bytes per row); rows are written with pwrite, not mmap
     for key, s in spec.items():
@@ -212,7 +248,7 @@ def write_chunks(plan: ConversionPlan, folder: Path, chunks: range, workers: int
             raise DataError(f"{path}: unexpected shape {header.shape} while resuming; delete {folder}")
         files[key] = (os.open(path, os.O_RDWR), header.offset, header.itemsize * int(np.prod(s.shape)))
         del header
-    _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
+    atomic_write_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
 
     from tqdm.auto import tqdm
 
@@ -239,7 +275,7 @@ def write_chunks(plan: ConversionPlan, folder: Path, chunks: range, workers: int
             for key, (fd, offset, row_bytes) in files.items():
                 pwrite_rows(fd, offset + (lo - row_lo) * row_bytes, buf[key])
             done.add(c)
-            _atomic_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
+            atomic_write_json(folder / PROGRESS, {"plan_id": plan.plan_id, "plan": plan.plan, "done": sorted(done)})
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(c)
@@ -285,7 +321,7 @@ def finish_store(plan: ConversionPlan, tmp: Path, dst: Path) -> Store:
         "scenes": {k: list(v) for k, v in (source.scenes() or {}).items()},
         "annotations": plan.records,
     }
-    _atomic_json(tmp / MANIFEST, manifest)
+    atomic_write_json(tmp / MANIFEST, manifest)
     (tmp / PROGRESS).unlink(missing_ok=True)  # a complete manifest of the same plan also lets a re-run finish
     store = Store(tmp)  # checks every array against the manifest just written
     _install(tmp, dst)
@@ -294,14 +330,19 @@ def finish_store(plan: ConversionPlan, tmp: Path, dst: Path) -> Store:
 
 
 def _install(tmp: Path, dst: Path) -> None:
-    """Rename the finished ``tmp`` to ``dst``; an existing ``dst`` is removed only after the swap."""
+    """Rename the finished ``tmp`` to ``dst``; an existing store at ``dst`` is removed only after the swap.
+
+    The replaced store is parked under a hidden name of this process (``.DST.replaced-PID``), never
+    under a name a user may have chosen (``DST.old``); parked stores of killed runs are removed."""
+    (tmp / MARKER).unlink(missing_ok=True)  # the finished store carries no partial marker
     old = None
     if dst.exists():
         if not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
             raise DataError(f"{dst} exists and is not a store; refusing to replace it")
-        old = dst.parent / (dst.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
+        for stale in dst.parent.glob(f".{dst.name}.replaced-*"):
+            if is_store(stale) or (stale.is_dir() and not any(stale.iterdir())):
+                shutil.rmtree(stale)
+        old = dst.parent / f".{dst.name}.replaced-{os.getpid()}"
         dst.rename(old)
     tmp.rename(dst)
     if old is not None:

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.lib.format import open_memmap
 
 from robobert.data.convert import (PROGRESS, ConversionPlan, check_destination, convert, finish_store, holds_plan,
-                                   make_plan, pwrite_rows, write_chunks)
+                                   make_plan, prepare_partial, pwrite_rows, write_chunks)
 from robobert.data.sources import DataError, Source
 from robobert.data.store import Store
 from robobert.ranks import Shard, folder_lock
@@ -96,9 +96,7 @@ def merge_parts(plan: ConversionPlan, dst: Path, count: int) -> Store:
         raise DataError(f"{parts_dir(dst)}: the parts of rank(s) {', '.join(map(str, missing))} of {count} are "
                         f"not complete; run them again (--shard I/{count}), then merge")
     tmp = dst.parent / (dst.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    prepare_partial(tmp, resumable=False, progress=False)  # a DST.partial the tool did not write is refused
     for key, s in plan.spec.items():
         path = tmp / f"{key}.npy"
         created = open_memmap(path, mode="w+", dtype=np.dtype(s.dtype), shape=(plan.n_frames, *s.shape))

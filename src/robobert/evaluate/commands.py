@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         summary = evaluate(cfg, out, progress=not args.no_progress, shard=shard)
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"robobert eval: {e}", file=sys.stderr)
-        return 1
+        return 2
     if summary is None:
         print(f"rank {shard.index} of {shard.count}: its chains are done; the last rank to finish writes the "
               f"report (or run: robobert eval --merge {out})")

@@ -23,7 +23,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "folder per stage (checkpoints, metrics.csv, loss_curve.png, policy/) and RUN/policy. "
                     "Interrupt with Ctrl-C (a checkpoint is written) and continue with --resume.")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its run_config.json")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its run_config.json; may change only stage lengths "
+                        "(--steps, --epochs: extend), learning rates (--lr, --encoder-lr) and bookkeeping "
+                        "options, and refuses the rest (seed, batch size, data, policy)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start a new run in an --out that holds a run or other files (removes only what a run "
+                        "writes: run_config.json, stage folders, the policy's files; says what goes)")
     p.add_argument("--config", help="a run_config.json to start from (other options override it)")
     p.add_argument("--preset", default=None,
                    help="policy preset: tiny or paper (default: tiny); paper takes the whole paper recipe (the "
@@ -107,13 +113,13 @@ def build_run_config(args: argparse.Namespace):
     from robobert.data import AugmentConfig
     from robobert.policy import make_preset
     from robobert.train.config import RunConfig, paper_recipe
-    from robobert.train.recipe import align_data_with_policy
+    from robobert.train.recipe import align_data_with_policy, load_run_config
 
-    if args.split and (args.preset != "paper" or args.config):
+    if args.split and (args.preset != "paper" or args.config or args.resume):
         raise ConfigError("--split chooses the CALVIN split of the paper recipe: use it with --preset paper "
-                          "(and without --config)")
-    if args.config:
-        cfg = RunConfig.load(args.config)
+                          "(and without --config or --resume)")
+    if args.resume or args.config:  # on resume: the run's own config, the options given change it (checked)
+        cfg = load_run_config(args.out) if args.resume else RunConfig.load(args.config)
         if args.preset:
             cfg = cfg.replace(policy=make_preset(args.preset))
     elif (args.preset or "tiny") == "paper":
@@ -172,7 +178,8 @@ def _train(args: argparse.Namespace) -> int:
     from robobert.data.datasets import describe_data
     from robobert.policy.hub import EncoderUnavailable
     from robobert.train.checkpoint import CheckpointError
-    from robobert.train.recipe import load_run_config, train
+    from robobert.files import FolderBusyError
+    from robobert.train.recipe import train
     from robobert.train.trainer import NonFiniteLossError
 
     if args.quiet:  # no progress bars at all: neither ours nor those of transformers / huggingface_hub
@@ -182,18 +189,14 @@ def _train(args: argparse.Namespace) -> int:
         disable_progress_bars()
         hf_logging.disable_progress_bar()
     try:
-        if args.resume:
-            if args.config or args.data or args.preset:
-                print("note: --resume continues with RUN/run_config.json; --config/--data/--preset are ignored",
-                      file=sys.stderr)
-            cfg = load_run_config(args.out)
-        else:
-            cfg = build_run_config(args)
+        if args.resume and args.config:
+            raise ConfigError("--resume continues RUN/run_config.json; --config starts a new run (drop one)")
+        cfg = build_run_config(args)
         if os.environ.get("RANK", "0") == "0":  # one summary per run, not per DDP process
             print(describe_data(cfg.data), flush=True)
-        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu)
+        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, overwrite=args.overwrite)
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, EncoderUnavailable, FileNotFoundError,
-            ValueError, ImportError) as e:
+            ValueError, ImportError, FolderBusyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not result.main_process:
