@@ -179,8 +179,12 @@ def _paths(out: Path) -> dict[str, Path]:
             "policy": out / "policy"}
 
 
-def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) every phase into ``cfg.out``; returns ``OUT/results.json`` (summary, meta, quickstart)."""
+def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[str], None] = print,
+                   threads: int | None = None) -> dict[str, Any]:
+    """Run (or resume) every phase into ``cfg.out``; returns ``OUT/results.json`` (summary, meta, quickstart).
+
+    ``threads``: torch CPU threads of training, and of each evaluation worker (None: chosen from the
+    free cores, :mod:`robobert.runtime.threads`; printed)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     saved = out / QUICKSTART_CONFIG
@@ -198,8 +202,9 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
         "collect": lambda: _collect(cfg, paths["data"], progress),
         "convert": lambda: _convert(paths["data"], paths["store"], progress),
         "train": lambda: {"policy": train_policy(cfg, paths["store"], paths["run"], paths["policy"],
-                                                 progress=progress)[0].name},
-        "evaluate": lambda: {"avg_len": evaluate_policy(cfg, paths["policy"], paths["eval"], progress)["avg_len"]},
+                                                 progress=progress, threads=threads)[0].name},
+        "evaluate": lambda: {"avg_len": evaluate_policy(cfg, paths["policy"], paths["eval"], progress,
+                                                        threads=threads)["avg_len"]},
         "report": lambda: _report(cfg, out, paths, phases, log),
     }
     for i, name in enumerate(PHASES, 1):
@@ -248,7 +253,8 @@ def prepare_store(cfg: QuickstartConfig, progress: bool = True) -> Path:
 
 
 def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path, recipe: str = "two-stage",
-                 augment: Any = None, progress: bool = True) -> tuple[Path, dict[str, float]]:
+                 augment: Any = None, progress: bool = True, threads: int | None = None
+                 ) -> tuple[Path, dict[str, float]]:
     """Train the ``tiny`` preset on ``store`` into ``run`` (resuming it if it exists); export to ``policy_dir``.
     Returns ``policy_dir`` and the last stage's final validation metrics (e.g. ``val/action_mse``).
 
@@ -261,7 +267,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     from robobert.train import RunConfig, align_data_with_policy, load_run_config, train
 
     if (run / "run_config.json").is_file():
-        result = train(load_run_config(run), resume=True, progress=progress)
+        result = train(load_run_config(run), resume=True, progress=progress, threads=threads)
     else:
         if augment is None:
             augment = AugmentConfig() if cfg.augment else AugmentConfig.none()
@@ -277,7 +283,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
         run_cfg.direct.train = stage_train(run_cfg.direct, cfg.steps_stage1 + cfg.steps_stage2, cfg.seed)
-        result = train(align_data_with_policy(run_cfg), progress=progress)
+        result = train(align_data_with_policy(run_cfg), progress=progress, threads=threads)
     if not result.completed or result.policy_dir is None:
         raise RuntimeError(f"training in {run} did not complete; re-run to resume")
     if policy_dir.exists():
@@ -286,13 +292,18 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     return policy_dir, dict(result.stages[-1].metrics)
 
 
-def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, progress: bool = True) -> dict[str, Any]:
-    """CALVIN's long-horizon protocol on ``cfg.chains`` chains of the play table's ``cfg.eval_scene``."""
+def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, progress: bool = True,
+                    threads: int | None = None) -> dict[str, Any]:
+    """CALVIN's long-horizon protocol on ``cfg.chains`` chains of the play table's ``cfg.eval_scene``;
+    each of the ``cfg.workers`` workers gets ``threads`` torch threads (None: its share of the free cores)."""
     from robobert.evaluate.runner import EvalConfig, evaluate
+    from robobert.runtime.threads import choose_threads
 
+    choice = choose_threads(threads, workers=cfg.workers)
+    print(f"[robobert] evaluation {choice.describe()}")
     ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
                       max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
-                      checkpoint=str(policy_dir), seed=cfg.seed, **cfg.camera_sizes)
+                      checkpoint=str(policy_dir), seed=cfg.seed, torch_threads=choice.threads, **cfg.camera_sizes)
     return evaluate(ecfg, eval_dir, progress=progress)
 
 
@@ -351,6 +362,8 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
                         "PROB (not in CALVIN; default 0)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 
@@ -367,8 +380,9 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
 
 def _cli(args: argparse.Namespace) -> int:
     try:
+        require(args.threads is None or args.threads >= 1, f"--threads must be >= 1, got {args.threads}")
         cfg = config_from_args(args)
-        summary = run_quickstart(cfg, progress=not args.quiet)
+        summary = run_quickstart(cfg, progress=not args.quiet, threads=args.threads)
     except (ConfigError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -111,8 +111,13 @@ class DataConfig(Config):
     exclude_sentences: tuple[str, ...] = ()
     """Sentences never used for training (e.g. the evaluation sentences), on top of the source's."""
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+    image_sizes: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Square size each camera is shrunk to as samples are made (``robobert.data.resize``; frames already
+    that small pass through); ``align_data_with_policy`` sets the policy's input sizes. Empty: the stored size."""
 
     def validate(self) -> None:
+        for cam, size in self.image_sizes.items():
+            require(size >= 8, f"image_sizes[{cam!r}] too small: {size}")
         require(self.n_obs_steps >= 1, f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
         require(self.horizon >= self.n_obs_steps,
                 f"horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")

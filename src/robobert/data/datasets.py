@@ -103,7 +103,7 @@ def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude
         tr, va = split_by_episode(anns, cfg.val_fraction, cfg.seed)
         train_anns, val_anns, val_store = [anns[i] for i in tr], [anns[i] for i in va], store
     common = dict(cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
-                  window_end=cfg.window_end, use_proprio=cfg.use_proprio)
+                  window_end=cfg.window_end, use_proprio=cfg.use_proprio, image_sizes=cfg.image_sizes)
     if cfg.use_proprio and "robot_obs" not in store.keys:
         raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")
     mirror = dict(mirror_prob=cfg.augment.mirror_prob if cfg.augment.mirror else 0.0,

@@ -21,6 +21,7 @@ from robobert.data.config import WindowEnd
 from robobert.data.language import LanguagePool
 from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task_map,
                                   mirrored_stats)
+from robobert.data.resize import shrink_frames
 from robobert.data.store import StoredAnnotation
 
 
@@ -77,6 +78,9 @@ class WindowDataset(Dataset):
     ``instruction`` str (drawn uniformly from the task's pool with torch's RNG, so DataLoader
     worker seeding applies), ``task`` str. ``action_stats`` are the store's (computed at conversion).
 
+    ``image_sizes`` {camera: S}: frames larger than S are shrunk to ``(S, S)`` here
+    (:func:`robobert.data.resize.shrink_frames`), so the workers do it and the batch is the policy's size.
+
     With ``mirror_prob > 0`` a sample is shown in a left-right mirror with that probability
     (``robobert.data.mirror``): images flipped, actions times ``mirror_signs``, ``task`` the mirrored
     task and ``instruction`` drawn from its pool. Tasks whose mirror is not in the pool stay as they are.
@@ -85,7 +89,8 @@ class WindowDataset(Dataset):
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
                  cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
                  use_proprio: bool = True, mirror_prob: float = 0.0,
-                 mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS) -> None:
+                 mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS, image_sizes: dict[str, int] | None = None
+                 ) -> None:
         missing = [c for c in cameras if c not in frames.cameras]
         if missing:
             raise ValueError(f"cameras {missing} are not in the data (has {list(frames.cameras)})")
@@ -109,6 +114,7 @@ class WindowDataset(Dataset):
         self.mirror_prob = float(mirror_prob)
         self.mirror_signs = tuple(float(v) for v in mirror_signs)
         self.mirror_tasks = mirror_task_map(pool.tasks) if mirror_prob > 0 else {}
+        self.image_sizes = dict(image_sizes or {})
 
     @property
     def action_stats(self) -> dict[str, np.ndarray]:
@@ -141,7 +147,7 @@ class WindowDataset(Dataset):
         if n_real < self.horizon:
             actions = np.concatenate([actions, np.repeat(actions[-1:], self.horizon - n_real, axis=0)])
         actions = np.ascontiguousarray(actions, dtype=np.float32)
-        images = {c: self.frames.get(c, o0, t + 1) for c in self.cameras}
+        images = {c: shrink_frames(self.frames.get(c, o0, t + 1), self.image_sizes.get(c)) for c in self.cameras}
         task = a.task
         if a.task in self.mirror_tasks and float(torch.rand(())) < self.mirror_prob:
             task = self.mirror_tasks[a.task]

@@ -44,7 +44,8 @@ def register(subparsers) -> None:
                    help="play table: gripper camera HxW (default 84x84)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per worker (default: the free cores shared among the workers; printed)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
@@ -70,7 +71,10 @@ def run(args: argparse.Namespace) -> int:
         if not Path(args.checkpoint).is_dir():
             print(f"robobert eval: checkpoint folder not found: {args.checkpoint}", file=sys.stderr)
             return 2
+    from robobert.runtime.threads import choose_threads
+
     try:
+        threads = choose_threads(args.threads, workers=max(1, min(args.workers, args.chains)))
         cfg = EvalConfig(
             env=args.env,
             scene=args.scene,
@@ -84,17 +88,18 @@ def run(args: argparse.Namespace) -> int:
             calvin_dataset=args.calvin_dataset,
             seed=args.seed,
             device=args.device,
-            torch_threads=args.threads,
+            torch_threads=threads.threads,
             static_size=args.static_size,
             gripper_size=args.gripper_size,
         )
-    except ConfigError as e:
+    except (ConfigError, ValueError) as e:
         print(f"robobert eval: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out(args)
     import torch
 
     torch.set_num_threads(cfg.torch_threads)  # workers set their own
+    print(f"[robobert] {threads.describe()}")
     try:
         summary = evaluate(cfg, out, progress=not args.no_progress)
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError

@@ -57,6 +57,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: one per free core, re-checked while "
+                                               "training; the choice is printed)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
 
@@ -135,7 +137,7 @@ def _train(args: argparse.Namespace) -> int:
             cfg = load_run_config(args.out)
         else:
             cfg = build_run_config(args)
-        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu)
+        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, threads=args.threads)
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, FileNotFoundError, ValueError,
             ImportError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -40,10 +40,12 @@ class TrainResult:
 
 
 def align_data_with_policy(run_cfg: RunConfig) -> RunConfig:
-    """A copy whose data config cuts windows for this policy: its cameras, To, T and proprioception."""
+    """A copy whose data config cuts windows for this policy: its cameras, To, T and proprioception,
+    with images shrunk to the policy's input sizes as samples are made (``DataConfig.image_sizes``)."""
     p = run_cfg.policy
+    sizes = {c: p.vision.size_for(c) for c in p.cameras if p.vision.size_for(c) is not None}
     data = run_cfg.data.replace(cameras=tuple(p.cameras), n_obs_steps=p.n_obs_steps, horizon=p.horizon,
-                                use_proprio=p.proprio_dim > 0)
+                                use_proprio=p.proprio_dim > 0, image_sizes=sizes)
     return run_cfg.replace(data=data)
 
 
@@ -100,16 +102,21 @@ def load_run_config(out: str | Path) -> RunConfig:
 
 
 def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = None, progress: bool = True,
-          cpu: bool = False, accelerator: Any | None = None) -> TrainResult:
+          cpu: bool = False, accelerator: Any | None = None, threads: int | None = None) -> TrainResult:
     """Run ``run_cfg``'s recipe into ``run_cfg.out``; the function the CLI and the quickstart call.
 
     ``resume``: stages with ``DONE.json`` are skipped, an unfinished stage continues from its newest
     checkpoint. ``stop_after``: stop (checkpointed, resumable) after that many optimizer steps in
-    this call, over all stages. ``cpu``: train on the CPU even when a GPU is present.
+    this call, over all stages. ``cpu``: train on the CPU even when a GPU is present. ``threads``:
+    torch CPU threads per process (None: one per free core, re-checked during the run; printed).
     """
+    from robobert.runtime.threads import configure
+
     check_run_config(run_cfg)
     out = Path(run_cfg.out)
     accelerator = accelerator or make_accelerator(run_cfg, cpu=cpu)
+    choice = configure(threads, workers=accelerator.num_processes,
+                       log=print if accelerator.is_main_process else None)
     saved = out / RUN_CONFIG
     if resume and saved.is_file() and RunConfig.load(saved).to_dict() != run_cfg.to_dict():
         raise ConfigError(f"{saved} differs from the configuration given: resume with the saved one "
@@ -135,7 +142,7 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
             raise FileNotFoundError(f"stage {name} starts from {init}, which is not a policy folder "
                                     f"(no config.json); pass the policy/ folder of a finished stage 1")
         result = run_stage(name, run_cfg, folder, accelerator, init_from=init, resume=resume,
-                           stop_after=budget, progress=progress)
+                           stop_after=budget, progress=progress, threads=choice)
         results.append(result)
         if not result.completed:
             return TrainResult(out, results, None, False, accelerator.is_main_process)

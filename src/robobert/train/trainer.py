@@ -123,14 +123,18 @@ def make_augmenter(cfg: Any, device: torch.device, seed: int) -> tuple[Any, torc
 
 def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator: Any, *,
               init_from: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
-              progress: bool = True) -> StageResult:
+              progress: bool = True, threads: Any | None = None) -> StageResult:
     """Train stage ``name`` of ``run_cfg`` into ``stage_dir``; returns when done or stopped.
 
     ``init_from``: a policy folder whose weights (only) start this stage; None: a fresh policy of
     ``run_cfg.policy``. ``resume``: continue from the newest checkpoint in ``stage_dir`` if any.
     ``stop_after``: stop (with a checkpoint) after this many optimizer steps in this call, as a
-    time-limited job would; the stage then reports ``completed=False``.
+    time-limited job would; the stage then reports ``completed=False``. ``threads``: the
+    :class:`robobert.runtime.threads.ThreadChoice` in effect; unless it was asked for, the free cores
+    are re-checked every few seconds and the thread count follows them (printed when it changes).
     """
+    from robobert.runtime.threads import ThreadGovernor
+
     from robobert.data import build_datasets
     from robobert.policy import RoboBERTPolicy
 
@@ -190,6 +194,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     autocast_dtype = resolve_precision(tc.precision, device)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     max_norm = tc.grad_clip if tc.grad_clip is not None else float("inf")
+    governor = ThreadGovernor(threads) if threads is not None and device.type == "cpu" and world == 1 else None
     bar = tqdm(total=tc.steps, initial=start_step, desc=name, disable=not (main and progress),
                dynamic_ncols=True, unit="step")
 
@@ -264,6 +269,9 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
                 optimizer.zero_grad(set_to_none=True)
                 decay = ema.update(policy)
                 step += 1
+                changed = governor.tick() if governor is not None else None
+                if changed is not None and main and progress:
+                    tqdm.write(f"[robobert] {changed.describe()}")
                 dt = time.perf_counter() - t_step0
                 if step - start_step > 1:  # the first step of a session warms up; not timed
                     t_compute += dt - wait

@@ -1,0 +1,1 @@
+"""How the library uses the machine it runs on: CPU thread counts on shared machines (``threads``)."""
