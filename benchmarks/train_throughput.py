@@ -220,6 +220,8 @@ def compare(args) -> int:
             for r in range(args.repeats):
                 for ld in loads:
                     for name, src in trees.items():
+                        if ld == "competitor" and args.competitor_trees == "this" and src != ROOT / "src":
+                            continue
                         res = _run_tree(src, args, store, work / "run", seed=r, competitor=ld == "competitor")
                         rows[(name, ld)].append(res)
                         print(f"  round {r + 1}/{args.repeats} {ld:10s} {name}: {res['samples_per_s']:.1f} samples/s, "
@@ -234,14 +236,17 @@ def compare(args) -> int:
           f"{args.num_workers}, {args.repeats} rounds (seeds 0..{args.repeats - 1}), alternating:")
     print("| revision | load | samples/s, median (min, max) | held-out action MSE, median (min, max) |")
     print("|---|---|---:|---:|")
+    rows = {k: v for k, v in rows.items() if v}
     for (name, ld), rs in rows.items():
         print(f"| {name} | {ld} | {_summary(rs, 'samples_per_s')} | {_summary(rs, 'action_mse')} |")
     med = {k: statistics.median(r["samples_per_s"] for r in v) for k, v in rows.items()}
     for ld in loads:
-        print(f"speed-up, {ld}: {med[(new, ld)] / med[(old, ld)]:.2f}x")
+        if (old, ld) in med:
+            print(f"speed-up, {ld}: {med[(new, ld)] / med[(old, ld)]:.2f}x")
     if args.competitor:
         for name in trees:
-            print(f"slowdown beside the competitor, {name}: {med[(name, 'idle')] / med[(name, 'competitor')]:.2f}x")
+            if (name, "competitor") in med:
+                print(f"slowdown beside the competitor, {name}: {med[(name, 'idle')] / med[(name, 'competitor')]:.2f}x")
     return 0
 
 
@@ -261,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gripper-size", type=int, default=84, help="stored gripper camera size (CALVIN: 84)")
     p.add_argument("--compare", metavar="REV", help="measure an earlier revision beside this tree (see above)")
     p.add_argument("--competitor", action="store_true", help="with --compare: also beside a CPU-bound process")
+    p.add_argument("--competitor-trees", choices=["both", "this"], default="both",
+                   help="with --competitor: run the competitor beside both revisions or beside this tree only")
     p.add_argument("--val-fraction", type=float, default=0.25, help="with --compare: held-out episodes")
     p.add_argument("--val-batches", type=int, default=4, help="with --compare: held-out batches evaluated")
     p.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)

@@ -112,8 +112,9 @@ class DataConfig(Config):
     """Sentences never used for training (e.g. the evaluation sentences), on top of the source's."""
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     image_sizes: dict[str, int] = dataclasses.field(default_factory=dict)
-    """Square size each camera is shrunk to as samples are made (``robobert.data.resize``; frames already
-    that small pass through); ``align_data_with_policy`` sets the policy's input sizes. Empty: the stored size."""
+    """Square size each camera is resized to as samples are made, in the DataLoader's workers
+    (``robobert.data.resize``); ``align_data_with_policy`` sets the policy's input sizes, and training on
+    a GPU leaves the resize to the GPU. Empty: the stored size."""
 
     def validate(self) -> None:
         for cam, size in self.image_sizes.items():

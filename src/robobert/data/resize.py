@@ -1,11 +1,11 @@
-"""Camera frames shrunk to the resolution the policy consumes, on uint8, where the samples are made.
+"""Camera frames resized to the resolution the policy consumes, on uint8, where the samples are made.
 
 A policy that takes 96x96 images from a 200x200 store would otherwise receive, collate, augment and
-mix 4.3x the pixels it uses, and resize them in float in the training step. :func:`shrink_frames`
-does it once per sample instead (in the DataLoader's workers when ``num_workers > 0``), with the same
-antialiased bilinear filter as the policy's :class:`~robobert.policy.vision.ImagePreprocessor`, on
-uint8 (about a hundred times faster on a CPU than the float path; the two agree within one grey level).
-Frames already at or below the size pass through: upsampling stays with the policy.
+mix 4.3x the pixels it uses, and resize them in float in the training step, in the main process.
+:func:`resize_frames` does it once per sample instead (in the DataLoader's workers when
+``num_workers > 0``), with the filter of the policy's :class:`~robobert.policy.vision.ImagePreprocessor`
+(bilinear, antialiased when shrinking) on uint8: about a hundred times faster on a CPU than the float
+path, and within one grey level of it.
 """
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ import torch
 import torch.nn.functional as F
 
 
-def shrink_frames(frames: np.ndarray, size: int | None) -> np.ndarray:
-    """``(To, H, W, 3) uint8`` -> ``(To, size, size, 3) uint8`` when ``size < max(H, W)``, else unchanged."""
-    if size is None or size >= max(frames.shape[1:3]):
+def resize_frames(frames: np.ndarray, size: int | None) -> np.ndarray:
+    """``(To, H, W, 3) uint8`` -> ``(To, size, size, 3) uint8``; unchanged when ``size`` is None or H = W = size."""
+    if size is None or frames.shape[1:3] == (size, size):
         return frames
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be (To, H, W, 3), got shape {frames.shape}")
     x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-    y = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    y = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False,
+                      antialias=size < max(frames.shape[1:3]))
     return np.ascontiguousarray(y.permute(0, 2, 3, 1).numpy())

@@ -39,6 +39,8 @@ class SyntheticSpec:
     """Scene letters; episodes are spread over them in order and ``scene_info.npy`` is written."""
     full_keys: bool = True
     """Also write the keys training ignores (tactile, depth, absolute actions), as CALVIN does."""
+    compressed: bool = True
+    """``np.savez_compressed`` frames (small test data); False: ``np.savez``, uncompressed, as CALVIN writes them."""
     first_frame: int = 0
     """Global index of the first frame (CALVIN splits do not start at 0)."""
     seed: int = 0
@@ -74,7 +76,7 @@ def write_frame(root: Path, f: int, spec: SyntheticSpec, scene_idx: int) -> None
         arrays["rgb_tactile"] = np.zeros((160, 120, 6), np.uint8)
         arrays["depth_static"] = np.full((spec.static_size,) * 2, 1.5, np.float32)
         arrays["depth_gripper"] = np.full((spec.gripper_size,) * 2, 0.2, np.float32)
-    np.savez_compressed(frame_path(root, f), **arrays)
+    (np.savez_compressed if spec.compressed else np.savez)(frame_path(root, f), **arrays)
 
 
 def make_calvin_dataset(root: str | Path, spec: SyntheticSpec | None = None, workers: int = 1,

@@ -21,7 +21,7 @@ from robobert.data.config import WindowEnd
 from robobert.data.language import LanguagePool
 from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task_map,
                                   mirrored_stats)
-from robobert.data.resize import shrink_frames
+from robobert.data.resize import resize_frames
 from robobert.data.store import StoredAnnotation
 
 
@@ -78,8 +78,8 @@ class WindowDataset(Dataset):
     ``instruction`` str (drawn uniformly from the task's pool with torch's RNG, so DataLoader
     worker seeding applies), ``task`` str. ``action_stats`` are the store's (computed at conversion).
 
-    ``image_sizes`` {camera: S}: frames larger than S are shrunk to ``(S, S)`` here
-    (:func:`robobert.data.resize.shrink_frames`), so the workers do it and the batch is the policy's size.
+    ``image_sizes`` {camera: S}: frames are resized to ``(S, S)`` here (:func:`robobert.data.resize.resize_frames`),
+    so the DataLoader's workers do it and the batch arrives at the policy's input size.
 
     With ``mirror_prob > 0`` a sample is shown in a left-right mirror with that probability
     (``robobert.data.mirror``): images flipped, actions times ``mirror_signs``, ``task`` the mirrored
@@ -147,7 +147,7 @@ class WindowDataset(Dataset):
         if n_real < self.horizon:
             actions = np.concatenate([actions, np.repeat(actions[-1:], self.horizon - n_real, axis=0)])
         actions = np.ascontiguousarray(actions, dtype=np.float32)
-        images = {c: shrink_frames(self.frames.get(c, o0, t + 1), self.image_sizes.get(c)) for c in self.cameras}
+        images = {c: resize_frames(self.frames.get(c, o0, t + 1), self.image_sizes.get(c)) for c in self.cameras}
         task = a.task
         if a.task in self.mirror_tasks and float(torch.rand(())) < self.mirror_prob:
             task = self.mirror_tasks[a.task]
