@@ -15,7 +15,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "robobert"
 # area -> level; an area may import only areas of a lower or equal level (equal: the three consumers of
 # data, which are independent of each other: checked separately below)
 LEVELS = {
-    "config": 0, "_lazy": 0, "_optional": 0, "files": 0, "task_model": 0,
+    "config": 0, "_lazy": 0, "_optional": 0, "files": 0, "task_model": 0, "runtime": 0,
     "policy": 1,
     "data": 2,
     "sim": 3, "train": 3, "serve": 3, "client": 3,
