@@ -4,6 +4,7 @@ mixup, data wait, optimizer and EMA (median over several steps, wall and CPU mil
     python benchmarks/train_profile.py                    # tiny at batch 32, CALVIN's 200/84 px cameras
     python benchmarks/train_profile.py --static-size 96   # the quickstart's recording size
     python benchmarks/train_profile.py --threads 1
+    python benchmarks/train_profile.py --stored-size      # augment at the stored size (before image_sizes)
 
 The step is cut into segments at component boundaries: each segment's tensor inputs are detached
 leaves, so its forward and its backward can be timed alone (the backward runs segment by segment in
@@ -170,8 +171,9 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     from robobert.train.trainer import make_augmenter
 
     cfg = make_preset(args.preset)
+    sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}
     data = DataConfig(path=str(store), val_fraction=0.0, cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps,
-                      horizon=cfg.horizon, use_proprio=cfg.proprio_dim > 0)
+                      horizon=cfg.horizon, use_proprio=cfg.proprio_dim > 0, image_sizes=sizes)
     ds, _ = build_datasets(data)
     policy = RoboBERTPolicy(cfg)
     policy.set_action_stats(ds.action_stats)
@@ -258,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=160)
     p.add_argument("--static-size", type=int, default=200, help="stored static camera size (CALVIN: 200)")
     p.add_argument("--gripper-size", type=int, default=84, help="stored gripper camera size (CALVIN: 84)")
+    p.add_argument("--stored-size", action="store_true",
+                   help="batches at the stored size, resized by the policy in the step (as before image_sizes)")
     args = p.parse_args(argv)
     configure(args.threads)
     print(machine(), flush=True)
@@ -265,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         store = make_store(Path(tmp), args.episodes, args.frames, args.static_size, args.gripper_size)
         rows = profile(store, args)
     print(f"{args.preset} preset, batch {args.batch_size}, cameras {args.static_size}/{args.gripper_size} px stored, "
+          f"{'augmented at the stored size' if args.stored_size else 'resized to the policy input as samples are made'}, "
           f"stage-1 freezing, fp32, num_workers {args.num_workers}, median of {args.repeats} steps:")
     print(table(rows))
     return 0
