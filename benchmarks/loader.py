@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 import zipfile
@@ -33,12 +33,16 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 
-from robobert.data import CalvinSource, SourceFrames, Store, SyntheticSpec, convert, is_store, make_calvin_dataset
-from robobert.data.calvin import frame_path
-from robobert.data.datasets import make_pool
-from robobert.data.windows import WindowDataset
-from robobert.policy.configuration import CLIP_MEAN, CLIP_STD
-from robobert.policy.vision import ImagePreprocessor
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _machine import machine_line  # noqa: E402
+
+from robobert.data import CalvinSource, SourceFrames, Store, SyntheticSpec, convert, is_store, make_calvin_dataset  # noqa: E402
+from robobert.data.calvin import frame_path  # noqa: E402
+from robobert.data.datasets import make_pool  # noqa: E402
+from robobert.data.windows import WindowDataset  # noqa: E402
+from robobert.policy.configuration import CLIP_MEAN, CLIP_STD  # noqa: E402
+from robobert.policy.vision import ImagePreprocessor  # noqa: E402
 
 CAMERAS = ("rgb_static", "rgb_gripper")
 SIZE = 224
@@ -151,9 +155,7 @@ def main() -> None:
 
     root = Path(args.cache) if args.cache else Path(tempfile.mkdtemp(prefix="robobert_bench_"))
     src, dst = root / "training", root / "store"
-    print(f"machine: {platform.machine()} {platform.processor() or platform.platform()}, "
-          f"{os.cpu_count()} CPUs, torch {torch.__version__}, python {platform.python_version()}; "
-          f"load average {os.getloadavg()[0]:.1f} (the machine may be shared)")
+    print(f"machine: {machine_line()}")
     if not (src / "ep_start_end_ids.npy").is_file():
         write_dataset(src, args.frames)
     if not is_store(dst):

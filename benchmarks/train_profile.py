@@ -33,7 +33,8 @@ prepare_environment()
 
 import torch  # noqa: E402
 
-from train_throughput import machine, make_store  # noqa: E402
+from _machine import machine_line  # noqa: E402
+from train_throughput import make_store  # noqa: E402
 
 ORDER = ("data wait", "augmentations", "text (frozen, cached)", "connector", "FiLM", "vision", "keypoints",
          "fusion", "UNet", "diffusion loss", "mixup", "optimizer", "EMA")
@@ -264,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="batches at the stored size, resized by the policy in the step (as before image_sizes)")
     args = p.parse_args(argv)
     configure(args.threads)
-    print(machine(), flush=True)
+    print(f"machine: {machine_line()}", flush=True)
     with tempfile.TemporaryDirectory(prefix="robobert-profile-") as tmp:
         store = make_store(Path(tmp), args.episodes, args.frames, args.static_size, args.gripper_size)
         rows = profile(store, args)

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -40,34 +39,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def machine() -> str:
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in _cpu_flags()]
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (f"{platform.system()} {cpu} ({' '.join(flags) or 'no AVX2'}), {os.cpu_count()} CPUs, {gpu}; "
-            f"torch {torch.__version__}; load average {load:.1f} (the machine may be shared)")
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
+from _machine import machine_line  # noqa: E402
 
 
 def make_store(folder: Path, episodes: int, frames: int, static_size: int = 200, gripper_size: int = 84) -> Path:
@@ -284,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--compare needs --episodes >= 4 (a quarter are held out)")
         import torch  # noqa: F401  (after the parse: --help stays fast)
 
-        print(machine(), flush=True)
+        print(f"machine: {machine_line()}", flush=True)
         return compare(args)
     from robobert.runtime.threads import configure, prepare_environment
 
@@ -292,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     configure(args.threads)
-    print(machine(), flush=True)
+    print(f"machine: {machine_line()}", flush=True)
     with tempfile.TemporaryDirectory(prefix="robobert-bench-") as tmp:
         work = Path(tmp)
         store = make_store(work, args.episodes, args.frames, args.static_size, args.gripper_size)
