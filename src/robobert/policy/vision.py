@@ -38,13 +38,17 @@ class ImagePreprocessor(nn.Module):
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, frames: torch.Tensor, size: int | None) -> torch.Tensor:
-        x = frames.to(self.mean.device)
-        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float().clamp(0.0, 1.0)
-        x = rearrange(x, "n h w c -> n c h w")
+        x = rearrange(frames.to(self.mean.device), "n h w c -> n c h w")
+        # channels-first contiguous before the float arithmetic (on the channel-last view it is 2-3x slower
+        # on a CPU); every step below works on a tensor made here, so it may run in place
+        if x.dtype == torch.uint8:
+            x = x.contiguous().float().div_(255.0)
+        else:
+            x = x.float().clamp(0.0, 1.0).contiguous()
         if size is not None and (x.shape[-2] != size or x.shape[-1] != size):
             antialias = size < max(x.shape[-2:])
             x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=antialias)
-        return (x - self.mean) / self.std
+        return x.sub_(self.mean).div_(self.std)
 
 
 class ClipPatchEncoder(nn.Module):
