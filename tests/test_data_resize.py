@@ -112,3 +112,13 @@ def test_loss_does_not_depend_on_the_thread_count():
     finally:
         torch.set_num_threads(before)
     assert losses[0] == pytest.approx(losses[1], rel=1e-5), losses
+
+
+def test_object_labels_are_scaled_with_their_images():
+    from robobert.data.resize import resize_labels
+
+    labels = np.array([[[100.0, 50.0, 1.0], [0.0, 0.0, -1.0]]], np.float32)  # (To=1, K=2, 3), 200x200 images
+    out = resize_labels(labels, (200, 200), 96)
+    np.testing.assert_allclose(out[0, 0], [48.0, 24.0, 1.0])
+    np.testing.assert_allclose(out[0, 1], [0.0, 0.0, -1.0])
+    assert resize_labels(labels, (96, 96), 96) is labels and labels[0, 0, 0] == 100.0

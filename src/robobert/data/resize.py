@@ -25,3 +25,14 @@ def resize_frames(frames: np.ndarray, size: int | None) -> np.ndarray:
     y = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False,
                       antialias=size < max(frames.shape[1:3]))
     return np.ascontiguousarray(y.permute(0, 2, 3, 1).numpy())
+
+
+def resize_labels(labels: np.ndarray, hw: tuple[int, int], size: int | None) -> np.ndarray:
+    """Object labels ``(To, K, 3)`` rows ``(x, y, state)`` in pixel coordinates of ``hw`` = (H, W) images ->
+    the same rows for the images :func:`resize_frames` makes at ``size`` (x, y scaled; state kept)."""
+    if size is None or tuple(hw) == (size, size):
+        return labels
+    out = np.array(labels, dtype=np.float32, copy=True)
+    out[..., 0] *= size / hw[1]
+    out[..., 1] *= size / hw[0]
+    return out

@@ -46,6 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per worker (default: the free cores shared among the workers; printed)")
+    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
+                   help="inference backend (default auto: onnxruntime when installed, unless the CPU runs the "
+                        "config's bf16 natively; printed at start)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--shard", metavar="I/N",
                    help="evaluate only rank I's share of N (a SLURM array: $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT); "
@@ -119,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             torch_threads=threads.threads,
+            backend=args.backend,
             static_size=args.static_size,
             gripper_size=args.gripper_size,
         )
