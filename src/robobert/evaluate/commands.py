@@ -48,7 +48,8 @@ def register(subparsers) -> None:
                    help="play table: HxW of the render-only view in the videos (default 360x480)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per worker (default: the free cores shared among the workers; printed)")
     p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
                    help="inference backend (default auto: onnxruntime when installed, unless the CPU runs the "
                         "config's bf16 natively; printed at start)")
@@ -107,7 +108,10 @@ def run(args: argparse.Namespace) -> int:
         if not Path(args.checkpoint).is_dir():
             print(f"robobert eval: checkpoint folder not found: {args.checkpoint}", file=sys.stderr)
             return 2
+    from robobert.runtime.threads import choose_threads
+
     try:
+        threads = choose_threads(args.threads, workers=max(1, min(args.workers, args.chains)))
         cfg = EvalConfig(
             env=args.env,
             scene=args.scene,
@@ -121,19 +125,20 @@ def run(args: argparse.Namespace) -> int:
             calvin_dataset=args.calvin_dataset,
             seed=args.seed,
             device=args.device,
-            torch_threads=args.threads,
+            torch_threads=threads.threads,
             backend=args.backend,
             static_size=args.static_size,
             gripper_size=args.gripper_size,
             video_size=args.video_size,
         )
-    except ConfigError as e:
+    except (ConfigError, ValueError) as e:
         print(f"robobert eval: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out(args)
     import torch
 
     torch.set_num_threads(cfg.torch_threads)  # workers set their own
+    print(f"[robobert] {threads.describe()}")
     try:
         summary = evaluate(cfg, out, progress=not args.no_progress, shard=shard)
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as e:  # ConfigError is a ValueError

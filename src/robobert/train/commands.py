@@ -83,6 +83,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: one per free core, re-checked while "
+                                               "training; the choice is printed)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
 
@@ -194,7 +196,8 @@ def _train(args: argparse.Namespace) -> int:
         cfg = build_run_config(args)
         if os.environ.get("RANK", "0") == "0":  # one summary per run, not per DDP process
             print(describe_data(cfg.data), flush=True)
-        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, overwrite=args.overwrite)
+        result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, overwrite=args.overwrite,
+                       threads=args.threads)
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, EncoderUnavailable, FileNotFoundError,
             ValueError, ImportError, FolderBusyError) as e:
         print(f"error: {e}", file=sys.stderr)

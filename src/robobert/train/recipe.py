@@ -44,10 +44,12 @@ class TrainResult:
 
 
 def align_data_with_policy(run_cfg: RunConfig) -> RunConfig:
-    """A copy whose data config cuts windows for this policy: its cameras, To, T and proprioception."""
+    """A copy whose data config cuts windows for this policy: its cameras, To, T and proprioception,
+    with images shrunk to the policy's input sizes as samples are made (``DataConfig.image_sizes``)."""
     p = run_cfg.policy
+    sizes = {c: p.vision.size_for(c) for c in p.cameras if p.vision.size_for(c) is not None}
     data = run_cfg.data.replace(cameras=tuple(p.cameras), n_obs_steps=p.n_obs_steps, horizon=p.horizon,
-                                use_proprio=p.proprio_dim > 0)
+                                use_proprio=p.proprio_dim > 0, image_sizes=sizes)
     return run_cfg.replace(data=data)
 
 
@@ -204,22 +206,27 @@ def _stage_done(folder: Path, stage: Any, last: bool, name: str) -> bool:
 
 
 def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = None, progress: bool = True,
-          cpu: bool = False, accelerator: Any | None = None, overwrite: bool = False) -> TrainResult:
+          cpu: bool = False, accelerator: Any | None = None, overwrite: bool = False,
+          threads: int | None = None) -> TrainResult:
     """Run ``run_cfg``'s recipe into ``run_cfg.out``; the function the CLI and the quickstart call.
 
     ``resume``: stages with ``DONE.json`` are skipped, an unfinished stage continues from its newest
     checkpoint. ``stop_after``: stop (checkpointed, resumable) after that many optimizer steps in
-    this call, over all stages. ``cpu``: train on the CPU even when a GPU is present.
+    this call, over all stages. ``cpu``: train on the CPU even when a GPU is present. ``threads``:
+    torch CPU threads per process (None: one per free core, re-checked during the run; printed).
 
     A new run (``resume=False``) refuses a folder holding a run or anything else unless ``overwrite``
     (which removes only what a run writes, saying so). A resume may change what
     :mod:`robobert.train.resume` allows and refuses the rest. The folder is locked while training:
     a second training on it fails at once (:class:`robobert.files.FolderBusyError`).
     """
+    from robobert.runtime.threads import configure
+
     check_run_config(run_cfg)
     out = Path(run_cfg.out)
     accelerator = accelerator or make_accelerator(run_cfg, cpu=cpu)
     main = accelerator.is_main_process
+    choice = configure(threads, workers=accelerator.num_processes, log=print if main else None)
     saved = out / RUN_CONFIG
     lock = FolderLock(out, "training")
     if resume and saved.is_file():
@@ -239,13 +246,13 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
             mark_owned(out, RUN_KIND)
             run_cfg.save(saved)
         accelerator.wait_for_everyone()
-        return _run_recipe(run_cfg, out, accelerator, resume, stop_after, progress)
+        return _run_recipe(run_cfg, out, accelerator, resume, stop_after, progress, choice)
     finally:
         lock.release()
 
 
 def _run_recipe(run_cfg: RunConfig, out: Path, accelerator: Any, resume: bool, stop_after: int | None,
-                progress: bool) -> TrainResult:
+                progress: bool, threads: Any = None) -> TrainResult:
     results: list[StageResult] = []
     previous: Path | None = None
     budget = stop_after
@@ -264,7 +271,7 @@ def _run_recipe(run_cfg: RunConfig, out: Path, accelerator: Any, resume: bool, s
             raise FileNotFoundError(f"stage {name} starts from {init}, which is not a policy folder "
                                     f"(no config.json); pass the policy/ folder of a finished stage 1")
         result = run_stage(name, run_cfg, folder, accelerator, init_from=init, resume=resume,
-                           stop_after=budget, progress=progress)
+                           stop_after=budget, progress=progress, threads=threads)
         results.append(result)
         if not result.completed:
             return TrainResult(out, results, None, False, accelerator.is_main_process)
