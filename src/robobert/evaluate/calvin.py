@@ -192,8 +192,10 @@ def policy_cameras(cfg: Any) -> tuple[str, ...]:
 
 def policy_camera_sizes(cfg: Any, cameras: Sequence[str]) -> dict[str, tuple[int, int]]:
     """The sizes the evaluated policy was trained on, for the cameras it uses (``cfg.static_size`` /
-    ``cfg.gripper_size``; cameras of other names are not checked)."""
-    known = {"rgb_static": tuple(cfg.static_size), "rgb_gripper": tuple(cfg.gripper_size)}
+    ``cfg.gripper_size``; cameras of other names, and a size left None, are not checked: ``evaluate``
+    fills None from the checkpoint's demonstrations before it checks)."""
+    known = {cam: tuple(size) for cam, size in (("rgb_static", cfg.static_size), ("rgb_gripper", cfg.gripper_size))
+             if size is not None}
     return {c: known[c] for c in cameras if c in known}
 
 
