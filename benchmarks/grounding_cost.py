@@ -12,13 +12,15 @@ only for the ratio: the two variants share the machine's state round by round.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_line  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,11 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(args.steps):
                 step(w)
             times[w].append((time.perf_counter() - t0) / args.steps)
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
     plain, grounded = statistics.median(times[0.0]), statistics.median(times[args.weight])
-    print(f"machine: {cpu}, {os.cpu_count()} cores, torch threads {args.threads}, load {os.getloadavg()[0]:.1f} "
-          f"(shared machine: compare the ratio)")
+    print(f"machine: {machine_line()}; torch threads {args.threads} (shared machine: compare the ratio)")
     print(f"tiny, batch {b}, static 96 + gripper 84, To 2; {args.repeats} rounds x {args.steps} steps, alternating")
     print("| variant | median s per step | rounds |")
     print("|---|---:|---|")

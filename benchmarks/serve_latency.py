@@ -23,19 +23,16 @@ The server runs in a thread of this process (its own event loop and inference wo
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
-
-def machine() -> str:
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (f"{platform.platform()} | {platform.processor() or platform.machine()} | {os.cpu_count()} CPUs | "
-            f"load {load:.1f} | python {platform.python_version()}")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_line  # noqa: E402
 
 
 def build(preset: str):
@@ -155,7 +152,7 @@ def main() -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(machine())
+    print(f"machine: {machine_line()}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; control period {args.control_period:.4f} s; "
           f"medians of {args.runs} runs\n")
     for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:

@@ -12,11 +12,15 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_line  # noqa: E402
 
 
 def _steps_per_second(scene: str, render: bool, steps: int, runs: int) -> float:
@@ -80,8 +84,7 @@ def main() -> None:
     from robobert.sim.tasks import TASKS
 
     scenes = [s.strip() for s in args.scenes.split(",")]
-    print(f"machine: {platform.machine()} {platform.processor() or ''} | {os.cpu_count()} CPUs | "
-          f"python {platform.python_version()} | {platform.system()} {platform.release()}")
+    print(f"machine: {machine_line()}")
     import pybullet
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

@@ -10,11 +10,15 @@ only on the steps kept (one in two by default).
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_line  # noqa: E402
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -24,16 +28,6 @@ def _median_ms(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return 1000 * statistics.median(times)
-
-
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:
@@ -67,7 +61,7 @@ def main() -> None:
         palette = _median_ms(lambda: _palette_frame(frame), args.repeats)
     finally:
         env.close()
-    print(f"machine: {_cpu()}, {platform.platform()}")
+    print(f"machine: {machine_line()}")
     print(f"env.step with cameras {args.static_size} + {args.gripper_size}: {step:.1f} ms (median of {args.repeats})")
     print(f"render-only view {view_size[0]}x{view_size[1]}: {render:.1f} ms")
     print(f"compose one {layout.width}x{layout.height} frame: {compose:.1f} ms; GIF palette: {palette:.1f} ms")

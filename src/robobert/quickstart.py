@@ -50,9 +50,13 @@ GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the actio
 SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
                                 # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
-# about 1.07 of the budget (the default of 40 minutes finishes in about 42).
+# about 1.07 of the budget (the default of 40 minutes finishes in about 42). The training share is the one
+# that gives the default budget the steps of the measured default run (half a step of margin so that
+# rounding down lands on them).
+DEFAULT_BUDGET_MINUTES = 40.0
+MEASURED_DEFAULT_STEPS = 2957 + 1479  # stage 1 + stage 2 of the default run behind the README's table
 SHARE_COLLECT = 0.14
-SHARE_TRAIN = 0.7764
+SHARE_TRAIN = (MEASURED_DEFAULT_STEPS + 0.5) * SECONDS_PER_TRAIN_STEP / (DEFAULT_BUDGET_MINUTES * 60.0)
 SHARE_EVALUATE = 0.114
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
@@ -65,7 +69,7 @@ class QuickstartConfig(Config):
     """
 
     out: str = "runs/quickstart"
-    budget_minutes: float = 40.0
+    budget_minutes: float = DEFAULT_BUDGET_MINUTES
     train_scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
     eval_scene: str = "D"
     tasks: str = "all"
@@ -356,7 +360,7 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[0] + " Re-running the same command resumes.",
     )
     p.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
-    p.add_argument("--budget", type=float, default=40.0, metavar="MINUTES",
+    p.add_argument("--budget", type=float, default=DEFAULT_BUDGET_MINUTES, metavar="MINUTES",
                    help="time budget in minutes on 2 CPU cores; scales demos, steps and chains (default 40)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     for name, typ in (("episodes-per-task", int), ("steps-stage1", int), ("steps-stage2", int), ("chains", int),

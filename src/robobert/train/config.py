@@ -29,7 +29,6 @@ from robobert.policy.configuration import PolicyConfig
 from robobert.train.ema import EMAConfig
 
 RECIPES = ("stage1", "stage2", "two-stage", "direct")
-STAGE_NAMES = STAGES
 
 
 @dataclasses.dataclass
@@ -215,5 +214,5 @@ class RunConfig(Config):
                 "direct": ["direct"]}[self.recipe]
 
     def stage(self, name: str) -> StageConfig:
-        require(name in STAGE_NAMES, f"unknown stage {name!r}; known: {list(STAGE_NAMES)}")
+        require(name in STAGES, f"unknown stage {name!r}; known: {list(STAGES)}")
         return getattr(self, name)

@@ -21,9 +21,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from robobert.config import ConfigError
+from robobert.config import STAGES, ConfigError
 from robobert.files import LOCK_FILE, MARKER, FolderLock, describe_entries, is_owned, mark_owned, move_files_into
-from robobert.train.config import STAGE_NAMES, RunConfig
+from robobert.train.config import RunConfig
 from robobert.train.checkpoint import latest_checkpoint
 from robobert.train.resume import check_length, check_resume, stage_length
 from robobert.train.trainer import DONE, StageResult, run_stage
@@ -113,7 +113,7 @@ def is_run_folder(out: Path) -> bool:
 
 def _own_entries(out: Path) -> list[Path]:
     """What a training run writes into its folder (stage folders, run_config.json, the policy's files)."""
-    names = [RUN_CONFIG, MARKER, *STAGE_NAMES]
+    names = [RUN_CONFIG, MARKER, *STAGES]
     own = [out / n for n in names if (out / n).exists()]
     policy = out / "policy"
     if policy.is_dir():
@@ -124,7 +124,7 @@ def _own_entries(out: Path) -> list[Path]:
 def _has_trained(out: Path) -> bool:
     """Whether the run folder ``out`` holds anything trained: a checkpoint, a finished stage, a policy."""
     return (out / "policy" / "model.safetensors").is_file() or any(
-        any((out / n / "checkpoints").glob("step_*")) or (out / n / DONE).is_file() for n in STAGE_NAMES)
+        any((out / n / "checkpoints").glob("step_*")) or (out / n / DONE).is_file() for n in STAGES)
 
 
 def _prepare_fresh_run(out: Path, overwrite: bool) -> None:
