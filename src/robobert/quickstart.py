@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
+from robobert.files import atomic_write_json
 from robobert.sim.scenes import MAX_JITTER
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
@@ -178,9 +179,7 @@ class Phases:
 
     def finish(self, name: str, seconds: float, **extra: Any) -> None:
         self.done[name] = {"seconds": round(seconds, 1), **extra}
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.done, indent=2) + "\n")
-        tmp.replace(self.path)
+        atomic_write_json(self.path, self.done)
 
 
 def _fmt(seconds: float) -> str:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from robobert.evaluate.rollout import ChainResult
 from robobert.evaluate.sequences import EvalChain
+from robobert.files import atomic_write_json
 from robobert.ranks import Shard
 
 RESULTS_FILE = "chains.jsonl"
@@ -106,8 +107,4 @@ def already_merged(out: Path) -> bool:
 
 def mark_merged(out: Path) -> None:
     """Record the result files the report was just written from."""
-    path = out / PARTS_DIR / MERGED
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(_signature(out)))
-    tmp.replace(path)
+    atomic_write_json(out / PARTS_DIR / MERGED, _signature(out), indent=None)

@@ -11,12 +11,12 @@ same way.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from robobert.evaluate.rollout import ChainResult
+from robobert.files import atomic_write_json
 
 
 def summarize(results: Iterable[ChainResult], chain_length: int = 5) -> dict[str, Any]:
@@ -202,9 +202,7 @@ def write_report(
     results = sorted(results, key=lambda r: r.index)
     summary = summarize(results)
     doc = {"summary": summary, "meta": dict(meta or {}), "chains": [r.to_dict() for r in results]}
-    tmp = folder / "results.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(folder / "results.json")
+    atomic_write_json(folder / "results.json", doc, indent=1)
     (folder / "results.md").write_text(markdown_table(summary, title))
     plot_success(summary, folder / "success_by_length.png", title)
     plot_per_task(summary, folder / "success_by_task.png", title)

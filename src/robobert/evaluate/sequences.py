@@ -23,6 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from robobert.files import atomic_write_json
 from robobert.task_model import CALVIN, SymbolicModel
 
 CHAIN_LENGTH = 5
@@ -120,10 +121,7 @@ def _generate(total: int, model: SymbolicModel, length: int, use_disk_cache: boo
     chains = _compute(total, model, length)
     if use_disk_cache:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps([c.to_dict() for c in chains]))
-            tmp.replace(path)
+            atomic_write_json(path, [c.to_dict() for c in chains], indent=None)
         except OSError:
             pass  # a read-only home only costs the regeneration next time
     return tuple(chains)

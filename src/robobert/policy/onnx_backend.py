@@ -23,7 +23,6 @@ import contextlib
 import hashlib
 import io
 import json
-import os
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
@@ -33,6 +32,7 @@ import torch
 from torch import nn
 
 from robobert._optional import require_module
+from robobert.files import atomic_write_bytes
 from robobert.policy.precision import state_key
 
 if TYPE_CHECKING:
@@ -84,15 +84,6 @@ def _fingerprint(key: str, modules: Sequence[nn.Module], example: Sequence[torch
             h.update(f"|{name}:{tuple(t.shape)}:{t.dtype}".encode())
             h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class _Graph:
@@ -152,8 +143,8 @@ class OnnxBackend:
             if fingerprint is not None:
                 try:
                     self.onnx_dir.mkdir(parents=True, exist_ok=True)
-                    _atomic_write(self.onnx_dir / f"{key}.onnx", model)
-                    _atomic_write(self.onnx_dir / f"{key}.json", json.dumps(
+                    atomic_write_bytes(self.onnx_dir / f"{key}.onnx", model)
+                    atomic_write_bytes(self.onnx_dir / f"{key}.json", json.dumps(
                         {"fingerprint": fingerprint, "torch": torch.__version__, "opset": OPSET,
                          "inputs": {n: list(x.shape) for n, x in zip(names, example)}}, indent=1).encode())
                 except OSError as e:  # a read-only checkpoint folder: keep the graph in memory only

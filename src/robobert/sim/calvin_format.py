@@ -13,6 +13,7 @@ before layouts were kept, and the object names).
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from robobert.data.labels import LABEL_FILE, LAYOUT_FILE, LAYOUT_FORMAT, UNKNOWN
-from robobert.files import atomic_write_json
+from robobert.files import atomic_write_bytes, atomic_write_json
 
 EMB_DIM = 384
 WRITTEN_MANIFEST = ".written.json"  # the recorder's own list of units laid out in a split folder
@@ -169,10 +170,9 @@ def write_object_labels(root: Path, unit_files: list[Path], fixtures: list[dict]
             labels[cam][first:first + len(lab)] = lab
     for cam, arr in labels.items():
         path = root / LABEL_FILE.format(camera=cam)
-        tmp = path.with_name("tmp-" + path.name)
-        with open(tmp, "wb") as f:
-            np.save(f, arr)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.save(buf, arr)
+        atomic_write_bytes(path, buf.getvalue())
     (root / LAYOUT_FILE).write_text(json.dumps({"format": LAYOUT_FORMAT, "version": 1, "objects": list(OBJECTS),
                                                 "cameras": {c: list(s) for c, s in sizes.items()}, "units": fixtures}))
 

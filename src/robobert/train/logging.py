@@ -7,12 +7,14 @@ dropped first, so the files describe exactly one history.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import warnings
 from pathlib import Path
 from typing import Any
 
 from robobert._optional import require_module
+from robobert.files import atomic_write_text
 
 CSV_NAME = "metrics.csv"
 PNG_NAME = "loss_curve.png"
@@ -56,12 +58,11 @@ class MetricsLogger:
         return names
 
     def _rewrite(self) -> None:
-        tmp = self.path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._fieldnames(), restval="")
-            w.writeheader()
-            w.writerows(self.rows)
-        tmp.replace(self.path)
+        text = io.StringIO(newline="")
+        w = csv.DictWriter(text, fieldnames=self._fieldnames(), restval="")
+        w.writeheader()
+        w.writerows(self.rows)
+        atomic_write_text(self.path, text.getvalue())
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         if not self.enabled:
