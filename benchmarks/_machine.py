@@ -4,22 +4,18 @@ from __future__ import annotations
 
 import os
 import platform
-from pathlib import Path
 
 _FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "fma", "neon", "asimd")
 
 
 def cpu_model() -> tuple[str, list[str]]:
-    """The CPU's model name and which of the flags that matter for torch kernels it has (Linux)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine(), []
-    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    model = fields.get("model name") or fields.get("Hardware") or platform.machine()
-    flags = set((fields.get("flags") or fields.get("Features") or "").split())
-    return model, [f for f in _FLAGS if f in flags]
+    """The CPU's model name and which of the flags that matter for torch kernels it has (read once, by
+    :mod:`robobert.policy.precision`, which decides the inference precision from the same flags)."""
+    from robobert.policy.precision import cpu_flags
+    from robobert.policy.precision import cpu_model as model_name
+
+    flags = cpu_flags()
+    return model_name(), [f for f in _FLAGS if f in flags]
 
 
 def machine_line() -> str:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -267,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
         head = policy.grounding
     errors = pixel_errors(head, encode(policy, frames["images"], frames["sentences"]), frames)
     text, data = table(errors, OBJECTS, sizes)
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    from robobert.policy.precision import cpu_model
+
+    cpu = cpu_model()
     print(f"grounding probe: {args.target} in scene {args.scene}, readout {readout}, {len(frames['tasks'])} frames "
           f"of {len(tasks)} tasks x {args.demos} demos (recorded in {t_record:.0f} s)")
     print(f"machine: {cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
