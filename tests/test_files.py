@@ -42,3 +42,37 @@ def test_a_lock_is_exclusive_until_released(tmp_path):
     first.release()
     with FolderLock(tmp_path, "training"):
         pass
+
+
+def test_install_folder_replaces_whole_or_keeps_others(tmp_path):
+    from robobert.files import copy_folder, install_folder, staging_folder, writing_folder
+
+    dest = tmp_path / "policy"
+    (dest / "eval-D").mkdir(parents=True)
+    (dest / "eval-D" / "results.json").write_text("keep")
+    (dest / "model.safetensors").write_text("old")
+    with writing_folder(dest, keep_others=True) as tmp:
+        assert tmp.name == ".tmp-policy" and not any(tmp.iterdir())
+        (tmp / "model.safetensors").write_text("new")
+    assert (dest / "model.safetensors").read_text() == "new" and (dest / "eval-D" / "results.json").read_text() == "keep"
+    copy_folder(dest, tmp_path / "copy")
+    assert (tmp_path / "copy" / "eval-D" / "results.json").read_text() == "keep"
+    staged = staging_folder(dest)
+    (staged / "config.json").write_text("{}")
+    install_folder(staged, dest)  # whole: what the new folder lacks is gone
+    assert sorted(p.name for p in dest.iterdir()) == ["config.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy", "policy"]  # no temporary or old folder left
+
+
+def test_writing_folder_leaves_the_destination_alone_on_error(tmp_path):
+    from robobert.files import staging_folder, writing_folder
+
+    dest = tmp_path / "run"
+    dest.mkdir()
+    (dest / "a.txt").write_text("old")
+    with pytest.raises(RuntimeError):
+        with writing_folder(dest) as tmp:
+            (tmp / "a.txt").write_text("half")
+            raise RuntimeError("killed")
+    assert (dest / "a.txt").read_text() == "old"
+    assert not any(staging_folder(dest).iterdir())  # the left-over is cleared before the next write

@@ -1,12 +1,15 @@
 """Files and folders the tool writes: atomic writes, ownership markers, and the lock of a folder.
 
-One home for three mechanics every area needs:
+One home for the mechanics every area needs:
 
 - **Atomic writes** (:func:`atomic_write_bytes` / ``_text`` / ``_json``): the data goes to a temporary
   file in the same folder, is ``fsync``\\ ed, and replaces the target in one ``os.replace``; the folder
   entry is ``fsync``\\ ed too. A process killed at any moment leaves the old file or the new one, never a
-  torn one. :func:`move_files_into` installs a finished folder's files into another folder the same
-  way, one file at a time, and keeps whatever else that folder holds (a user's results beside a policy).
+  torn one.
+- **Folder swaps** (:func:`staging_folder`, :func:`install_folder`, :func:`writing_folder`): a folder is
+  written in full beside its destination (``.tmp-<name>``), every file in it is ``fsync``\\ ed, then it
+  either replaces the destination whole or has its files moved in one at a time
+  (:func:`move_files_into`), keeping whatever else the destination holds (a user's results beside a policy).
 - **Ownership markers** (:func:`mark_owned`, :func:`is_owned`): a folder the tool creates for its own
   bookkeeping (an unfinished conversion, a replaced store) carries a small ``.robobert`` file naming
   what wrote it, so that the tool deletes only folders it recognises as its own.
@@ -17,14 +20,18 @@ One home for three mechanics every area needs:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 MARKER = ".robobert"
 LOCK_FILE = ".robobert.lock"
+STAGING_PREFIX = ".tmp-"    # a folder being written: ``<parent>/.tmp-<name>`` until it is installed as ``<name>``
+_ASIDE_PREFIX = ".old-"     # a replaced folder, between the two renames of install_folder(keep_others=False)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -89,6 +96,67 @@ def move_files_into(src: str | Path, dst: str | Path) -> list[str]:
         _fsync_dir(folder)
     shutil.rmtree(src, ignore_errors=True)
     return moved
+
+
+def _fsync_tree(folder: Path) -> None:
+    """``fsync`` every file under ``folder`` and every folder entry, so a rename of it publishes complete data."""
+    for path in folder.rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            with open(path, "rb") as f:
+                os.fsync(f.fileno())
+    for sub in [folder, *(p for p in folder.rglob("*") if p.is_dir() and not p.is_symlink())]:
+        _fsync_dir(sub)
+
+
+def staging_folder(dest: str | Path) -> Path:
+    """The empty folder ``<parent>/.tmp-<name>`` in which ``dest`` is written before :func:`install_folder`
+    makes it ``dest`` (a left-over of an earlier write that was killed is removed first)."""
+    dest = Path(dest)
+    tmp = dest.with_name(f"{STAGING_PREFIX}{dest.name}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def install_folder(staged: str | Path, dest: str | Path, *, keep_others: bool = False) -> Path:
+    """Make the finished folder ``staged`` (same file system) the folder ``dest``, durably.
+
+    Every file of ``staged`` is ``fsync``\\ ed first. ``keep_others=False``: ``staged`` replaces ``dest``
+    whole, by two renames (the old ``dest`` goes aside, then is removed), so ``dest`` is never a mix of old and
+    new files. ``keep_others=True``: each file is moved into ``dest`` atomically (:func:`move_files_into`) and
+    entries of ``dest`` that ``staged`` lacks are kept. ``staged`` is gone afterwards. Returns ``dest``.
+    """
+    staged, dest = Path(staged), Path(dest)
+    _fsync_tree(staged)
+    if keep_others:
+        move_files_into(staged, dest)
+        return dest
+    aside = dest.with_name(f"{_ASIDE_PREFIX}{dest.name}")
+    if aside.exists():
+        shutil.rmtree(aside)
+    if dest.exists():
+        os.replace(dest, aside)
+    os.replace(staged, dest)
+    _fsync_dir(dest.parent)
+    shutil.rmtree(aside, ignore_errors=True)
+    return dest
+
+
+@contextlib.contextmanager
+def writing_folder(dest: str | Path, *, keep_others: bool = False) -> Iterator[Path]:
+    """``with writing_folder(dest) as tmp: <write into tmp>``: :func:`staging_folder`, then, when the block
+    ends without an error, :func:`install_folder` (an error leaves ``dest`` as it was)."""
+    tmp = staging_folder(dest)
+    yield tmp
+    install_folder(tmp, dest, keep_others=keep_others)
+
+
+def copy_folder(src: str | Path, dest: str | Path, *, keep_others: bool = False) -> Path:
+    """Copy the folder ``src`` to ``dest`` through :func:`writing_folder` (``dest`` complete or untouched)."""
+    with writing_folder(dest, keep_others=keep_others) as tmp:
+        shutil.copytree(src, tmp, dirs_exist_ok=True)
+    return Path(dest)
 
 
 def mark_owned(folder: str | Path, kind: str) -> None:
@@ -172,6 +240,4 @@ class FolderLock:
 
 
 def _command_line() -> list[str]:
-    import sys
-
     return [Path(sys.argv[0]).name, *sys.argv[1:]][:12] if sys.argv else []

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
-from robobert.files import atomic_write_json
+from robobert.files import atomic_write_json, copy_folder
 from robobert.sim.scenes import MAX_JITTER
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
@@ -300,9 +300,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         result = train(align_data_with_policy(run_cfg), progress=progress, threads=threads)
     if not result.completed or result.policy_dir is None:
         raise RuntimeError(f"training in {run} did not complete; re-run to resume")
-    if policy_dir.exists():
-        shutil.rmtree(policy_dir)
-    shutil.copytree(result.policy_dir, policy_dir)
+    copy_folder(result.policy_dir, policy_dir)
     return policy_dir, dict(result.stages[-1].metrics)
 
 

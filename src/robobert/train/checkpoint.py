@@ -10,8 +10,8 @@ Layout of one checkpoint (``<stage>/checkpoints/step_0000100/``)::
     state/rng_rank<r>.safetensors + trainer.json["rng"][r]    torch (CPU, CUDA), numpy, python RNGs
     state/trainer.json        step, data position, scheduler, EMA count, extra metadata
 
-Nothing is pickled. A checkpoint is written into a temporary folder and renamed into place, then
-``checkpoints/latest.json`` is replaced atomically, so a process killed at any moment leaves the
+Nothing is pickled. A checkpoint is written into a temporary folder, fsync'd and renamed into place
+(:func:`robobert.files.install_folder`), then ``checkpoints/latest.json`` is replaced atomically, so a process killed at any moment leaves the
 previous checkpoint intact and ``latest.json`` always names a complete one.
 """
 
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import random
 import shutil
 from pathlib import Path
@@ -30,7 +29,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from robobert.files import atomic_write_json
+from robobert.files import STAGING_PREFIX, atomic_write_json, install_folder, staging_folder
 from robobert.train.ema import EMA
 from robobert.train.sampler import DataPosition
 
@@ -198,13 +197,13 @@ def save_checkpoint(root: str | Path, step: int, *, model: torch.nn.Module, ema:
     """
     root = Path(root)
     final = root / step_dir_name(step)
-    tmp = root / f".tmp-{step_dir_name(step)}"
+    tmp = root / f"{STAGING_PREFIX}{final.name}"
     rank, main = accelerator.process_index, accelerator.is_main_process
     if main:
         root.mkdir(parents=True, exist_ok=True)
-        for stale in root.glob(".tmp-step_*"):
+        for stale in root.glob(f"{STAGING_PREFIX}step_*"):  # left by a save that was killed, at any step
             shutil.rmtree(stale, ignore_errors=True)
-        (tmp / "state").mkdir(parents=True)
+        (staging_folder(final) / "state").mkdir()
     accelerator.wait_for_everyone()
     rng_meta, rng_tensors = capture_rng(generators)
     save_file(_saveable(rng_tensors), str(tmp / "state" / f"rng_rank{rank}.safetensors"))
@@ -229,9 +228,7 @@ def save_checkpoint(root: str | Path, step: int, *, model: torch.nn.Module, ema:
             "extra": extra or {},
         }
         atomic_write_json(tmp / "state" / "trainer.json", trainer)
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        install_folder(tmp, final)
         atomic_write_json(root / LATEST, {"path": final.name, "step": int(step)})
         olds = sorted(p for p in root.glob("step_*") if p != final)
         for old in olds[: max(0, len(olds) - (keep - 1))]:

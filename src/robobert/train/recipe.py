@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from robobert.config import STAGES, ConfigError
-from robobert.files import LOCK_FILE, MARKER, FolderLock, describe_entries, is_owned, mark_owned, move_files_into
+from robobert.files import LOCK_FILE, MARKER, FolderLock, copy_folder, describe_entries, is_owned, mark_owned
 from robobert.train.config import RunConfig
 from robobert.train.checkpoint import latest_checkpoint
 from robobert.train.resume import check_length, check_resume, stage_length
@@ -78,16 +78,6 @@ def make_accelerator(run_cfg: RunConfig, cpu: bool = False) -> Any:
     unused = any(run_cfg.stage(n).train.find_unused_parameters for n in run_cfg.stage_names())
     return Accelerator(cpu=cpu or not torch.cuda.is_available(), mixed_precision="no",
                        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=unused)])
-
-
-def _copy_policy(src: Path, dst: Path) -> None:
-    """Install the files of the policy folder ``src`` into ``dst`` (each atomically), keeping whatever
-    else ``dst`` holds, such as the evaluations written into it (``dst/eval-*/``)."""
-    tmp = dst.with_name(f".tmp-{dst.name}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
-    move_files_into(tmp, dst)
 
 
 def _done_result(name: str, folder: Path) -> StageResult:
@@ -283,6 +273,6 @@ def _run_recipe(run_cfg: RunConfig, out: Path, accelerator: Any, resume: bool, s
         previous = result.policy_dir
     final = out / "policy"
     if accelerator.is_main_process and previous is not None:
-        _copy_policy(previous, final)
+        copy_folder(previous, final, keep_others=True)  # evaluations written into it (policy/eval-*/) stay
     accelerator.wait_for_everyone()
     return TrainResult(out, results, final, True, accelerator.is_main_process)

@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from robobert.config import ConfigError
-from robobert.files import atomic_write_json, move_files_into
+from robobert.files import atomic_write_json, writing_folder
 from robobert.policy.normalize import check_raw_action_range
 from robobert.train.batches import TrainStep, check_batch, to_device
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
@@ -106,11 +106,8 @@ class _StopFlag:
 def export_policy(policy: Any, folder: Path) -> Path:
     """``policy.save_pretrained`` into ``folder``: written into a temporary folder, then each file moved
     in atomically; whatever else ``folder`` holds (evaluations, notes) is kept."""
-    tmp = folder.with_name(f".tmp-{folder.name}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    policy.save_pretrained(tmp)
-    move_files_into(tmp, folder)
+    with writing_folder(folder, keep_others=True) as tmp:
+        policy.save_pretrained(tmp)
     return folder
 
 
