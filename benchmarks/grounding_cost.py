@@ -35,13 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from robobert.policy import RoboBERTPolicy, make_preset
+    from robobert.train.config import STAGE_FREEZING
     from robobert.sim.objects import OBJECTS
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     policy = RoboBERTPolicy(make_preset("tiny"))
     policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     policy.train()
     opt = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-4)
     rng = np.random.default_rng(0)

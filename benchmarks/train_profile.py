@@ -169,6 +169,7 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     from robobert.train.batches import to_device
     from robobert.train.optim import build_optimizer
     from robobert.train.sampler import BatchStream, DataPosition
+    from robobert.train.config import STAGE_FREEZING
     from robobert.train.trainer import make_augmenter
 
     cfg = make_preset(args.preset)
@@ -178,7 +179,7 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     ds, _ = build_datasets(data)
     policy = RoboBERTPolicy(cfg)
     policy.set_action_stats(ds.action_stats)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     policy.train()
     tc = TrainConfig(batch_size=args.batch_size)
     opt = build_optimizer(policy.parameter_groups(tc), tc)

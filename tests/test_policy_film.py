@@ -11,6 +11,7 @@ from robobert.config import ConfigError
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import VisionConfig
 from robobert.policy.testing import micro_config
+from robobert.train.config import STAGE_FREEZING
 
 torch.set_num_threads(1)
 
@@ -101,7 +102,7 @@ def test_act_matches_predict_chunk_and_reencodes_frames_for_a_new_instruction(be
 
 def test_film_layers_train_and_checkpoints_round_trip(bert, tmp_path):
     policy = _policy(bert, True)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     batch = {"images": {c: torch.as_tensor(v).expand(3, -1, -1, -1, -1)
                         for c, v in _window(_frames(2, seed=6)).items()},
              "actions": torch.rand(3, policy.config.horizon, 7) * 2 - 1, "instruction": [*SENTENCES, "open the drawer"]}

@@ -1,4 +1,5 @@
-"""Freezing rules of the two training stages and the optimizer parameter groups."""
+"""Freezing rules of the two training stages (the policy's Freezing, the recipe's map onto it) and the
+optimizer parameter groups."""
 
 from __future__ import annotations
 
@@ -6,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from robobert.policy import RoboBERTPolicy
+from robobert.config import STAGES
+from robobert.policy import Freezing, RoboBERTPolicy
 from robobert.policy.configuration import VisionConfig
 from robobert.policy.testing import make_tiny_clip, micro_config
+from robobert.train.config import STAGE_FREEZING, RunConfig, stage_freezing
 
 torch.set_num_threads(1)
 
@@ -37,7 +40,7 @@ def _policy(folders, **kw):
 
 def test_stage1_step_changes_only_the_last_vit_block(folders):
     policy = _policy(folders)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     before = {n: p.detach().clone() for n, p in policy.named_parameters()}
     opt = torch.optim.AdamW(policy.parameter_groups(1e-2, weight_decay=0.1))
     policy.train()
@@ -67,40 +70,52 @@ def test_stage1_step_changes_only_the_last_vit_block(folders):
 
 def test_stage2_trains_the_whole_vit_but_not_the_frozen_bert(folders):
     policy = _policy(folders)
-    policy.apply_freezing("stage2")
+    policy.freeze(STAGE_FREEZING["stage2"])
     counts = policy.parameter_counts()
     assert counts["text_encoder"]["trainable"] == 0
     post = sum(p.numel() for p in policy.vision.core.post_layernorm.parameters())  # acts on CLS only: unused
     assert counts["vision"]["trainable"] == counts["vision"]["total"] - post
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     assert policy.parameter_counts()["vision"]["trainable"] < counts["vision"]["trainable"]
 
 
 def test_freeze_blocks_config_and_unknown_stage(folders):
     policy = _policy(folders, vision=VisionConfig(backbone="clip", model=str(folders[1]), freeze_blocks=1,
                                                   image_size=32))
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     blocks = policy.vision.core.encoder.layers
     assert [any(p.requires_grad for p in b.parameters()) for b in blocks] == [False, True, True]
     with pytest.raises(ValueError, match="unknown training stage"):
-        policy.apply_freezing("stage3")
+        stage_freezing("stage3")
+    with pytest.raises(TypeError, match="Freezing"):  # the policy takes what is frozen, not a stage's name
+        policy.freeze("stage1")
+    with pytest.raises(ValueError, match="Freezing.vision"):
+        Freezing(vision="most")
+
+
+def test_the_recipe_maps_each_stage_onto_a_freezing():
+    """The paper: stage 1 freezes the vision encoder's leading blocks, stage 2 and direct nothing."""
+    assert set(STAGE_FREEZING) == set(STAGES)
+    assert STAGE_FREEZING["stage1"] == Freezing(vision="leading")
+    assert STAGE_FREEZING["stage2"] == STAGE_FREEZING["direct"] == Freezing()
+    assert RunConfig().stage1.freezing == Freezing(vision="leading") and RunConfig().stage2.freezing == Freezing()
 
 
 def test_frozen_modules_stay_in_eval_mode(folders):
     policy = _policy(folders)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     policy.train()
     assert not policy.text_encoder.training and not policy.text_encoder.model.training
     blocks = policy.vision.core.encoder.layers
     assert not blocks[0].training and blocks[-1].training
     assert policy.fusion.training and policy.head.training
-    policy.apply_freezing("stage2")
+    policy.freeze(STAGE_FREEZING["stage2"])
     assert blocks[0].training and not policy.text_encoder.training
 
 
 def test_parameter_groups(folders):
     policy = _policy(folders)
-    policy.apply_freezing("stage2")
+    policy.freeze(STAGE_FREEZING["stage2"])
     groups = policy.parameter_groups(1e-4, encoder_lr=1e-5, weight_decay=0.05)
     by_name = {g["name"]: g for g in groups}
     assert set(by_name) == {"encoder_decay", "encoder_no_decay", "policy_decay", "policy_no_decay"}
@@ -122,12 +137,12 @@ def test_parameter_groups(folders):
 def test_scratch_cnn_trains_in_stage1(folders):
     """The from-scratch CNN has nothing pretrained to protect: stage 1 trains it unless freeze_blocks says so."""
     policy = RoboBERTPolicy(micro_config(text_encoder_path=folders[0], vision="conv"))
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     counts = policy.parameter_counts()["vision"]
     assert counts["trainable"] == counts["total"] > 0
     cfg = micro_config(text_encoder_path=folders[0],
                        vision=VisionConfig(backbone="conv", conv_channels=(8, 16), conv_dim=16, freeze_blocks=1))
     policy = RoboBERTPolicy(cfg)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     assert not any(p.requires_grad for p in policy.vision.blocks[0].parameters())
     assert all(p.requires_grad for p in policy.vision.blocks[1].parameters())

@@ -15,6 +15,7 @@ from robobert.policy.configuration import FusionConfig, VisionConfig
 from robobert.policy.fusion import FusionDecoder
 from robobert.policy.testing import micro_config
 from robobert.policy.vision import ClipPatchEncoder
+from robobert.train.config import STAGE_FREEZING
 
 torch.set_num_threads(1)
 CAMS = ("rgb_static", "rgb_gripper")
@@ -89,9 +90,9 @@ def test_paper_preset_counts_the_authors_203_050_503_without_bert():
     assert total == {"text_encoder": 108_891_648, "connector": 12_599_808, "vision": 87_456_000,
                      "fusion": 15_755_776, "head": 87_238_919}
     assert sum(total.values()) - total["text_encoder"] == 203_050_503
-    policy.apply_freezing("stage2")  # everything but BERT trains, the ViT's post-norm included
+    policy.freeze(STAGE_FREEZING["stage2"])  # everything but BERT trains, the ViT's post-norm included
     assert sum(v["trainable"] for v in policy.parameter_counts().values()) == 203_050_503
-    policy.apply_freezing("stage1")  # the ViT's last block trains; its post-norm stays frozen, as the authors'
+    policy.freeze(STAGE_FREEZING["stage1"])  # the ViT's last block trains; its post-norm stays frozen, as the authors'
     assert policy.parameter_counts()["vision"]["trainable"] == 7_087_872
 
 
@@ -141,7 +142,7 @@ def test_paper_style_micro_policy_trains_a_step(bert):
     cfg = cfg.replace(normalization="none", fusion=make_preset("paper").fusion.replace(
         d_model=32, heads=2, ff_dim=64, layers=1, dropout=0.0))
     policy = RoboBERTPolicy(cfg)
-    policy.apply_freezing("stage2")
+    policy.freeze(STAGE_FREEZING["stage2"])
     batch = {"images": {c: torch.randint(0, 255, (2, 2, 32, 32, 3), dtype=torch.uint8) for c in CAMS},
              "actions": torch.rand(2, cfg.horizon, cfg.action_dim) * 2 - 1, "instruction": ["open the drawer"] * 2}
     loss, _ = policy.loss(batch)

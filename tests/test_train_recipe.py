@@ -9,6 +9,7 @@ from safetensors.torch import load_file
 from robobert.data import build_datasets, standard_sentence
 from robobert.policy import RoboBERTPolicy
 from robobert.train import NonFiniteLossError, latest_checkpoint, train
+from robobert.train.config import STAGE_FREEZING
 from robobert.train.testing import micro_run_config, micro_setup
 
 torch.set_num_threads(1)
@@ -50,7 +51,7 @@ def test_two_stage_run_freezes_stage1_unfreezes_stage2_and_chains_weights(setup,
 
     s1, s2 = _weights(tmp_path / "run" / "stage1" / "policy"), _weights(tmp_path / "run" / "stage2" / "policy")
     policy = RoboBERTPolicy(cfg.policy)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     frozen1 = [n for n, p in policy.named_parameters() if not p.requires_grad]
     vision_frozen = [n for n in frozen1 if n.startswith("vision.")]
     trained1 = [n for n, p in policy.named_parameters() if p.requires_grad]
@@ -132,7 +133,7 @@ def test_direct_recipe_trains_vision_from_the_start(setup, tmp_path):
     train(cfg, progress=False)
     out = _weights(tmp_path / "run" / "direct" / "policy")
     policy = RoboBERTPolicy(cfg.policy)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     stage1_frozen_vision = [n for n, p in policy.named_parameters() if not p.requires_grad and n.startswith("vision.")]
     assert "vision.model.embeddings.patch_embedding.weight" in stage1_frozen_vision
     for n in ("vision.model.embeddings.patch_embedding.weight", "vision.model.encoder.layers.0.mlp.fc1.weight"):

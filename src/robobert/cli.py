@@ -14,10 +14,10 @@ import sys
 
 # (module, description) of every area that contributes verbs, in the order of the data flow.
 AREAS = [
-    "robobert.policy.commands",     # info
+    "robobert.policy.commands",     # export-onnx
     "robobert.sim.commands",        # collect, sim-preview
     "robobert.data.commands",       # convert, augment-preview
-    "robobert.train.commands",      # train
+    "robobert.train.commands",      # info, train
     "robobert.evaluate.commands",   # eval
     "robobert.serve.commands",      # serve
     "robobert.quickstart",          # quickstart

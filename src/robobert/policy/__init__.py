@@ -10,6 +10,7 @@ from robobert._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     ".configuration": ["PRESETS", "DiffusionConfig", "FusionConfig", "PolicyConfig", "TextConfig",
         "UnetConfig", "VisionConfig", "make_preset"],
+    ".freezing": ["Freezing"],
     ".policy": ["RoboBERTPolicy"],
     ".session": ["Session"],
 })

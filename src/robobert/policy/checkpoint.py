@@ -16,6 +16,7 @@ import torch
 
 from robobert.config import ConfigError
 from robobert.policy.configuration import PolicyConfig
+from robobert.policy.demonstrations import load_record, save_record
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -54,8 +55,6 @@ def save_policy(policy, folder: str | Path) -> Path:
         (folder / VISION_NAME).write_text(json.dumps(arch, indent=2, default=str) + "\n")
     record = getattr(policy, "demonstrations", None)
     if record is not None:
-        from robobert.policy.demonstrations import save_record
-
         save_record(record, folder)
     return folder
 
@@ -114,9 +113,7 @@ def load_policy(cls, folder: str | Path, device=None):
     if missing or result.unexpected_keys:
         raise CheckpointError(f"{weights} does not match its config: missing {missing[:5]}, "
                               f"unexpected {result.unexpected_keys[:5]}")
-    policy.apply_freezing(policy.stage)
-    from robobert.policy.demonstrations import load_record
-
+    policy.freeze(policy.freezing)
     policy.demonstrations = load_record(folder)
     if device is not None:
         policy.to(device)

@@ -21,10 +21,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from robobert.config import STAGES
 from robobert.policy.backend import TorchBackend, make_backend, resolve_backend
+from robobert.policy.checkpoint import load_policy, save_policy
 from robobert.policy.configuration import PolicyConfig
 from robobert.policy.diffusion import ActionDiffusion
+from robobert.policy.freezing import Freezing
 from robobert.policy.fusion import FusionDecoder
 from robobert.policy.grounding import GroundingHead
 from robobert.policy.inputs import check_actions, check_finite, check_images, check_proprio
@@ -70,11 +71,10 @@ class RoboBERTPolicy(nn.Module):
         self._eager = TorchBackend(self)
         self._backend = self._eager  # see use_backend
         self._backends: dict[tuple[str, str | None], Any] = {}  # (name, onnx_dir) -> backend, kept for reuse
-        self.stage = "direct"
         # what the training demonstrations were (camera sizes, source); set by training, saved beside the
         # weights as demonstrations.json (robobert.policy.demonstrations); None: not known
         self.demonstrations = None
-        self.apply_freezing("direct")
+        self.freeze(Freezing())  # sets self.freezing: what is frozen now
 
     # ------------------------------------------------------------------ basics
     @property
@@ -389,21 +389,23 @@ class RoboBERTPolicy(nn.Module):
         return session.queue.popleft().astype(np.float32)
 
     # ------------------------------------------------------------------ freezing and optimisation
-    def apply_freezing(self, stage: str) -> None:
-        """``"stage1"``: vision frozen but for its last ``num_blocks - freeze_blocks`` blocks; ``"stage2"``,
-        ``"direct"``: vision trainable. The text encoder stays frozen (eval mode) unless
-        ``text.trainable``; connector, fusion and head always train. Frozen modules stay in eval mode."""
-        if stage not in STAGES:
-            raise ValueError(f"unknown training stage {stage!r}; known: {list(STAGES)}")
+    def freeze(self, freezing: Freezing) -> None:
+        """Freeze what ``freezing`` names (:class:`robobert.policy.freezing.Freezing`) and unfreeze the rest:
+        with ``vision="leading"`` the vision encoder's leading ``freeze_blocks`` blocks (default: all but the
+        ViT's last); the text encoder stays frozen (eval mode) unless ``text.trainable``; connector, fusion
+        and head always train. Frozen modules stay in eval mode."""
+        if not isinstance(freezing, Freezing):
+            raise TypeError(f"freeze takes a Freezing (what stays frozen), got {freezing!r}; a training stage's "
+                            "is in robobert.train.config.STAGE_FREEZING")
         self.requires_grad_(True)
         frozen: list[nn.Module] = []
         if not self.config.text.trainable:
             self.text_encoder.requires_grad_(False)
             frozen.append(self.text_encoder)
-        n = default_freeze_blocks(self.config.vision, self.vision.num_blocks) if stage == "stage1" else 0
+        n = default_freeze_blocks(self.config.vision, self.vision.num_blocks) if freezing.vision == "leading" else 0
         self.vision.freeze_leading(n)
         self._frozen = frozen + self.vision.frozen_modules()
-        self.stage = stage
+        self.freezing = freezing
         self.train(self.training)
 
     def train(self, mode: bool = True):
@@ -443,7 +445,7 @@ class RoboBERTPolicy(nn.Module):
         return groups
 
     def parameter_counts(self) -> dict[str, dict[str, int]]:
-        """``{component: {"total": n, "trainable": n}}`` for the current freezing state."""
+        """``{component: {"total": n, "trainable": n}}`` under the current :attr:`freezing`."""
         out = {}
         for comp in COMPONENTS + (("grounding",) if self.grounding is not None else ()):
             params = list(getattr(self, comp).parameters())
@@ -454,13 +456,9 @@ class RoboBERTPolicy(nn.Module):
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, folder: str | Path) -> Path:
         """Write ``config.json``, ``model.safetensors`` (stats included) and ``stats.json`` to ``folder``."""
-        from robobert.policy.checkpoint import save_policy
-
         return save_policy(self, folder)
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, device: str | torch.device | None = None) -> "RoboBERTPolicy":
         """Load a folder written by :meth:`save_pretrained`; pickles are refused."""
-        from robobert.policy.checkpoint import load_policy
-
         return load_policy(cls, folder, device)

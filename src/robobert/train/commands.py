@@ -1,4 +1,5 @@
-"""``robobert train``: the CLI over :func:`robobert.train.train`.
+"""``robobert train``: the CLI over :func:`robobert.train.train`; ``robobert info``: a policy's parameters
+per component and the trainable ones in each training stage (:data:`robobert.train.config.STAGE_FREEZING`).
 
     robobert train --preset tiny --data STORE --out RUN --recipe two-stage --steps-stage1 N --steps-stage2 M
     robobert train --config run_config.json [--out RUN]        # a full RunConfig, overrides on top
@@ -15,8 +16,26 @@ import os
 import sys
 from pathlib import Path
 
+from robobert.config import ConfigError
+from robobert.data.config import AugmentConfig
+from robobert.data.sources import DataError
+from robobert.files import FolderBusyError
+from robobert.policy.configuration import PRESETS, make_preset
+from robobert.policy.hub import EncoderUnavailable
+
+# Every ``robobert`` command imports this module to list its verbs: what loads torch (the policy, the data,
+# the trainer) is imported inside the functions that run a verb.
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("info", help="parameter counts of a policy preset or checkpoint",
+                              description="Print the parameter count of each policy component and the trainable "
+                                          "total of each training stage (stage1, stage2, direct).")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                   help="preset to build with random weights (default: paper)")
+    p.add_argument("--checkpoint", default=None, help="a checkpoint folder instead of a preset")
+    p.set_defaults(func=_info)
+
     p = subparsers.add_parser(
         "train", help="train a policy with the two-stage recipe (or one stage)",
         description="Behaviour cloning of RoboBERT on a converted store. Writes RUN/run_config.json, one "
@@ -89,6 +108,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
 
+def _info(args: argparse.Namespace) -> int:
+    import torch
+
+    from robobert.policy.commands import describe
+    from robobert.policy.policy import RoboBERTPolicy
+    from robobert.train.config import STAGE_FREEZING
+
+    if args.checkpoint:
+        policy = RoboBERTPolicy.from_pretrained(args.checkpoint)
+    else:
+        # Built from configurations without weights (meta tensors): nothing is downloaded or initialised.
+        with torch.device("meta"):
+            policy = RoboBERTPolicy(make_preset(args.preset), pretrained=False)
+    print(describe(policy, STAGE_FREEZING))
+    return 0
+
+
 _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "encoder_lr": "encoder_lr",
               "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
@@ -97,8 +133,6 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 def _policy_overrides(policy, args: argparse.Namespace):
     """``--text-encoder`` / ``--vision-model`` applied to a PolicyConfig."""
-    from robobert.config import ConfigError
-
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:
@@ -111,9 +145,6 @@ def _policy_overrides(policy, args: argparse.Namespace):
 
 def build_run_config(args: argparse.Namespace):
     """The RunConfig the command line describes (``--config`` file or defaults, then overrides)."""
-    from robobert.config import ConfigError
-    from robobert.data import AugmentConfig
-    from robobert.policy import make_preset
     from robobert.train.config import RunConfig, paper_recipe
     from robobert.train.recipe import align_data_with_policy, load_run_config
 
@@ -175,12 +206,8 @@ def build_run_config(args: argparse.Namespace):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from robobert.config import ConfigError
-    from robobert.data import DataError
     from robobert.data.datasets import describe_data
-    from robobert.policy.hub import EncoderUnavailable
     from robobert.train.checkpoint import CheckpointError
-    from robobert.files import FolderBusyError
     from robobert.train.recipe import train
     from robobert.train.trainer import NonFiniteLossError
 

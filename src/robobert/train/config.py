@@ -2,8 +2,9 @@
 
 ``TrainConfig``  how one stage optimises (AdamW, learning rates, cosine warm-up, batch, clipping,
                  precision, EMA, checkpoint / validation / log cadence, seed).
-``StageConfig``  one stage of the recipe: which parameters train (``freeze``), which language pool
-                 feeds it, where its weights start from, and its ``TrainConfig``.
+``StageConfig``  one stage of the recipe: which parameters train (``freeze`` names the stage whose
+                 :data:`STAGE_FREEZING` applies), which language pool feeds it, where its weights start
+                 from, and its ``TrainConfig``.
 ``RunConfig``    everything a run needs: policy, data (with its augmentation config), the three stage
                  definitions and the recipe that picks among them. Saved as ``run_config.json`` in the run folder;
                  ``robobert train --resume --out RUN`` needs nothing else.
@@ -25,10 +26,23 @@ from typing import Literal
 
 from robobert.config import STAGES, Config, require
 from robobert.data.config import AugmentConfig, DataConfig
-from robobert.policy.configuration import PolicyConfig
+from robobert.policy.configuration import PolicyConfig, make_preset
+from robobert.policy.freezing import Freezing
 from robobert.train.ema import EMAConfig
 
 RECIPES = ("stage1", "stage2", "two-stage", "direct")
+
+#: What each stage keeps frozen (the policy's own terms, :class:`robobert.policy.freezing.Freezing`):
+#: stage 1 the vision encoder but for its last block (``vision.freeze_blocks``); stage 2 and ``direct``
+#: nothing the policy config lets train (the text encoder stays frozen unless ``text.trainable``).
+STAGE_FREEZING: dict[str, Freezing] = {"stage1": Freezing(vision="leading"), "stage2": Freezing(),
+                                       "direct": Freezing()}
+
+
+def stage_freezing(stage: str) -> Freezing:
+    """The :class:`Freezing` of training stage ``stage`` (ConfigError for a name that is not a stage)."""
+    require(stage in STAGE_FREEZING, f"unknown training stage {stage!r}; known: {list(STAGES)}")
+    return STAGE_FREEZING[stage]
 
 
 @dataclasses.dataclass
@@ -111,12 +125,18 @@ class TrainConfig(Config):
 
 @dataclasses.dataclass
 class StageConfig(Config):
-    """One stage: ``freeze`` is the argument of ``policy.apply_freezing``; ``language`` the pool."""
+    """One stage: ``freeze`` names the stage whose freezing it trains with (:data:`STAGE_FREEZING`, the
+    policy's :class:`~robobert.policy.freezing.Freezing` in :attr:`freezing`); ``language`` the pool."""
 
     freeze: Literal["stage1", "stage2", "direct"] = "stage1"
     language: Literal["standard", "natural", "natural+standard"] = "standard"
     init_from: str | None = None             # a policy folder (weights only); None: fresh / previous stage
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    @property
+    def freezing(self) -> Freezing:
+        """What this stage keeps frozen (the argument of ``policy.freeze``)."""
+        return stage_freezing(self.freeze)
 
 
 def _default_stage1() -> StageConfig:
@@ -176,8 +196,6 @@ def paper_recipe(split: PaperSplit = "ABCD", **run_fields) -> "RunConfig":
     authors cut it: windows whose 16 actions all lie inside the annotation (``window_end="drop"``),
     :func:`paper_augment`, and the whole training split for training (``val_fraction=0``: validation
     comes from ``data.val_path``, CALVIN's own ``validation/`` folder converted to a store)."""
-    from robobert.policy.configuration import make_preset
-
     data = DataConfig(window_end="drop", val_fraction=0.0, augment=paper_augment(split))
     return RunConfig(policy=make_preset("paper"), data=data, **paper_stages(split), **run_fields)
 

@@ -170,7 +170,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     from robobert.policy.demonstrations import record_of_store
 
     policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
-    policy.apply_freezing(stage.freeze)
+    policy.freeze(stage.freezing)
     groups = policy.parameter_groups(tc)
     policy.to(device)
     optimizer = build_optimizer(groups, tc)
