@@ -170,7 +170,7 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     from robobert.train.optim import build_optimizer
     from robobert.train.sampler import BatchStream, DataPosition
     from robobert.train.config import STAGE_FREEZING
-    from robobert.train.trainer import make_augmenter
+    from robobert.train.stage import make_augmenter
 
     cfg = make_preset(args.preset)
     sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}

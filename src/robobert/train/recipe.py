@@ -23,6 +23,7 @@ from typing import Any
 
 from robobert.config import STAGES, ConfigError
 from robobert.files import LOCK_FILE, MARKER, FolderLock, copy_folder, describe_entries, is_owned, mark_owned
+from robobert.runtime.threads import configure
 from robobert.train.config import RunConfig
 from robobert.train.checkpoint import latest_checkpoint
 from robobert.train.resume import check_length, check_resume, stage_length
@@ -210,8 +211,6 @@ def train(run_cfg: RunConfig, *, resume: bool = False, stop_after: int | None = 
     :mod:`robobert.train.resume` allows and refuses the rest. The folder is locked while training:
     a second training on it fails at once (:class:`robobert.files.FolderBusyError`).
     """
-    from robobert.runtime.threads import configure
-
     check_run_config(run_cfg)
     out = Path(run_cfg.out)
     accelerator = accelerator or make_accelerator(run_cfg, cpu=cpu)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from robobert.data import DataConfig, SyntheticSpec, convert, make_calvin_dataset
+from robobert.policy.testing import make_tiny_bert, make_tiny_clip, micro_config
 from robobert.train.config import RunConfig, StageConfig, TrainConfig
 from robobert.train.recipe import align_data_with_policy
 
@@ -27,9 +29,6 @@ def micro_setup(folder: str | Path, n_episodes: int = 4, frames_per_episode: int
     """Write a small synthetic CALVIN-format dataset (square cameras of ``static_size`` / ``gripper_size``
     pixels), convert it to a store, save a tiny random BERT and a tiny random CLIP ViT (for
     ``micro_run_config(..., vision="clip")``)."""
-    from robobert.data import SyntheticSpec, convert, make_calvin_dataset
-    from robobert.policy.testing import make_tiny_bert, make_tiny_clip
-
     folder = Path(folder)
     src = make_calvin_dataset(folder / "calvin", SyntheticSpec(n_episodes=n_episodes,
                                                                frames_per_episode=frames_per_episode,
@@ -46,9 +45,6 @@ def micro_run_config(setup: MicroSetup, out: str | Path, *, recipe: str = "two-s
     """A RunConfig over ``setup`` with the policy area's micro policy (``vision`` "conv" or "clip", the
     latter a tiny ViT whose leading block stage 1 freezes); every stage gets the same TrainConfig
     (``steps`` optimizer steps, short warm-up, no TensorBoard, CSV every step)."""
-    from robobert.data import DataConfig
-    from robobert.policy.testing import micro_config
-
     tc = TrainConfig(**{"steps": steps, "batch_size": batch_size, "warmup_steps": 2, "lr": 1e-3,
                         "checkpoint_every": checkpoint_every, "log_every": 1, "val_batches": 1,
                         "tensorboard": False, **train_overrides})

@@ -11,6 +11,11 @@ gradient clipping, AdamW, the cosine schedule and the EMA update. Checkpoints ev
 A NaN/inf loss or gradient norm stops the stage with :class:`NonFiniteLossError`; no checkpoint is
 written after it, so the last good one stays the newest. SIGINT (Ctrl-C) finishes the current step,
 writes a checkpoint and returns; a second Ctrl-C aborts at once.
+
+:func:`run_stage` reads top to bottom: :func:`~robobert.train.stage.build_stage` (datasets, policy,
+optimizer, EMA, ...), :func:`~robobert.train.stage.starting_point` (a checkpoint restored, or a fresh
+start), then a :class:`StageLoop` that steps (:meth:`StageLoop.run`) and ends the stage
+(:meth:`StageLoop.result`), with one return.
 """
 
 from __future__ import annotations
@@ -18,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import shutil
 import signal
 import threading
 import time
@@ -29,17 +33,15 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from robobert.config import ConfigError
 from robobert.files import atomic_write_json, writing_folder
-from robobert.policy.normalize import check_raw_action_range
-from robobert.train.batches import TrainStep, check_batch, to_device
-from robobert.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from robobert.train.config import RunConfig, StageConfig
-from robobert.train.ema import EMA
+from robobert.runtime.threads import ThreadGovernor
+from robobert.train.batches import check_batch, to_device
+from robobert.train.checkpoint import latest_checkpoint, save_checkpoint
+from robobert.train.config import RunConfig
 from robobert.train.logging import CSV_NAME, PNG_NAME, MetricsLogger, plot_loss_curve
-from robobert.train.optim import build_optimizer, build_scheduler
-from robobert.train.resume import apply_rates, check_against_checkpoint, configured_rates, stage_length
-from robobert.train.sampler import BatchStream, DataPosition, SeededSamples
+from robobert.train.resume import stage_length
+from robobert.train.sampler import BatchStream, SeededSamples
+from robobert.train.stage import StageSetup, StartingPoint, build_stage, starting_point
 from robobert.train.validation import validate
 
 DONE = "DONE.json"
@@ -111,14 +113,236 @@ def export_policy(policy: Any, folder: Path) -> Path:
     return folder
 
 
-def make_augmenter(cfg: Any, device: torch.device, seed: int) -> tuple[Any, torch.Generator]:
-    """The data area's batched augmenter and the generator of its draws, on the training device."""
-    from robobert.data import Augmenter
+@dataclasses.dataclass
+class StepStats:
+    """What one optimizer step reports to the bookkeeping after it."""
 
-    return Augmenter(cfg), torch.Generator(device=device).manual_seed(seed)
+    loss: float                          # mean over the step's micro-batches (over processes, too)
+    grad_norm: float                     # before clipping
+    ema_decay: float
+    logs: dict[str, float]               # the last micro-batch's loss terms
+    step_s: float                        # wall time of the whole step
+    wait_s: float                        # of which waiting for data (and moving it to the device)
 
 
-# ------------------------------------------------------------------------------------- the loop
+class _Throughput:
+    """Samples per second and the share of the time spent waiting for data, over the timed steps."""
+
+    def __init__(self) -> None:
+        self.compute_s = self.data_s = 0.0
+        self.samples = 0
+
+    def add(self, step_s: float, wait_s: float, samples: int) -> None:
+        self.compute_s += step_s - wait_s
+        self.data_s += wait_s
+        self.samples += samples
+
+    @property
+    def samples_per_s(self) -> float:
+        total = self.compute_s + self.data_s
+        return self.samples / total if total > 0 else float("nan")
+
+    @property
+    def data_wait_share(self) -> float:
+        total = self.compute_s + self.data_s
+        return self.data_s / total if total > 0 else float("nan")
+
+
+class StageLoop:
+    """The optimizer steps of one stage, from its starting point to its length or an early stop.
+
+    :meth:`run` steps until the stage's length, or until a stop is asked for (Ctrl-C, ``stop_after``
+    steps in this call), and says which. Every step is :meth:`optimizer_step`, then the bookkeeping of
+    :meth:`after_step` (timing, log line, validation, checkpoint). :meth:`close` ends the progress bar and
+    the data stream; :meth:`result` ends the stage (on completion: a last checkpoint if the last step had
+    none, the final validation, the exported EMA policy, the loss curve and ``DONE.json``).
+    """
+
+    def __init__(self, setup: StageSetup, start: StartingPoint, *, stop_after: int | None = None,
+                 progress: bool = True, threads: Any | None = None) -> None:
+        s, tc = setup, setup.tc
+        self.setup, self.tc, self.start, self.stop_after, self.progress = s, tc, start, stop_after, progress
+        if s.main:
+            s.folder.mkdir(parents=True, exist_ok=True)
+            (s.folder / DONE).unlink(missing_ok=True)
+        self.logger = MetricsLogger(s.folder, enabled=s.main, tensorboard=tc.tensorboard, wandb=tc.wandb,
+                                    resume_step=start.step, run_name=f"{Path(s.run_cfg.out).name}-{s.name}",
+                                    config=s.run_cfg.to_dict())
+        self.stream = BatchStream(s.train_ds, batch_size=tc.batch_size, seed=tc.seed, num_workers=tc.num_workers,
+                                  start=start.position, rank=s.rank, world_size=s.world,
+                                  pin_memory=s.device.type == "cuda")
+        self.autocast_dtype = resolve_precision(tc.precision, s.device)
+        self.trainable = [p for p in s.policy.parameters() if p.requires_grad]
+        self.max_norm = tc.grad_clip if tc.grad_clip is not None else float("inf")
+        self.governor = (ThreadGovernor(threads) if threads is not None and s.device.type == "cpu" and s.world == 1
+                         else None)
+        self.bar = tqdm(total=tc.steps, initial=start.step, desc=s.name, disable=not (s.main and progress),
+                        dynamic_ncols=True, unit="step")
+        self.step = start.step
+        self.window_loss = list(start.window_loss)   # per-step losses since the last log line
+        self.last_saved = start.step if start.checkpoint is not None else -1
+        self.throughput = _Throughput()
+        self.val_metrics: dict[str, float] = {}
+        self.batch_checked = False
+
+    # ------------------------------------------------------------------------------ the steps
+    def run(self, stop_flag: _StopFlag) -> bool:
+        """Step until the stage's length or a requested stop; True when it stopped early (checkpointed)."""
+        self.setup.policy.train()
+        stopped = False
+        while self.step < self.tc.steps and not stopped:
+            stopped = self.after_step(self.optimizer_step(stop_flag), stop_flag)
+        return stopped
+
+    def autocast(self):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.setup.device.type, dtype=self.autocast_dtype)
+
+    def _next_batch(self) -> dict[str, Any]:
+        batch = next(self.stream)
+        if not self.batch_checked:
+            check_batch(batch, self.setup.policy.config.cameras)
+            self.batch_checked = True
+        return to_device(batch, self.setup.device)
+
+    def _finite_loss(self, loss: torch.Tensor, stop_flag: _StopFlag) -> float:
+        """The micro-batch's loss as a float (over several processes: the mean over them, in the one
+        all-reduce that also shares any rank's Ctrl-C); raises NonFiniteLossError on NaN/inf anywhere."""
+        s = self.setup
+        value = float(loss.detach())
+        bad = not math.isfinite(value)
+        if s.world > 1:  # one all-reduce: any rank's NaN or Ctrl-C, and the global mean loss
+            flags = torch.tensor([float(bad), float(stop_flag.requested), 0.0 if bad else value],
+                                 device=s.device, dtype=torch.float64)
+            flags = s.accelerator.reduce(flags, reduction="sum")
+            bad, stop_flag.requested = bool(flags[0] > 0), bool(flags[1] > 0)
+            value = value if bad else float(flags[2]) / s.world
+        if bad:
+            raise NonFiniteLossError(_nonfinite_message(s.name, "loss", value, self.step + 1, s.ckpt_root))
+        return value
+
+    def optimizer_step(self, stop_flag: _StopFlag) -> StepStats:
+        """``grad_accum`` micro-batches, clipping, AdamW, the schedule and the EMA update; ``step`` + 1."""
+        s, tc = self.setup, self.tc
+        t_step0 = time.perf_counter()
+        wait = 0.0
+        losses = []
+        logs: dict[str, float] = {}
+        for micro in range(tc.grad_accum):
+            t0 = time.perf_counter()
+            batch = self._next_batch()
+            wait += time.perf_counter() - t0
+            sync = micro == tc.grad_accum - 1
+            with contextlib.nullcontext() if sync else s.accelerator.no_sync(s.step_module):
+                with self.autocast():
+                    loss, logs = s.step_module(batch, grounding_weight=tc.grounding_weight,
+                                               action_loss=self.step >= tc.grounding_only_steps)
+                value = self._finite_loss(loss, stop_flag)
+                s.accelerator.backward(loss / tc.grad_accum)
+            losses.append(value)
+        grad_norm = float(s.accelerator.clip_grad_norm_(self.trainable, self.max_norm))
+        if not math.isfinite(grad_norm):
+            raise NonFiniteLossError(_nonfinite_message(s.name, "gradient norm", grad_norm, self.step + 1, s.ckpt_root))
+        s.optimizer.step()
+        s.scheduler.step()
+        s.optimizer.zero_grad(set_to_none=True)
+        decay = s.ema.update(s.policy)
+        self.step += 1
+        changed = self.governor.tick() if self.governor is not None else None
+        if changed is not None and s.main and self.progress:
+            tqdm.write(f"[robobert] {changed.describe()}")
+        return StepStats(sum(losses) / len(losses), grad_norm, decay, logs, time.perf_counter() - t_step0, wait)
+
+    def after_step(self, stats: StepStats, stop_flag: _StopFlag) -> bool:
+        """Timing, the log line, validation and the checkpoint of the step just made; True: stop now."""
+        tc, step = self.tc, self.step
+        if step - self.start.step > 1:  # the first step of a session warms up; not timed
+            self.throughput.add(stats.step_s, stats.wait_s, tc.samples_per_step * self.setup.world)
+        self.window_loss.append(stats.loss)
+        self.bar.update(1)
+        if step % tc.log_every == 0 or step == tc.steps:
+            self._log_line(stats)
+        if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
+            self.val_metrics = self.validate()
+        stopping = stop_flag.requested or (self.stop_after is not None and step - self.start.step >= self.stop_after)
+        if step % tc.checkpoint_every == 0 or step == tc.steps or stopping:
+            self.checkpoint()
+        return stopping and step < tc.steps
+
+    def _log_line(self, stats: StepStats) -> None:
+        optimizer = self.setup.optimizer
+        lrs = {f"train/lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}
+        metrics = {"train/loss": sum(self.window_loss) / len(self.window_loss), "train/grad_norm": stats.grad_norm,
+                   "train/ema_decay": stats.ema_decay, "time/step_s": stats.step_s, "time/data_wait_s": stats.wait_s,
+                   **lrs, **{f"train/{k}": float(v) for k, v in stats.logs.items() if k != "loss"}}
+        self.logger.log(self.step, metrics)
+        self.bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}",
+                             step_s=f"{stats.step_s:.3f}", data=f"{stats.wait_s / max(stats.step_s, 1e-9):.0%}")
+        self.window_loss = []
+
+    # ------------------------------------------------------------------- validation, checkpoints
+    def validate(self) -> dict[str, float]:
+        """Validation of the EMA policy on the held-out batches (main process; {} when there are none)."""
+        s, tc = self.setup, self.tc
+        if not s.main or s.val_ds is None or tc.val_batches == 0:
+            return {}
+        batches = DataLoader(SeededSamples(s.val_ds, tc.seed + 1, 0), batch_size=tc.batch_size, shuffle=False,
+                             num_workers=0)
+        with self.autocast():
+            metrics = validate(s.ema.model, batches, device=s.device, seed=tc.seed, max_batches=tc.val_batches)
+        self.logger.log(self.step, metrics)
+        return metrics
+
+    def checkpoint(self) -> Path:
+        s = self.setup
+        path = save_checkpoint(s.ckpt_root, self.step, model=s.policy, ema=s.ema, optimizer=s.optimizer,
+                               scheduler=s.scheduler, position=self.stream.position, accelerator=s.accelerator,
+                               keep=self.tc.keep_checkpoints, generators=s.generators,
+                               extra={"stage": s.name, "run": str(s.run_cfg.out), "run_config": s.run_cfg.to_dict(),
+                                      "window_loss": list(self.window_loss)})
+        self.last_saved = self.step
+        return path
+
+    # ---------------------------------------------------------------------------------- the end
+    def close(self) -> None:
+        self.bar.close()
+        self.stream.close()
+
+    def result(self, completed: bool) -> StageResult:
+        """The stage's outcome; a completed stage is finished first (:meth:`_finish`), a stopped one
+        only closes its log (its checkpoint is written)."""
+        s = self.setup
+        if completed:
+            self._finish()
+        else:
+            self.logger.close()
+        return StageResult(s.name, s.folder, s.folder / "policy" if completed else None, self.step, completed,
+                           self.start.resumed_from, self.val_metrics if completed else {},
+                           samples_per_s=self.throughput.samples_per_s,
+                           data_wait_share=self.throughput.data_wait_share)
+
+    def _finish(self) -> None:
+        """A last checkpoint if the last step had none, the final validation, then (main process) the
+        exported EMA policy, the loss curve and ``DONE.json``. Collective."""
+        s = self.setup
+        if self.last_saved != self.step:
+            self.checkpoint()
+        self.val_metrics = self.validate() or self.val_metrics
+        if s.main:
+            export_policy(s.ema.model, s.folder / "policy")
+            self.logger.close()
+            plot_loss_curve(s.folder / CSV_NAME, s.folder / PNG_NAME, title=f"{s.name}: {Path(s.run_cfg.out).name}")
+            atomic_write_json(s.folder / DONE, {
+                "stage": s.name, "steps": self.step, "length": stage_length(s.stage.train), "policy": "policy",
+                "validation": self.val_metrics, "samples_per_s": self.throughput.samples_per_s,
+                "data_wait_share": self.throughput.data_wait_share})
+        else:
+            self.logger.close()
+        s.accelerator.wait_for_everyone()
+
+
+# ------------------------------------------------------------------------------------- the stage
 
 def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator: Any, *,
               init_from: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
@@ -132,237 +356,14 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     :class:`robobert.runtime.threads.ThreadChoice` in effect; unless it was asked for, the free cores
     are re-checked every few seconds and the thread count follows them (printed when it changes).
     """
-    from robobert.runtime.threads import ThreadGovernor
-
-    from robobert.data import build_datasets
-    from robobert.policy import RoboBERTPolicy
-
-    stage: StageConfig = run_cfg.stage(name)
-    tc = stage.train
-    stage_dir = Path(stage_dir)
-    ckpt_root = stage_dir / "checkpoints"
-    main = accelerator.is_main_process
-    device = accelerator.device
-    rank, world = accelerator.process_index, accelerator.num_processes
-
-    torch.manual_seed(tc.seed * 1000 + rank)
-    data_cfg = run_cfg.data
-    if device.type == "cuda":  # the GPU resizes whole batches faster than the workers resize samples
-        data_cfg = data_cfg.replace(image_sizes={})
-    train_ds, val_ds = build_datasets(data_cfg, language=stage.language)
-    tc = tc.resolve_steps(len(train_ds), world)
-    if init_from is not None:
-        policy = RoboBERTPolicy.from_pretrained(init_from)
-    else:
-        policy = RoboBERTPolicy(run_cfg.policy)
-    action_dim = len(train_ds.action_stats["min"])
-    if action_dim != policy.config.action_dim:
-        raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
-                          f"{policy.config.action_dim}; set policy.action_dim to {action_dim}")
-    stats = dict(train_ds.action_stats)
-    check_raw_action_range(policy.config.normalization, stats,
-                           policy.config.diffusion.clip_sample_range if policy.config.diffusion.clip_sample else None)
-    if policy.config.proprio_dim:  # the policy standardises its proprioception with the data's statistics
-        p = policy.config.proprio_dim
-        stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
-    policy.set_action_stats(stats)
-    check_grounding(tc, policy, train_ds)
-    from robobert.policy.demonstrations import record_of_store
-
-    policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
-    policy.freeze(stage.freezing)
-    groups = policy.parameter_groups(tc)
-    policy.to(device)
-    optimizer = build_optimizer(groups, tc)
-    scheduler = build_scheduler(optimizer, tc)
-    augmenter, aug_gen = make_augmenter(run_cfg.data.augment.for_stage(name), device, tc.seed * 1000 + rank + 1)
-    generators = {"augment": aug_gen}
-    step_module = TrainStep(policy, augmenter, aug_gen)
-    step_module, optimizer = accelerator.prepare(step_module, optimizer)
-    ema = EMA(policy, tc.ema)
-    rates = configured_rates(optimizer)
-
-    start_step, position, resumed_from, window_loss = 0, DataPosition(), None, []
-    found = latest_checkpoint(ckpt_root) if resume else None
-    if found is not None:
-        notes = check_against_checkpoint(found, run_cfg, name, tc)  # before loading: an edited policy is named
-        state = load_checkpoint(found, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
-                                accelerator=accelerator, generators=generators)
-        start_step, position, resumed_from = state.step, state.position, state.step
-        apply_rates(optimizer, scheduler, rates, tc)
-        # the losses since the last log line, so the first line after a resume averages the same steps
-        window_loss = [float(v) for v in state.extra.get("window_loss", [])]
-        if main and notes:
-            print(f"[robobert] {name}: resuming at step {start_step} of {tc.steps} with {'; '.join(notes)}",
-                  flush=True)
-    elif main and ckpt_root.exists() and not resume:
-        shutil.rmtree(ckpt_root)
-    accelerator.wait_for_everyone()
-
-    if main:
-        stage_dir.mkdir(parents=True, exist_ok=True)
-        (stage_dir / DONE).unlink(missing_ok=True)
-    logger = MetricsLogger(stage_dir, enabled=main, tensorboard=tc.tensorboard, wandb=tc.wandb,
-                           resume_step=start_step, run_name=f"{Path(run_cfg.out).name}-{name}",
-                           config=run_cfg.to_dict())
-    stream = BatchStream(train_ds, batch_size=tc.batch_size, seed=tc.seed, num_workers=tc.num_workers,
-                         start=position, rank=rank, world_size=world, pin_memory=device.type == "cuda")
-    autocast_dtype = resolve_precision(tc.precision, device)
-    trainable = [p for p in policy.parameters() if p.requires_grad]
-    max_norm = tc.grad_clip if tc.grad_clip is not None else float("inf")
-    governor = ThreadGovernor(threads) if threads is not None and device.type == "cpu" and world == 1 else None
-    bar = tqdm(total=tc.steps, initial=start_step, desc=name, disable=not (main and progress),
-               dynamic_ncols=True, unit="step")
-
-    def autocast():
-        if autocast_dtype is None:
-            return contextlib.nullcontext()
-        return torch.autocast(device_type=device.type, dtype=autocast_dtype)
-
-    def val_batches():
-        if val_ds is None:
-            return []
-        return DataLoader(SeededSamples(val_ds, tc.seed + 1, 0), batch_size=tc.batch_size, shuffle=False,
-                          num_workers=0)
-
-    def run_validation(step: int) -> dict[str, float]:
-        if not main or val_ds is None or tc.val_batches == 0:
-            return {}
-        with autocast():
-            metrics = validate(ema.model, val_batches(), device=device, seed=tc.seed,
-                               max_batches=tc.val_batches)
-        logger.log(step, metrics)
-        return metrics
-
-    def checkpoint(step: int) -> Path:
-        return save_checkpoint(ckpt_root, step, model=policy, ema=ema, optimizer=optimizer, scheduler=scheduler,
-                               position=stream.position, accelerator=accelerator, keep=tc.keep_checkpoints,
-                               generators=generators, extra={"stage": name, "run": str(run_cfg.out),
-                                                             "run_config": run_cfg.to_dict(),
-                                                             "window_loss": list(window_loss)})
-
-    step = start_step
-    last_saved = start_step if found is not None else -1
-    t_compute = t_data = 0.0
-    samples = 0
-    val_metrics: dict[str, float] = {}
-    checked = False
-    policy.train()
+    setup = build_stage(name, run_cfg, stage_dir, accelerator, init_from)
+    loop = StageLoop(setup, starting_point(setup, resume), stop_after=stop_after, progress=progress, threads=threads)
     with _StopFlag() as stop_flag:
         try:
-            while step < tc.steps:
-                t_step0 = time.perf_counter()
-                wait = 0.0
-                losses = []
-                logs: dict[str, float] = {}
-                for micro in range(tc.grad_accum):
-                    t0 = time.perf_counter()
-                    batch = next(stream)
-                    if not checked:
-                        check_batch(batch, policy.config.cameras)
-                        checked = True
-                    batch = to_device(batch, device)
-                    wait += time.perf_counter() - t0
-                    sync = micro == tc.grad_accum - 1
-                    ctx = contextlib.nullcontext() if sync else accelerator.no_sync(step_module)
-                    with ctx:
-                        with autocast():
-                            loss, logs = step_module(batch, grounding_weight=tc.grounding_weight,
-                                                     action_loss=step >= tc.grounding_only_steps)
-                        value = float(loss.detach())
-                        bad = not math.isfinite(value)
-                        if world > 1:  # one all-reduce: any rank's NaN or Ctrl-C, and the global mean loss
-                            flags = torch.tensor([float(bad), float(stop_flag.requested), 0.0 if bad else value],
-                                                 device=device, dtype=torch.float64)
-                            flags = accelerator.reduce(flags, reduction="sum")
-                            bad, stop_flag.requested = bool(flags[0] > 0), bool(flags[1] > 0)
-                            value = value if bad else float(flags[2]) / world
-                        if bad:
-                            raise NonFiniteLossError(_nonfinite_message(name, "loss", value, step + 1, ckpt_root))
-                        accelerator.backward(loss / tc.grad_accum)
-                    losses.append(value)
-                grad_norm = float(accelerator.clip_grad_norm_(trainable, max_norm))
-                if not math.isfinite(grad_norm):
-                    raise NonFiniteLossError(_nonfinite_message(name, "gradient norm", grad_norm, step + 1, ckpt_root))
-                optimizer.step()
-                scheduler.step()
-                optimizer.zero_grad(set_to_none=True)
-                decay = ema.update(policy)
-                step += 1
-                changed = governor.tick() if governor is not None else None
-                if changed is not None and main and progress:
-                    tqdm.write(f"[robobert] {changed.describe()}")
-                dt = time.perf_counter() - t_step0
-                if step - start_step > 1:  # the first step of a session warms up; not timed
-                    t_compute += dt - wait
-                    t_data += wait
-                    samples += tc.samples_per_step * world
-                window_loss.append(sum(losses) / len(losses))
-                bar.update(1)
-                if step % tc.log_every == 0 or step == tc.steps:
-                    lrs = {f"train/lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}
-                    metrics = {"train/loss": sum(window_loss) / len(window_loss), "train/grad_norm": grad_norm,
-                               "train/ema_decay": decay, "time/step_s": dt, "time/data_wait_s": wait,
-                               **lrs, **{f"train/{k}": float(v) for k, v in logs.items() if k != "loss"}}
-                    logger.log(step, metrics)
-                    bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}",
-                                    step_s=f"{dt:.3f}", data=f"{wait / max(dt, 1e-9):.0%}")
-                    window_loss = []
-                if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
-                    val_metrics = run_validation(step)
-                stopping = stop_flag.requested or (stop_after is not None and step - start_step >= stop_after)
-                if step % tc.checkpoint_every == 0 or step == tc.steps or stopping:
-                    checkpoint(step)
-                    last_saved = step
-                if stopping and step < tc.steps:
-                    bar.close()
-                    logger.close()
-                    return StageResult(name, stage_dir, None, step, False, resumed_from,
-                                       samples_per_s=_rate(samples, t_compute + t_data),
-                                       data_wait_share=_share(t_data, t_compute + t_data))
+            stopped = loop.run(stop_flag)
         finally:
-            bar.close()
-            stream.close()
-    if last_saved != step:
-        checkpoint(step)
-    val_metrics = run_validation(step) or val_metrics
-    policy_dir = stage_dir / "policy"
-    if main:
-        export_policy(ema.model, policy_dir)
-        logger.close()
-        plot_loss_curve(stage_dir / CSV_NAME, stage_dir / PNG_NAME, title=f"{name}: {Path(run_cfg.out).name}")
-        summary = {"stage": name, "steps": step, "length": stage_length(stage.train), "policy": "policy",
-                   "validation": val_metrics,
-                   "samples_per_s": _rate(samples, t_compute + t_data),
-                   "data_wait_share": _share(t_data, t_compute + t_data)}
-        atomic_write_json(stage_dir / DONE, summary)
-    else:
-        logger.close()
-    accelerator.wait_for_everyone()
-    return StageResult(name, stage_dir, policy_dir, step, True, resumed_from, val_metrics,
-                       samples_per_s=_rate(samples, t_compute + t_data),
-                       data_wait_share=_share(t_data, t_compute + t_data))
-
-
-def check_grounding(tc: Any, policy: Any, dataset: Any) -> None:
-    """Refuse a grounding schedule the policy or the data cannot follow (ConfigError naming the problem):
-    grounding-only steps need a grounding head and labelled data; labelled data must name the head's objects."""
-    objects = tuple(getattr(dataset, "objects", ()) or ())
-    head = tuple(policy.config.grounding.objects)
-    if tc.grounding_only_steps and not (head and objects):
-        raise ConfigError(f"train.grounding_only_steps={tc.grounding_only_steps} needs a policy with a grounding head "
-                          f"(grounding.objects) and a store with object labels; "
-                          f"{'the policy has no head' if not head else 'the store has no labels'}")
-    if tc.grounding_weight > 0 and head and objects and objects != head:
-        raise ConfigError(f"the store labels objects {list(objects)}, the policy's grounding head {list(head)}")
-
-
-def _rate(samples: int, seconds: float) -> float:
-    return samples / seconds if seconds > 0 else float("nan")
-
-
-def _share(part: float, total: float) -> float:
-    return part / total if total > 0 else float("nan")
+            loop.close()
+    return loop.result(completed=not stopped)
 
 
 def _nonfinite_message(stage: str, what: str, value: float, step: int, ckpt_root: Path) -> str:
