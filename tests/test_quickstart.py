@@ -37,7 +37,7 @@ def test_default_plan_is_the_measured_one():
     """The README's figures are of the default budget's plan; recalibrating the rates must not change it,
     and the estimate must stay under the 45 minutes the default is allowed."""
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2957, 1479, 68)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2899, 1450, 100)
     assert 40 * 60 <= sum(estimate_seconds(cfg).values()) < 45 * 60
 
 
@@ -151,8 +151,8 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
 
 
 def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget():
-    plain, grounded = plan(40), plan(40, grounding_weight=0.2)
-    assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0
+    plain, grounded = plan(40, grounding_weight=0.0), plan(40)
+    assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0, "the objective is on by default"
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
     assert steps(grounded) < steps(plain) and steps(grounded) / steps(plain) == pytest.approx(1 / 1.02, abs=0.002)
     assert abs(estimate_seconds(grounded)["train"] - estimate_seconds(plain)["train"]) < 5.0

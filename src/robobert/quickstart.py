@@ -51,14 +51,16 @@ GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the actio
 SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
                                 # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
-# about 1.07 of the budget (the default of 40 minutes finishes in about 42). The training share is the one
+# about 1.11 of the budget (the default of 40 minutes finishes in about 44; 100 evaluation chains). The training share is the one
 # that gives the default budget the steps of the measured default run (half a step of margin so that
 # rounding down lands on them).
 DEFAULT_BUDGET_MINUTES = 40.0
-MEASURED_DEFAULT_STEPS = 2957 + 1479  # stage 1 + stage 2 of the default run behind the README's table
+MEASURED_DEFAULT_STEPS = 2899 + 1450  # stage 1 + stage 2 of the default run behind the README's table
 SHARE_COLLECT = 0.14
-SHARE_TRAIN = (MEASURED_DEFAULT_STEPS + 0.5) * SECONDS_PER_TRAIN_STEP / (DEFAULT_BUDGET_MINUTES * 60.0)
-SHARE_EVALUATE = 0.114
+SHARE_TRAIN = ((MEASURED_DEFAULT_STEPS + 0.5) * SECONDS_PER_TRAIN_STEP * GROUNDING_STEP_FACTOR
+               / (DEFAULT_BUDGET_MINUTES * 60.0))
+SHARE_EVALUATE = 0.167          # 100 chains at SECONDS_PER_CHAIN on 2 workers
+DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -87,7 +89,7 @@ class QuickstartConfig(Config):
     not in CALVIN); 0: the scenes' own layouts."""
     fixture_swap: float = 0.0
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
-    grounding_weight: float = 0.0
+    grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
     chains: int = 20
@@ -144,7 +146,8 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
     chain = overrides.get("chain", 1)
     demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if overrides.get("grounding_weight", 0) > 0 else 1.0)
+    grounded = overrides.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT) > 0
+    step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if grounded else 1.0)
     steps = max(20, int(seconds * SHARE_TRAIN / step_s))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
@@ -381,7 +384,7 @@ def register(subparsers) -> None:
                    help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
                    help="train the vision encoder to locate the named objects too, with this weight beside the action "
-                        "loss (robobert.policy.grounding; not in the paper; default 0)")
+                        f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 
