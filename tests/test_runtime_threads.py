@@ -111,3 +111,35 @@ def test_train_chooses_threads_itself_and_prints_them(tmp_path, capsys):
         assert torch.get_num_threads() == chosen
     finally:
         torch.set_num_threads(before)
+
+
+def test_niced_background_work_is_not_counted_where_niceness_holds():
+    """A rival started with ``nice 19`` shows in /proc/stat's nice column: counted as free cores when niced
+    work yields to this process, as busy when it does not (autogroup scheduling, or this process niced)."""
+    rival = subprocess.Popen([sys.executable, "-c", SPIN, "3"], preexec_fn=lambda: os.nice(19))
+    try:
+        time.sleep(0.5)
+        free0, busy0 = threads._cpu_jiffies(niced_yields=True), threads._cpu_jiffies(niced_yields=False)
+        time.sleep(1.0)
+        free1, busy1 = threads._cpu_jiffies(niced_yields=True), threads._cpu_jiffies(niced_yields=False)
+    finally:
+        rival.kill()
+        rival.wait()
+    niced = (busy1[0] - busy0[0]) - (free1[0] - free0[0])
+    ticks = os.sysconf("SC_CLK_TCK")
+    assert niced >= 0.3 * ticks, (niced, ticks)  # the rival's time, at least 0.3 core-seconds of the window
+
+
+def test_niced_work_yields_only_where_the_kernel_honours_niceness(monkeypatch, tmp_path):
+    flag = tmp_path / "sched_autogroup_enabled"
+    real_path = threads.Path
+    monkeypatch.setattr(threads, "Path", lambda p: flag if p == "/proc/sys/kernel/sched_autogroup_enabled" else real_path(p))
+    monkeypatch.setattr(threads.os, "getpriority", lambda *a: 0)
+    flag.write_text("1\n")
+    assert not threads.niced_work_yields()  # autogroup: a niced job in another session competes anyway
+    flag.write_text("0\n")
+    assert threads.niced_work_yields()
+    flag.unlink()
+    assert threads.niced_work_yields()  # no autogroup in this kernel
+    monkeypatch.setattr(threads.os, "getpriority", lambda *a: 10)
+    assert not threads.niced_work_yields()  # this process is niced itself: niced rivals are its peers

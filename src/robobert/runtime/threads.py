@@ -12,7 +12,8 @@ on a busy machine:
 :func:`prepare_environment` sets ``OMP_WAIT_POLICY=PASSIVE`` (threads sleep at once; ``KMP_BLOCKTIME=0``
 for Intel's runtime) before torch is imported, unless the user set it. :func:`choose_threads`
 counts the cores this process may use (affinity and cgroup quota) and how busy the others keep them
-(sampled from ``/proc/stat`` minus this process's own time), and picks one thread per free core;
+(sampled from ``/proc/stat`` minus this process's own time; niced background work that yields to this
+process is not counted), and picks one thread per free core;
 :func:`apply` sets it and :meth:`ThreadChoice.describe` says what was chosen and why.
 :class:`ThreadGovernor` re-checks during a long run, so a job that started on an idle machine
 drops to fewer threads when others start, and goes back up when they stop.
@@ -68,14 +69,35 @@ def usable_cores() -> int:
     return max(1, cores)
 
 
-def _cpu_jiffies() -> tuple[int, int] | None:
-    """(busy, total) jiffies of all CPUs since boot, from ``/proc/stat``; None where it is absent."""
+def niced_work_yields() -> bool:
+    """Whether other processes' *niced* CPU time (``nice`` > 0) leaves the cores to this process: true
+    when this process runs at niceness 0 or less and the kernel honours niceness across sessions (no
+    autogroup scheduling, ``/proc/sys/kernel/sched_autogroup_enabled`` 0 or absent). With autogroup on
+    (the default of many desktop kernels) a niced job in another terminal gets an equal share anyway."""
+    try:
+        if os.getpriority(os.PRIO_PROCESS, 0) > 0:
+            return False
+    except (AttributeError, OSError):
+        return False
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "0"
+    except OSError:
+        return True
+
+
+def _cpu_jiffies(niced_yields: bool | None = None) -> tuple[int, int] | None:
+    """(busy, total) jiffies of all CPUs since boot, from ``/proc/stat``; None where it is absent.
+
+    Niced time (the second column) counts as idle when it yields to this process
+    (:func:`niced_work_yields`): background jobs started with ``nice`` do not take cores from it."""
     try:
         fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
     except OSError:
         return None
     values = [int(v) for v in fields[:8]]
     idle = values[3] + values[4]  # idle + iowait
+    if niced_work_yields() if niced_yields is None else niced_yields:
+        idle += values[1]
     return sum(values) - idle, sum(values)
 
 
@@ -86,7 +108,8 @@ def _own_jiffies() -> int:
 
 
 class LoadSampler:
-    """Cores kept busy by *other* processes between two calls of :meth:`sample`."""
+    """Cores kept busy by *other* processes between two calls of :meth:`sample` (niced work that yields
+    to this process left out, :func:`niced_work_yields`)."""
 
     def __init__(self) -> None:
         self._last = self._read()
