@@ -9,8 +9,10 @@ import msgpack
 import numpy as np
 import pytest
 
+from robobert.policy.configuration import PolicyConfig
+from robobert.policy.session import History, Session
 from robobert.serve import protocol as P
-from robobert.serve.session import PolicySpec, RobotSession
+from robobert.serve.session import RobotSession
 
 
 def obs(k=1, h=20, w=30, cams=("rgb_static",), dtype=np.uint8, **extra):
@@ -90,7 +92,7 @@ def test_valid_request_parses_single_and_multi_frame():
     np.testing.assert_array_equal(req.observation.timestamps, [3.0])
 
 
-SPEC = PolicySpec(cameras=("rgb_static", "rgb_gripper"), action_dim=7, n_obs_steps=2, horizon=8, n_action_steps=4)
+SPEC = PolicyConfig(cameras=("rgb_static", "rgb_gripper"), action_dim=7, n_obs_steps=2, horizon=8, n_action_steps=4)
 
 
 def parsed(**kw):
@@ -127,6 +129,34 @@ def test_session_history_pads_dedups_and_stamps():
     np.testing.assert_allclose(s.timestamps_for(t, 3), [5.1, 5.2, 5.3])
     s.reset("new task")
     assert not s.history and s.instruction == "new task"
+
+
+def test_one_history_pads_the_episode_start_for_the_policy_and_the_server():
+    h = History(3)
+    h.push("a")
+    assert list(h) == ["a", "a", "a"]  # the first frame fills the window
+    h.push("b")
+    h.push("c")
+    h.push("d")
+    assert list(h) == ["b", "c", "d"] and h.maxlen == 3
+    h.clear()
+    h.push("e")
+    assert list(h) == ["e", "e", "e"]  # a new episode is padded again
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        History(0)
+    assert isinstance(RobotSession(SPEC, control_period=0.1).history, History)
+    assert isinstance(Session(2).frames, History)
+
+
+def test_session_serves_from_the_policy_config_and_describes_it():
+    from robobert.serve.session import policy_info
+
+    info = policy_info(SPEC, {"rgb_static": (20, 30)})
+    assert info == {"cameras": ["rgb_static", "rgb_gripper"], "action_dim": 7, "n_obs_steps": 2, "horizon": 8,
+                    "n_action_steps": 4, "proprio_dim": 0, "gripper_index": -1, "image_sizes": {"rgb_static": [20, 30]}}
+    s = RobotSession(SPEC.replace(n_obs_steps=3), control_period=0.1)
+    s.add(parsed(timestamps=1.0))
+    assert s.window()[0]["rgb_static"].shape == (3, 20, 30, 3)  # To read from the config
 
 
 def test_client_imports_without_torch():

@@ -323,7 +323,7 @@ def test_expected_image_sizes_come_from_the_demonstrations_and_other_sizes_warn(
 
     from robobert.policy.demonstrations import DemoRecord
     from robobert.serve.engine import expected_camera_sizes
-    from robobert.serve.session import PolicySpec, RobotSession
+    from robobert.serve.session import RobotSession, policy_info
 
     record = DemoRecord(camera_sizes={"rgb_static": (40, 40), "rgb_gripper": (24, 24)})
     policy.demonstrations = record
@@ -337,12 +337,12 @@ def test_expected_image_sizes_come_from_the_demonstrations_and_other_sizes_warn(
         with pytest.raises(ValueError, match="rgb_wrist"):
             expected_camera_sizes(policy, {"rgb_wrist": (8, 8)})
         engine = InferenceEngine(policy, ServeConfig())
-        assert engine.spec.to_dict()["image_sizes"] == {"rgb_static": [40, 40], "rgb_gripper": [24, 24]}
+        assert policy_info(engine.config, engine.camera_sizes.sizes)["image_sizes"] == {
+            "rgb_static": [40, 40], "rgb_gripper": [24, 24]}
     finally:
         policy.demonstrations = None
     assert expected_camera_sizes(policy, {}).notes[0].startswith("the policy has no record of its demonstrations'")
-    spec = PolicySpec.from_policy_config(policy.config, image_sizes=record.camera_sizes)
-    session = RobotSession(spec, 1 / 30, "open the drawer")
+    session = RobotSession(policy.config, 1 / 30, "open the drawer", image_sizes=record.camera_sizes)
     rng = np.random.default_rng(0)
     with caplog.at_level(logging.WARNING, logger="robobert.serve.session"):
         session.add(P.parse_observation({"images": frame(rng)}, max_frames=2))

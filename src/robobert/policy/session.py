@@ -1,12 +1,42 @@
-"""Run-time state of one rollout: the observation history and the receding-horizon action queue."""
+"""Run-time state of one rollout: the observation history and the receding-horizon action queue.
+
+:class:`History` is the one home of the episode-start padding (the first frame repeated until To frames
+exist): the policy's own :class:`Session` and the server's per-robot session (``robobert.serve.session``)
+both keep their frames in one. No torch is imported here, so the server's session stays torch-free.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from collections import deque
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
+
+F = TypeVar("F")
+
+
+class History(deque):
+    """The last ``n_obs_steps`` (To) frames of an episode, oldest first; always To long once a frame was pushed.
+
+    The first frame of an episode fills the whole window (it is repeated To times, the same object), so a
+    planning window ``list(history)`` exists from the first step on. ``clear()`` starts a new episode.
+    """
+
+    def __init__(self, n_obs_steps: int):
+        if n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        super().__init__(maxlen=n_obs_steps)
+
+    def push(self, frame: F) -> None:
+        """Append ``frame`` (the newest); the first one of an episode is repeated to fill the window."""
+        if not self:
+            self.extend([frame] * self.maxlen)
+        else:
+            self.append(frame)
 
 
 @dataclasses.dataclass
@@ -20,14 +50,14 @@ class Frame:
 
 
 class Session:
-    """History of the last To frames (padded at the start by repeating the first frame), the queue of
-    planned raw actions, the current instruction and its language-connector output (computed at the
-    instruction's first plan, reused by the later ones), and counters (``plans``, ``encoded_frames``)."""
+    """History of the last To frames (a :class:`History`), the queue of planned raw actions, the current
+    instruction and its language-connector output (computed at the instruction's first plan, reused by the
+    later ones), and counters (``plans``, ``encoded_frames``)."""
 
     def __init__(self, n_obs_steps: int, generator: torch.Generator | None = None):
         self.n_obs_steps = n_obs_steps
         self.generator = generator
-        self.frames: deque[Frame] = deque(maxlen=n_obs_steps)
+        self.frames: History = History(n_obs_steps)
         self.queue: deque[np.ndarray] = deque()
         self.instruction: str | None = None
         self.queries: tuple[torch.Tensor, torch.Tensor] | None = None  # connector output for the instruction
@@ -42,7 +72,4 @@ class Session:
         self.queries = None
 
     def push(self, frame: Frame) -> None:
-        if not self.frames:
-            self.frames.extend([frame] * self.n_obs_steps)
-        else:
-            self.frames.append(frame)
+        self.frames.push(frame)

@@ -11,6 +11,6 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     ".server": ["PolicyServer", "BackgroundServer"],
     ".engine": ["InferenceEngine"],
     ".config": ["ServeConfig"],
-    ".session": ["PolicySpec", "RobotSession"],
+    ".session": ["RobotSession", "policy_info"],
     ".client": ["PolicyClient", "ChunkedController", "ServerError"],
 })

@@ -123,7 +123,7 @@ def _serve(args: argparse.Namespace) -> int:
         for warning in server.engine.camera_sizes.warnings:
             print(f"warning: {warning}", file=sys.stderr, flush=True)
         print(f"serving {args.checkpoint} on {server.url} "
-              f"(cameras {', '.join(server.spec.cameras)}; token {'required' if cfg.token else 'off'}; "
+              f"(cameras {', '.join(server.config.cameras)}; token {'required' if cfg.token else 'off'}; "
               f"inference backend {policy.backend_description()})", flush=True)
 
     try:

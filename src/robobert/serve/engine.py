@@ -20,8 +20,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from robobert.policy.demonstrations import resolve_camera_sizes
 from robobert.serve.config import ServeConfig
-from robobert.serve.session import PolicySpec
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +42,6 @@ def expected_camera_sizes(policy: Any, given: Mapping[str, tuple[int, int]]) -> 
     """The image sizes robots are expected to send (:class:`robobert.policy.demonstrations.CameraSizes`): the
     policy's demonstrations' (``policy.demonstrations``) unless ``given`` says otherwise, with notes and
     mismatch warnings for the server to print."""
-    from robobert.policy.demonstrations import resolve_camera_sizes
-
     unknown = sorted(set(given) - set(policy.config.cameras))
     if unknown:
         raise ValueError(f"image sizes given for camera(s) {unknown} the policy does not have "
@@ -53,7 +51,10 @@ def expected_camera_sizes(policy: Any, given: Mapping[str, tuple[int, int]]) -> 
 
 
 class InferenceEngine:
-    """Thread-safe front of one policy. ``submit`` returns a future of the ``(n, A)`` float32 chunk."""
+    """Thread-safe front of one policy. ``submit`` returns a future of the ``(n, A)`` float32 chunk.
+
+    ``config`` is the policy's :class:`robobert.policy.PolicyConfig` (cameras, timing, post-processing);
+    ``camera_sizes.sizes`` the image sizes robots are expected to send."""
 
     def __init__(self, policy: Any, cfg: ServeConfig | None = None):
         import torch
@@ -64,14 +65,14 @@ class InferenceEngine:
         if self.cfg.threads is not None:
             torch.set_num_threads(self.cfg.threads)
         self.camera_sizes = expected_camera_sizes(policy, self.cfg.image_sizes)
-        self.spec = PolicySpec.from_policy_config(policy.config, image_sizes=self.camera_sizes.sizes)
+        self.config = policy.config
         self.device = torch.device(self.cfg.device)
         self.policy.to(self.device)
         self.policy.eval()
         self._generator = None
         if self.cfg.seed is not None:
             self._generator = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
-        self._slice = policy.config.executed_slice(whole_horizon=self.cfg.chunk_actions == "horizon")
+        self._slice = self.config.executed_slice(whole_horizon=self.cfg.chunk_actions == "horizon")
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self.batches_run = 0
@@ -150,7 +151,7 @@ class InferenceEngine:
         with torch.inference_mode():
             images = {
                 cam: torch.from_numpy(np.stack([j.images[cam] for j in jobs])).to(self.device)
-                for cam in self.spec.cameras
+                for cam in self.config.cameras
             }
             proprio = None
             if jobs[0].proprio is not None:
@@ -159,7 +160,7 @@ class InferenceEngine:
                                             generator=self._generator)
         actions = out.detach().float().cpu().numpy()[:, self._slice]
         if self.cfg.binarize_gripper:
-            actions = self.policy.config.postprocess_chunk(actions)
+            actions = self.config.postprocess_chunk(actions)
         self.batches_run += 1
         self.requests_run += len(jobs)
         return [np.ascontiguousarray(a, dtype=np.float32) for a in actions]

@@ -23,8 +23,8 @@ An ``observation`` holds ``k`` consecutive frames (1 <= k <= n_obs_steps, oldest
 the robot captured since its previous request: ``images`` maps each camera name to ``(k, H, W, 3)``
 (or ``(H, W, 3)`` for one frame) uint8; ``proprio`` is ``(k, P)`` (or ``(P,)``) float; ``timestamps``
 is ``(k,)`` float64 seconds on the robot's clock (or one float). Replies: ``hello`` (session id and the
-policy's spec), ``chunk`` (``actions`` ``(n, A)`` float32 and ``timestamps`` ``(n,)`` float64: the time
-each action should be executed, ``obs_timestamp + i * control_period``), ``action``, ``reset``,
+policy's cameras and timing, :func:`robobert.serve.session.policy_info`), ``chunk`` (``actions`` ``(n, A)``
+float32 and ``timestamps`` ``(n,)`` float64: the time each action should be executed, ``obs_timestamp + i * control_period``), ``action``, ``reset``,
 ``pong``, and ``error`` (``code`` and ``message``).
 """
 

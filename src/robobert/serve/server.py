@@ -20,7 +20,7 @@ import numpy as np
 from robobert.serve import protocol as P
 from robobert.serve.config import ServeConfig
 from robobert.serve.engine import InferenceEngine
-from robobert.serve.session import RobotSession
+from robobert.serve.session import RobotSession, policy_info
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ class PolicyServer:
     def __init__(self, policy: Any, cfg: ServeConfig | None = None):
         self.cfg = cfg or ServeConfig()
         self.engine = InferenceEngine(policy, self.cfg)
-        self.spec = self.engine.spec
+        self.config = self.engine.config  # the policy's PolicyConfig
         self.sessions: dict[int, RobotSession] = {}
         self.errors_sent = 0
         self.pending = 0        # connections that have not said a valid hello yet
@@ -69,7 +69,7 @@ class PolicyServer:
             compression=None, ping_interval=20, ping_timeout=60,
         )
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("serving %s on %s (token %s)", self.spec.cameras, self.url, "required" if self.cfg.token else "off")
+        log.info("serving %s on %s (token %s)", self.config.cameras, self.url, "required" if self.cfg.token else "off")
         return self
 
     @property
@@ -90,7 +90,7 @@ class PolicyServer:
     def hello_reply(self, session: RobotSession, rid: int | None) -> dict[str, Any]:
         return {
             "type": "hello", "id": rid, "session": session.id, "protocol": P.PROTOCOL_VERSION,
-            "policy": self.spec.to_dict(), "control_period": session.control_period,
+            "policy": policy_info(self.config, self.engine.camera_sizes.sizes), "control_period": session.control_period,
             "chunk_length": self.engine.chunk_length, "max_message_bytes": self.cfg.max_message_bytes,
             "instruction": session.instruction,
         }
@@ -115,7 +115,7 @@ class PolicyServer:
                     msg = P.decode(raw, max_bytes=self.cfg.max_message_bytes)
                     if isinstance(msg.get("id"), int) and not isinstance(msg.get("id"), bool):
                         rid = msg["id"]
-                    req = P.parse_request(msg, max_frames=self.spec.n_obs_steps)
+                    req = P.parse_request(msg, max_frames=self.config.n_obs_steps)
                     if req.type == "hello":
                         if self.cfg.token is not None and not (
                                 isinstance(req.token, str)
@@ -128,8 +128,8 @@ class PolicyServer:
                                     P.BUSY, f"server holds its maximum of {self.cfg.max_sessions} sessions", rid)))
                                 await ws.close(1013, "too many sessions")
                                 return
-                            session = RobotSession(self.spec, req.control_period or self.cfg.control_period,
-                                                   req.instruction)
+                            session = RobotSession(self.config, req.control_period or self.cfg.control_period,
+                                                   req.instruction, self.engine.camera_sizes.sizes)
                             self.sessions[session.id] = session
                             self.pending -= 1
                             ws.protocol.max_message_size = self.cfg.max_message_bytes * self.cfg.transport_limit_factor

@@ -1,7 +1,8 @@
 """One connected robot's state on the server: its instruction, observation history and action queue.
 
-No torch here: a session only keeps numpy frames and checks them against the policy's
-:class:`PolicySpec`; the :mod:`robobert.serve.engine` turns its observation window into actions.
+No torch here: a session only keeps numpy frames and checks them against the policy's config
+(:class:`robobert.policy.PolicyConfig`); the :mod:`robobert.serve.engine` turns its observation window
+into actions.
 """
 
 from __future__ import annotations
@@ -15,52 +16,29 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from robobert.policy.configuration import PolicyConfig
+from robobert.policy.session import History
 from robobert.serve.protocol import BAD_REQUEST, Observation, ProtocolError
 
 _session_ids = itertools.count(1)
 log = logging.getLogger(__name__)
 
 
-@dataclasses.dataclass(frozen=True)
-class PolicySpec:
-    """What a robot must send and what it gets back.
+def policy_info(policy: PolicyConfig, image_sizes: Mapping[str, tuple[int, int]] | None = None) -> dict[str, Any]:
+    """The ``policy`` field of the ``hello`` reply: what a robot must send and what it gets back, read from
+    the policy's config.
 
     cameras: camera names the policy expects, each frame ``(H, W, 3)`` uint8.
     action_dim: A; n_obs_steps: To; horizon: T; n_action_steps: Ta.
     proprio_dim: P (0 when the policy takes no proprioception).
     gripper_index: action dimension binarised to +-1 (None: none).
-    image_sizes: camera -> (H, W) the policy expects, the sizes of its demonstrations unless the server
-        was told otherwise; other sizes are served (the policy resizes) with a warning in the log, once
-        per session and camera. Empty: not known, not checked.
+    image_sizes: camera -> [H, W] the policy expects (:func:`robobert.serve.engine.expected_camera_sizes`);
+        empty: not known, not checked.
     """
-
-    cameras: tuple[str, ...]
-    action_dim: int
-    n_obs_steps: int
-    horizon: int
-    n_action_steps: int
-    proprio_dim: int = 0
-    gripper_index: int | None = -1
-    image_sizes: Mapping[str, tuple[int, int]] = dataclasses.field(default_factory=dict)
-
-    @classmethod
-    def from_policy_config(cls, cfg: Any, image_sizes: Mapping[str, tuple[int, int]] | None = None) -> "PolicySpec":
-        """Read the fields from a ``PolicyConfig`` (``robobert.policy``); ``image_sizes`` as resolved by
-        :func:`robobert.policy.demonstrations.resolve_camera_sizes`."""
-        return cls(
-            cameras=tuple(cfg.cameras),
-            action_dim=int(cfg.action_dim),
-            n_obs_steps=int(cfg.n_obs_steps),
-            horizon=int(cfg.horizon),
-            n_action_steps=int(cfg.n_action_steps),
-            proprio_dim=int(getattr(cfg, "proprio_dim", 0) or 0),
-            gripper_index=getattr(cfg, "gripper_index", -1),
-            image_sizes={k: (int(v[0]), int(v[1])) for k, v in (image_sizes or {}).items()},
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "cameras": list(self.cameras),
-                "image_sizes": {k: list(v) for k, v in self.image_sizes.items()}}
+    return {"cameras": list(policy.cameras), "action_dim": policy.action_dim, "n_obs_steps": policy.n_obs_steps,
+            "horizon": policy.horizon, "n_action_steps": policy.n_action_steps, "proprio_dim": policy.proprio_dim,
+            "gripper_index": policy.gripper_index,
+            "image_sizes": {k: [int(v[0]), int(v[1])] for k, v in (image_sizes or {}).items()}}
 
 
 def _bad(message: str) -> ProtocolError:
@@ -75,19 +53,26 @@ class _Frame:
 
 
 class RobotSession:
-    """State of one connected robot.
+    """State of one connected robot, serving the policy configured by ``policy``.
 
-    ``history`` holds the last ``n_obs_steps`` frames; ``queue`` the planned ``(timestamp, action)``
+    ``image_sizes``: camera -> (H, W) the policy expects, the sizes of its demonstrations unless the server
+    was told otherwise; other sizes are served (the policy resizes) with a warning in the log, once per
+    session and camera. Empty: not known, not checked.
+
+    ``history`` holds the last ``n_obs_steps`` frames (a :class:`robobert.policy.session.History`, padded at
+    the start of an episode by repeating its first frame); ``queue`` the planned ``(timestamp, action)``
     pairs not yet handed out by ``act`` requests. A changed instruction or a reset clears the queue
     (a new instruction re-plans); a reset also clears the history.
     """
 
-    def __init__(self, spec: PolicySpec, control_period: float, instruction: str | None = None):
+    def __init__(self, policy: PolicyConfig, control_period: float, instruction: str | None = None,
+                 image_sizes: Mapping[str, tuple[int, int]] | None = None):
         self.id = next(_session_ids)
-        self.spec = spec
+        self.policy = policy
+        self.image_sizes = {k: (int(v[0]), int(v[1])) for k, v in (image_sizes or {}).items()}
         self.control_period = control_period
         self.instruction = instruction
-        self.history: collections.deque[_Frame] = collections.deque(maxlen=spec.n_obs_steps)
+        self.history: History = History(policy.n_obs_steps)
         self.queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self.image_shapes: dict[str, tuple[int, int]] = {}
         self.size_warnings: dict[str, tuple[int, int]] = {}  # camera -> the other size it was warned about
@@ -119,30 +104,30 @@ class RobotSession:
     # -- observations --------------------------------------------------------------------------
     def check(self, obs: Observation) -> None:
         """Check camera names, image sizes and proprioception against the policy and the session."""
-        expected, got = set(self.spec.cameras), set(obs.images)
+        expected, got = set(self.policy.cameras), set(obs.images)
         missing, unknown = sorted(expected - got), sorted(map(str, got - expected))
         if missing:
-            raise _bad(f"missing camera(s) {missing}; the policy expects {list(self.spec.cameras)}")
+            raise _bad(f"missing camera(s) {missing}; the policy expects {list(self.policy.cameras)}")
         if unknown:
-            raise _bad(f"unknown camera(s) {unknown}; the policy expects {list(self.spec.cameras)}")
+            raise _bad(f"unknown camera(s) {unknown}; the policy expects {list(self.policy.cameras)}")
         for cam, img in obs.images.items():
             hw = tuple(img.shape[1:3])
             known = self.image_shapes.get(cam)
             if known is not None and known != hw:
                 raise _bad(f"camera {cam!r} sends {hw[0]}x{hw[1]} images but this session started with "
                            f"{known[0]}x{known[1]}; send 'reset' to change resolution")
-            expected = self.spec.image_sizes.get(cam)
+            expected = self.image_sizes.get(cam)
             if expected is not None and hw != tuple(expected) and cam not in self.size_warnings:
                 self.size_warnings[cam] = hw
                 log.warning("session %d: camera %r sends %dx%d images, the policy expects %dx%d (its "
                             "demonstrations'): it resizes them, but they are not the pictures it learned from",
                             self.id, cam, hw[0], hw[1], expected[0], expected[1])
-        if self.spec.proprio_dim:
+        if self.policy.proprio_dim:
             if obs.proprio is None:
-                raise _bad(f"the policy needs 'observation.proprio' with {self.spec.proprio_dim} values per frame")
-            if obs.proprio.shape[1] != self.spec.proprio_dim:
+                raise _bad(f"the policy needs 'observation.proprio' with {self.policy.proprio_dim} values per frame")
+            if obs.proprio.shape[1] != self.policy.proprio_dim:
                 raise _bad(f"observation.proprio has {obs.proprio.shape[1]} values per frame; "
-                           f"the policy expects {self.spec.proprio_dim}")
+                           f"the policy expects {self.policy.proprio_dim}")
         elif obs.proprio is not None:
             raise _bad("this policy takes no proprioception: leave 'observation.proprio' out")
 
@@ -166,21 +151,20 @@ class RobotSession:
                 continue
             images = {cam: np.array(img[i]) for cam, img in obs.images.items()}
             proprio = None if obs.proprio is None else np.array(obs.proprio[i])
-            self.history.append(_Frame(images, proprio, float(stamps[i])))
+            self.history.push(_Frame(images, proprio, float(stamps[i])))
         for cam, img in obs.images.items():
             self.image_shapes[cam] = tuple(img.shape[1:3])
         return float(stamps[-1])
 
     def window(self) -> tuple[dict[str, np.ndarray], np.ndarray | None, float]:
         """The policy's input: images camera -> ``(To, H, W, 3)`` uint8, proprio ``(To, P)`` or None,
-        and the newest frame's timestamp. The start of an episode is padded by repeating its first frame."""
+        and the newest frame's timestamp (the start of an episode is padded by :class:`History`)."""
         if not self.history:
             raise _bad("no observation received yet")
         frames = list(self.history)
-        frames = [frames[0]] * (self.spec.n_obs_steps - len(frames)) + frames
-        images = {cam: np.stack([f.images[cam] for f in frames]) for cam in self.spec.cameras}
+        images = {cam: np.stack([f.images[cam] for f in frames]) for cam in self.policy.cameras}
         proprio = None
-        if self.spec.proprio_dim:
+        if self.policy.proprio_dim:
             proprio = np.stack([f.proprio for f in frames]).astype(np.float32)
         return images, proprio, frames[-1].timestamp
 
