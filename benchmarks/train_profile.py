@@ -173,9 +173,8 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
 
     cfg = make_preset(args.preset)
     sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}
-    data = DataConfig(path=str(store), val_fraction=0.0, cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps,
-                      horizon=cfg.horizon, use_proprio=cfg.proprio_dim > 0, image_sizes=sizes)
-    ds, _ = build_datasets(data)
+    data = DataConfig(path=str(store), val_fraction=0.0, use_proprio=cfg.proprio_dim > 0, image_sizes=sizes)
+    ds, _ = build_datasets(data, cfg)
     policy = RoboBERTPolicy(cfg)
     policy.set_action_stats(ds.action_stats)
     policy.apply_freezing("stage1")

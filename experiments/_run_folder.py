@@ -21,7 +21,7 @@ def load_run(run: Path, language: str, threads: int):
                          f"pass a finished training or quickstart folder")
     torch.set_num_threads(threads)
     cfg = RunConfig.load(config_path)
-    train, val = build_datasets(cfg.data, language=language)
+    train, val = build_datasets(cfg.data, cfg.policy, language=language)
     if val is None:
         raise SystemExit(f"{cfg.data.path}: the run holds out no episodes (data.val_fraction = 0)")
     return cfg, train, val, RoboBERTPolicy.from_pretrained(run / "policy").eval()

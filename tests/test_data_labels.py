@@ -5,7 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from robobert.data import DataConfig, build_datasets, convert
+from robobert.data import DataConfig, WindowShape, build_datasets, convert
+
+WINDOWS = WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=16)
 from robobert.data.calvin import CalvinSource, frame_path
 from robobert.data.labels import (CALVIN_STATIC_PROJECTION, CALVIN_STATIC_VIEW, LAYOUT_FILE, label_key, mirror_labels,
                                   project)
@@ -64,7 +66,7 @@ def test_labels_survive_convert(recording, tmp_path):
 
 def test_samples_carry_labels_and_the_instructions_object(recording, tmp_path):
     store = convert(recording, tmp_path / "store", progress=False)
-    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False), "natural")
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False), WINDOWS, "natural")
     item = train[5]
     assert item["object_labels"]["rgb_static"].shape == (2, len(OBJECTS), 3)
     assert OBJECTS[int(item["target_object"])] == "button"  # turn_on_led names the button
@@ -101,7 +103,7 @@ def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(r
 def test_a_source_without_labels_converts_and_samples_without_them(recording, tmp_path):
     store = convert(recording, tmp_path / "store", progress=False, source=CalvinSource(recording, labels=False))
     assert store.objects == () and not any(k.startswith("labels_") for k in store.keys)
-    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), "natural")
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), WINDOWS, "natural")
     assert "object_labels" not in train[0]
 
 

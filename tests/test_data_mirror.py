@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from robobert.config import ConfigError
-from robobert.data import AugmentConfig, DataConfig, build_datasets, convert, make_calvin_dataset
+from robobert.data import AugmentConfig, DataConfig, WindowShape, build_datasets, convert, make_calvin_dataset
 from robobert.data.datasets import make_pool
 from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task,
                                   mirror_task_map, mirrored_stats)
@@ -89,9 +89,10 @@ def test_mirror_probability_is_respected(store):
 
 def test_mirror_is_off_by_default_and_leaves_the_random_stream_alone(store):
     cfg = DataConfig(path=str(store.path), use_proprio=False, val_fraction=0.0)
-    base, _ = build_datasets(cfg, language="natural")
+    windows = WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=16)
+    base, _ = build_datasets(cfg, windows, language="natural")
     assert base.mirror_prob == 0.0 and base.mirror_tasks == {}
-    on, _ = build_datasets(cfg.replace(augment=AugmentConfig(mirror=True, mirror_prob=1.0)), language="natural")
+    on, _ = build_datasets(cfg.replace(augment=AugmentConfig(mirror=True, mirror_prob=1.0)), windows, language="natural")
     assert on.mirror_prob == 1.0 and on.mirror_tasks["open_drawer"] == "open_drawer"
     torch.manual_seed(3)
     x = [base[i]["instruction"] for i in range(20)]
@@ -125,7 +126,7 @@ def test_action_limits_cover_both_sides():
 def test_a_mirror_with_proprio_is_refused(store):
     cfg = DataConfig(path=str(store.path), use_proprio=True, augment=AugmentConfig(mirror=True))
     with pytest.raises(ValueError, match="proprioception"):
-        build_datasets(cfg)
+        build_datasets(cfg, WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=16))
     with pytest.raises(ConfigError, match="mirror_prob"):
         AugmentConfig(mirror_prob=-0.1)
     with pytest.raises(ConfigError, match="mirror_action_signs"):

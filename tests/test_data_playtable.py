@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from robobert.data import DataConfig, build_datasets, convert
+from robobert.data import DataConfig, WindowShape, build_datasets, convert
 from robobert.data.calvin import frame_path
 from robobert.sim import recorder
 from robobert.sim import tasks as tasks_mod
@@ -24,7 +24,9 @@ def test_play_table_recording_converts_and_trains(recording, tmp_path):
     with np.load(frame_path(recording, int(ids[0]))) as npz:
         assert store.array("rgb_static")[0].tobytes() == npz["rgb_static"].tobytes()
         assert store.array("actions")[0].tobytes() == npz["rel_actions"].tobytes()
-    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), language="natural")
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0),
+                              WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=16),
+                              language="natural")
     item = train[0]
     assert item["images"]["rgb_static"].shape == (2, 48, 48, 3)
     assert item["task"] == "turn_on_led"

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from robobert.data import DataConfig, build_datasets
+from robobert.data import DataConfig, WindowShape, build_datasets
+
+WINDOWS = WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=16)
 from robobert.data.resize import resize_frames
 from robobert.policy.vision import ImagePreprocessor
 
@@ -40,9 +42,9 @@ def test_datasets_deliver_images_at_the_configured_size(tmp_path):
                                                                  stride=12, static_size=64, gripper_size=24,
                                                                  full_keys=False))
     store = convert(src, tmp_path / "store", progress=False).path
-    plain, _ = build_datasets(DataConfig(path=str(store), val_fraction=0.0))
+    plain, _ = build_datasets(DataConfig(path=str(store), val_fraction=0.0), WINDOWS)
     small, _ = build_datasets(DataConfig(path=str(store), val_fraction=0.0,
-                                         image_sizes={"rgb_static": 32, "rgb_gripper": 32}))
+                                         image_sizes={"rgb_static": 32, "rgb_gripper": 32}), WINDOWS)
     torch.manual_seed(0)
     a = plain[3]
     torch.manual_seed(0)
@@ -79,9 +81,9 @@ def test_loss_on_images_resized_in_the_dataset_matches_the_policy_resizing_them(
     torch.manual_seed(0)
     policy = RoboBERTPolicy(micro_config(text_encoder_path=make_tiny_bert(tmp_path / "bert")))
     sizes = {c: policy.config.vision.size_for(c) for c in policy.config.cameras}
-    common = dict(path=str(store), val_fraction=0.0, use_proprio=False, horizon=policy.config.horizon)
-    plain, _ = build_datasets(DataConfig(**common))
-    fast, _ = build_datasets(DataConfig(**common, image_sizes=sizes))
+    common = dict(path=str(store), val_fraction=0.0, use_proprio=False)
+    plain, _ = build_datasets(DataConfig(**common), policy.config)
+    fast, _ = build_datasets(DataConfig(**common, image_sizes=sizes), policy.config)
     policy.set_action_stats(plain.action_stats)
     losses = []
     for ds in (plain, fast):

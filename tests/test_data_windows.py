@@ -5,10 +5,13 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from robobert.data import (DataConfig, DataError, LanguagePool, Store, SyntheticSpec, build_datasets, convert,
-                           make_calvin_dataset, split_by_episode, standard_sentence, window_index)
+from robobert.data import (DataConfig, DataError, LanguagePool, Store, SyntheticSpec, WindowShape, build_datasets,
+                           convert, make_calvin_dataset, split_by_episode, standard_sentence, window_index)
 from robobert.data.store import StoredAnnotation
 from robobert.data.synthetic import SYNTHETIC_TASKS
+
+CAMS = ("rgb_static", "rgb_gripper")
+W = WindowShape(cameras=CAMS, n_obs_steps=2, horizon=16)
 
 SPEC = SyntheticSpec(n_episodes=6, frames_per_episode=30, window=12, stride=10, static_size=20,
                      gripper_size=10, scenes=("A", "B", "C"))
@@ -38,8 +41,8 @@ def test_window_index_pad_and_drop():
 
 
 def test_sample_follows_the_index_convention(store):
-    cfg = DataConfig(path=str(store.path), n_obs_steps=2, horizon=16, val_fraction=0.0)
-    train, val = build_datasets(cfg)
+    cfg = DataConfig(path=str(store.path), val_fraction=0.0)
+    train, val = build_datasets(cfg, WindowShape(cameras=CAMS, n_obs_steps=2, horizon=16))
     assert val is None
     rows = {int(t): k for k, (_, t) in enumerate(train.index)}
     a = train.annotations[0]
@@ -58,8 +61,8 @@ def test_sample_follows_the_index_convention(store):
 
 
 def test_drop_keeps_only_complete_windows(store):
-    cfg = DataConfig(path=str(store.path), n_obs_steps=2, horizon=8, window_end="drop", val_fraction=0.0)
-    train, _ = build_datasets(cfg)
+    cfg = DataConfig(path=str(store.path), window_end="drop", val_fraction=0.0)
+    train, _ = build_datasets(cfg, WindowShape(cameras=CAMS, n_obs_steps=2, horizon=8))
     assert len(train) == len(train.annotations) * (12 - 8 + 1)
     assert not any(bool(train[i]["action_is_pad"].any()) for i in range(len(train)))
 
@@ -78,7 +81,7 @@ def test_episode_split_is_disjoint_and_deterministic(store):
 
 def test_build_datasets_contract_layout_through_dataloader(store):
     cfg = DataConfig(path=str(store.path), val_fraction=0.34, seed=1)
-    train, val = build_datasets(cfg, language="natural")
+    train, val = build_datasets(cfg, W, language="natural")
     assert {a.episode for a in train.annotations}.isdisjoint({a.episode for a in val.annotations})
     batch = next(iter(DataLoader(train, batch_size=4, shuffle=True, num_workers=2)))
     assert batch["images"]["rgb_static"].shape == (4, 2, 20, 20, 3)
@@ -115,12 +118,12 @@ def test_language_pools():
 
 def test_natural_pool_comes_from_training_annotations_and_respects_exclusion(store):
     cfg = DataConfig(path=str(store.path), val_fraction=0.34, seed=1)
-    train, val = build_datasets(cfg, language="natural")
+    train, val = build_datasets(cfg, W, language="natural")
     train_sentences = {(a.task, a.sentence) for a in train.annotations}
     for task in train.pool.tasks:
         assert set(train.pool[task]) == {s for t, s in train_sentences if t == task}
     banned = sorted(train.pool.sentences())[0]
-    train2, val2 = build_datasets(cfg, language="natural+standard", exclude=[banned])
+    train2, val2 = build_datasets(cfg, W, language="natural+standard", exclude=[banned])
     assert banned not in train2.pool.sentences() and (val2 is None or banned not in val2.pool.sentences())
     seen = {train2[i]["instruction"] for i in range(len(train2))}
     assert banned not in seen and seen <= train2.pool.sentences()
@@ -128,29 +131,43 @@ def test_natural_pool_comes_from_training_annotations_and_respects_exclusion(sto
 
 
 def test_scene_filter_at_load_time(store):
-    train, _ = build_datasets(DataConfig(path=str(store.path), scenes=("A", "C"), val_fraction=0.0))
+    train, _ = build_datasets(DataConfig(path=str(store.path), scenes=("A", "C"), val_fraction=0.0), W)
     assert {a.scene for a in train.annotations} == {"calvin_scene_A", "calvin_scene_C"}
 
 
 def test_clear_errors(store, tmp_path):
     with pytest.raises(DataError, match="not a converted store"):
-        build_datasets(DataConfig(path=str(tmp_path)))
+        build_datasets(DataConfig(path=str(tmp_path)), W)
     with pytest.raises(DataError, match="store not found"):
-        build_datasets(DataConfig(path=str(tmp_path / "missing")))
+        build_datasets(DataConfig(path=str(tmp_path / "missing")), W)
     with pytest.raises(ValueError, match="cameras"):
-        build_datasets(DataConfig(path=str(store.path), cameras=("rgb_static", "depth")))
+        build_datasets(DataConfig(path=str(store.path)), W.replace(cameras=("rgb_static", "depth")))
     with pytest.raises(DataError, match="no training window fits"):
-        build_datasets(DataConfig(path=str(store.path), horizon=20, window_end="drop", val_fraction=0.0))
+        build_datasets(DataConfig(path=str(store.path), window_end="drop", val_fraction=0.0),
+                       W.replace(horizon=20))
     from robobert.config import ConfigError
 
     with pytest.raises(ConfigError, match="horizon"):
-        DataConfig(n_obs_steps=4, horizon=2)
+        WindowShape(cameras=CAMS, n_obs_steps=4, horizon=2)
 
 
 def test_data_config_round_trips_json(tmp_path):
     cfg = DataConfig(path="x", scenes=("A", "B"), exclude_sentences=("a b",))
     cfg.save(tmp_path / "d.json")
     assert DataConfig.load(tmp_path / "d.json") == cfg
+    old = {**cfg.to_dict(), "cameras": ["rgb_static"], "n_obs_steps": 3, "horizon": 8}  # saved by older versions
+    assert DataConfig.from_dict(old) == cfg
+
+
+def test_windows_are_read_from_the_policy_config(store):
+    from robobert.policy import make_preset
+
+    policy = make_preset("tiny", cameras=("rgb_static",), n_obs_steps=3, horizon=12, n_action_steps=4)
+    assert WindowShape.of(policy) == WindowShape(cameras=("rgb_static",), n_obs_steps=3, horizon=12)
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), policy)
+    item = train[0]
+    assert set(item["images"]) == {"rgb_static"} and item["images"]["rgb_static"].shape[0] == 3
+    assert item["actions"].shape[0] == 12 and (train.n_obs_steps, train.horizon) == (3, 12)
 
 
 def test_store_pickles_without_its_arrays(store):
@@ -164,7 +181,7 @@ def test_store_pickles_without_its_arrays(store):
 
 
 def test_dataloader_with_spawned_workers(store):
-    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0))
+    train, _ = build_datasets(DataConfig(path=str(store.path), val_fraction=0.0), W)
     loader = DataLoader(train, batch_size=3, num_workers=1, multiprocessing_context="spawn")
     batch = next(iter(loader))
     np.testing.assert_array_equal(batch["actions"][0].numpy(), train[0]["actions"].numpy())
@@ -176,7 +193,7 @@ def test_separate_validation_store(store, tmp_path):
                                                                          gripper_size=10, seed=5))
     val_store = convert(val_src, tmp_path / "val_store", progress=False)  # one scene, no scene_info
     cfg = DataConfig(path=str(store.path), val_path=str(val_store.path), scenes=("A", "B"), val_fraction=0.5)
-    train, val = build_datasets(cfg)
+    train, val = build_datasets(cfg, W)
     assert len(train.annotations) == sum(a.scene in ("calvin_scene_A", "calvin_scene_B") for a in store.annotations)
     assert val.frames is not train.frames and len(val.annotations) == len(val_store.annotations)
     np.testing.assert_array_equal(val[0]["actions"][0].numpy(), val_store.array("actions")[0])

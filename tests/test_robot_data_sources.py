@@ -14,7 +14,7 @@ import pytest
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-from robobert.data import DataConfig, build_datasets, convert, detect_source, open_source  # noqa: E402
+from robobert.data import DataConfig, WindowShape, build_datasets, convert, detect_source, open_source  # noqa: E402
 from robobert.data.robot_sources import (LeRobotSource, PlainEpisodesSource, RobotDataError,  # noqa: E402
                                          RobotSourceOptions, read_video_frames, task_name)
 from robobert.data.store import Store  # noqa: E402
@@ -209,7 +209,8 @@ def test_lerobot_v3_converts_and_reads_back(tmp_path):
     np.testing.assert_allclose(actions[6 + 3], 1 + 0.03, atol=1e-6)
     robot_obs = np.load(tmp_path / "store" / "robot_obs.npy")
     np.testing.assert_allclose(robot_obs[14], np.arange(4) + 20)
-    train, _ = build_datasets(DataConfig(path=str(tmp_path / "store"), n_obs_steps=2, horizon=4, val_fraction=0.0),
+    train, _ = build_datasets(DataConfig(path=str(tmp_path / "store"), val_fraction=0.0),
+                              WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=4),
                               language="natural")
     item = train[0]
     assert item["images"]["rgb_static"].shape == (2, 32, 48, 3)
@@ -260,7 +261,8 @@ def test_plain_npz_and_hdf5_convert(tmp_path):
     assert [a.sentence for a in src.annotations()] == TASKS
     store = convert(h5, tmp_path / "store_h5", source=src, progress=False)
     assert store.n_frames == 12
-    train, _ = build_datasets(DataConfig(path=str(tmp_path / "store_h5"), n_obs_steps=2, horizon=4, val_fraction=0.0),
+    train, _ = build_datasets(DataConfig(path=str(tmp_path / "store_h5"), val_fraction=0.0),
+                              WindowShape(cameras=("rgb_static", "rgb_gripper"), n_obs_steps=2, horizon=4),
                               language="standard")
     assert {train[i]["instruction"] for i in range(len(train))} == set(TASKS)
 

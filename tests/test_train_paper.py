@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from robobert.cli import main
-from robobert.data import DataConfig, SyntheticSpec, build_datasets, convert, make_calvin_dataset
+from robobert.data import DataConfig, SyntheticSpec, WindowShape, build_datasets, convert, make_calvin_dataset
 from robobert.data.datasets import describe_data
 from robobert.data.language import standard_sentence
 from robobert.train import load_run_config
@@ -46,8 +46,9 @@ def _kinds(dataset, n=400, seed=0):
 def test_stage2_samples_both_the_standard_and_the_natural_sentences(calvin):
     for cfg in (RunConfig(), paper_recipe("ABCD"), paper_recipe("ABC")):
         assert cfg.stage1.language == "standard" and cfg.stage2.language == "natural+standard"
-        data = cfg.data.replace(path=str(calvin / "train_store"), cameras=("rgb_static",), use_proprio=False)
-        stage2, _ = build_datasets(data, language=cfg.stage2.language)
+        data = cfg.data.replace(path=str(calvin / "train_store"), use_proprio=False)
+        windows = WindowShape.of(cfg.policy).replace(cameras=("rgb_static",))
+        stage2, _ = build_datasets(data, windows, language=cfg.stage2.language)
         kinds = _kinds(stage2)
         # the sentence is drawn uniformly from the task's pool: its standard sentence and its natural ones
         pools = [stage2.pool[stage2.annotations[int(pos)].task] for pos, _ in stage2.index]
@@ -55,7 +56,7 @@ def test_stage2_samples_both_the_standard_and_the_natural_sentences(calvin):
                    for a in stage2.annotations)
         expected = sum(1 / len(p) for p in pools) / len(pools)
         assert abs(kinds["standard"] / 400 - expected) < 0.08 and kinds["natural"] > 100, (kinds, expected)
-        stage1, _ = build_datasets(data, language=cfg.stage1.language)
+        stage1, _ = build_datasets(data, windows, language=cfg.stage1.language)
         assert _kinds(stage1) == Counter(standard=400)
 
 
@@ -72,13 +73,15 @@ def test_paper_recipe_is_the_authors_loop_on_the_whole_training_split():
 
 
 def test_paper_recipe_trains_on_every_calvin_training_episode(calvin):
-    data = paper_recipe().data.replace(path=str(calvin / "train_store"), cameras=("rgb_static",), use_proprio=False)
-    train, val = build_datasets(data, language="standard")
+    cfg = paper_recipe()
+    data = cfg.data.replace(path=str(calvin / "train_store"), use_proprio=False)
+    windows = WindowShape.of(cfg.policy).replace(cameras=("rgb_static",))
+    train, val = build_datasets(data, windows, language="standard")
     assert val is None and len({a.episode for a in train.annotations}) == 5
-    text = describe_data(data)
+    text = describe_data(data, windows)
     assert "training data: 160 frames (10 annotations" in text  # 5 episodes x 2 windows x 16 frames
     assert "validation data: none" in text and "validation/" in text
-    train, val = build_datasets(data.replace(val_path=str(calvin / "val_store")), language="standard")
+    train, val = build_datasets(data.replace(val_path=str(calvin / "val_store")), windows, language="standard")
     assert len({a.episode for a in train.annotations}) == 5 and len(val.annotations) == 4
 
 

@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 
 from robobert.data import build_datasets, standard_sentence
 from robobert.policy import RoboBERTPolicy
-from robobert.train import NonFiniteLossError, latest_checkpoint, train
+from robobert.train import NonFiniteLossError, latest_checkpoint, load_run_config, train
 from robobert.train.testing import micro_run_config, micro_setup
 
 torch.set_num_threads(1)
@@ -93,7 +93,7 @@ def test_stages_read_their_language_pool(setup, tmp_path, monkeypatch):
     per_stage = len(seen) // 2
     stage1 = {s for batch in seen[:per_stage] for s in batch}
     stage2 = {s for batch in seen[per_stage:] for s in batch}
-    train_ds, _ = build_datasets(cfg.data, language="natural")
+    train_ds, _ = build_datasets(cfg.data, cfg.policy, language="natural")
     standard = {standard_sentence(t) for t in train_ds.tasks}
     assert stage1 <= standard
     assert stage2 and not stage2 & standard and stage2 <= train_ds.pool.sentences()
@@ -119,7 +119,7 @@ def test_ema_differs_from_raw_and_is_what_is_exported(setup, tmp_path):
     import json
     assert json.loads((ckpt / "state" / "trainer.json").read_text())["ema_updates"] == 8   # one per step
     # action statistics of the training set went into the policy before training
-    train_ds, _ = build_datasets(cfg.data)
+    train_ds, _ = build_datasets(cfg.data, cfg.policy)
     stats = RoboBERTPolicy.from_pretrained(result.policy_dir).action_stats()
     assert torch.allclose(torch.as_tensor(stats["min"]), torch.as_tensor(train_ds.action_stats["min"]))
     assert "val/action_mse" in result.stages[0].metrics
@@ -181,8 +181,28 @@ def test_stopped_run_resumes_to_exactly_the_uninterrupted_parameters(setup, tmp_
         assert ta.keys() == tb.keys()
         for k in ta:
             assert torch.equal(ta[k], tb[k]), (name, k)
-    ds, _ = build_datasets(full.data)
+    ds, _ = build_datasets(full.data, full.policy)
     assert len(ds) // 8 < 9 * 2, "the test should cross an epoch boundary"
+
+
+def test_a_run_saved_with_windows_in_its_data_config_still_resumes(setup, tmp_path):
+    import json
+
+    cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", steps=4, checkpoint_every=2)
+    first = train(cfg, stop_after=2, progress=False)
+    assert not first.completed
+    p = cfg.policy  # the older versions saved the policy's windows in the data config too
+    old = {"cameras": list(p.cameras), "n_obs_steps": p.n_obs_steps, "horizon": p.horizon}
+    saved = tmp_path / "run" / "run_config.json"
+    data = json.loads(saved.read_text())
+    data["data"].update(old)
+    saved.write_text(json.dumps(data))
+    state = latest_checkpoint(tmp_path / "run" / "stage1" / "checkpoints") / "state" / "trainer.json"
+    trainer = json.loads(state.read_text())
+    trainer["extra"]["run_config"]["data"].update(old)
+    state.write_text(json.dumps(trainer))
+    second = train(load_run_config(tmp_path / "run"), resume=True, progress=False)
+    assert second.completed and second.stages[0].resumed_from == 2
 
 
 def test_bf16_autocast_run_trains_with_finite_loss(setup, tmp_path):
@@ -209,7 +229,7 @@ def test_stage_length_in_epochs(setup, tmp_path):
 
     cfg = micro_run_config(setup, tmp_path / "run", recipe="stage1", epochs=0.2, batch_size=4)
     train(cfg, progress=False)
-    n = len(build_datasets(cfg.data)[0])
+    n = len(build_datasets(cfg.data, cfg.policy)[0])
     done = json.loads((tmp_path / "run" / "stage1" / "DONE.json").read_text())
     assert done["steps"] == math.ceil(0.2 * (n // 4)) > 1
 

@@ -13,7 +13,7 @@ import json
 import types
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 T = TypeVar("T", bound="Config")
 
@@ -99,9 +99,26 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _upgrade(data: dict[str, Any], legacy: dict[str, str | None]) -> dict[str, Any]:
+    """``data`` with the keys of ``legacy`` (old name -> new name or None) renamed or dropped; a value saved
+    under the new name wins over one under the old."""
+    if not legacy or not legacy.keys() & data.keys():
+        return data
+    out = {k: v for k, v in data.items() if k not in legacy}
+    for old, new in legacy.items():
+        if old in data and new is not None:
+            out.setdefault(new, data[old])
+    return out
+
+
 @dataclasses.dataclass
 class Config:
     """Base of every config: JSON round trip, type checks and a ``validate()`` hook."""
+
+    #: Keys that files saved by older versions hold and this class no longer has: ``{old: new}``, ``new``
+    #: the field's name now, or None where the value now comes from elsewhere (dropped on reading).
+    #: :meth:`from_dict` maps them, so an old saved config still loads (and its run still resumes).
+    LEGACY_FIELDS: ClassVar[dict[str, str | None]] = {}
 
     def __post_init__(self) -> None:
         self.validate()
@@ -117,6 +134,7 @@ class Config:
         where = _where or cls.__name__
         if not isinstance(data, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+        data = _upgrade(data, cls.LEGACY_FIELDS)
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = set(data) - names

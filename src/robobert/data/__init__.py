@@ -1,8 +1,9 @@
 """Datasets: CALVIN's on-disk format, the fast store, training windows, language pools, augmentations.
 
     from robobert.data import DataConfig, build_datasets, Augmenter, convert
+    from robobert.policy import make_preset
     convert("task_ABC_D/training", "store_abc", scenes=("A", "B", "C"))
-    train_ds, val_ds = build_datasets(DataConfig(path="store_abc"), language="standard")
+    train_ds, val_ds = build_datasets(DataConfig(path="store_abc"), make_preset("tiny"), language="standard")
     stats = train_ds.action_stats
 """
 
@@ -11,7 +12,7 @@ from robobert._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     ".augment": ["Augmenter"],
     ".calvin": ["CalvinSource", "read_annotations"],
-    ".config": ["AugmentConfig", "DataConfig"],
+    ".config": ["AugmentConfig", "DataConfig", "WindowShape"],
     ".convert": ["convert", "plan_conversion"],
     ".datasets": ["SourceFrames", "build_datasets"],
     ".language": ["LanguagePool", "standard_sentence"],

@@ -1,6 +1,7 @@
 """Configs of the data area: where the store is, how windows are cut, which augmentations run.
 
-``DataConfig`` describes the training/validation datasets (``build_datasets``), ``AugmentConfig``
+``DataConfig`` describes the training/validation datasets (``build_datasets``), :class:`WindowShape`
+what one sample holds (cameras, To, T: read from the policy it trains, never stored twice), ``AugmentConfig``
 the augmentations (``Augmenter``): the paper's four, the authors' random resized crop and rotation,
 and in which training stages each one runs. Its defaults are this project's general-purpose
 choices, not a copy of the paper: where they differ from the paper or the authors' code is listed in
@@ -11,7 +12,7 @@ the authors' scope (``robobert.train.config.paper_augment``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 from robobert.config import STAGES, Config, require
 from robobert.data.mirror import MIRROR_ACTION_SIGNS
@@ -129,24 +130,51 @@ class AugmentConfig(Config):
 
 
 @dataclasses.dataclass
+class WindowShape(Config):
+    """What one training sample holds: frames of ``cameras``, ``n_obs_steps`` (To) observations and ``horizon``
+    (T) actions. Training reads it from the policy config it trains (:meth:`of`): the policy's timing is the
+    one source, the data config does not repeat it."""
+
+    cameras: tuple[str, ...]
+    n_obs_steps: int
+    horizon: int
+
+    def validate(self) -> None:
+        require(self.n_obs_steps >= 1, f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        require(self.horizon >= self.n_obs_steps,
+                f"horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
+        require(len(self.cameras) >= 1, "cameras must name at least one camera")
+        require(len(set(self.cameras)) == len(self.cameras), f"cameras has duplicates: {self.cameras}")
+
+    @classmethod
+    def of(cls, policy: Any) -> "WindowShape":
+        """The windows ``policy`` (a :class:`robobert.policy.PolicyConfig`, or a WindowShape) consumes: its
+        ``cameras``, ``n_obs_steps`` and ``horizon``."""
+        if isinstance(policy, cls):
+            return policy
+        return cls(cameras=tuple(policy.cameras), n_obs_steps=int(policy.n_obs_steps), horizon=int(policy.horizon))
+
+
+@dataclasses.dataclass
 class DataConfig(Config):
     """Where the converted store lives and how training samples are cut from it.
 
-    A sample is a window ending at observation frame ``t`` of an annotated window ``[s, e]``:
-    observations ``t-To+1 .. t`` and actions ``t-To+1 .. t-To+T`` (docs/contracts.md), with
+    The window's size (cameras, To, T) is the policy's (:class:`WindowShape`, given to ``build_datasets``
+    beside this config). A sample is a window ending at observation frame ``t`` of an annotated window
+    ``[s, e]``: observations ``t-To+1 .. t`` and actions ``t-To+1 .. t-To+T`` (docs/contracts.md), with
     ``t-To+1 >= s`` and ``t <= e``. Actions past ``e`` are handled by ``window_end``: ``"pad"``
     repeats the action of frame ``e`` and marks it in ``action_is_pad``; ``"drop"`` keeps only
     windows whose actions all lie inside ``[s, e]``.
     """
+
+    #: saved run configs of older versions held the windows here too; the policy's are used now
+    LEGACY_FIELDS = {"cameras": None, "n_obs_steps": None, "horizon": None}
 
     path: str = ""
     """Folder of a store written by ``robobert convert``."""
     val_path: str | None = None
     """Optional separate store for validation (e.g. CALVIN's ``validation/`` split); when set,
     ``val_fraction`` is ignored and every episode of ``path`` is used for training."""
-    cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
-    n_obs_steps: int = 2
-    horizon: int = 16
     window_end: WindowEnd = "pad"
     use_proprio: bool = True
     """Include ``proprio`` (the store's ``robot_obs``) in each sample."""
@@ -170,9 +198,4 @@ class DataConfig(Config):
     def validate(self) -> None:
         for cam, size in self.image_sizes.items():
             require(size >= 8, f"image_sizes[{cam!r}] too small: {size}")
-        require(self.n_obs_steps >= 1, f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
-        require(self.horizon >= self.n_obs_steps,
-                f"horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
-        require(len(self.cameras) >= 1, "cameras must name at least one camera")
-        require(len(set(self.cameras)) == len(self.cameras), f"cameras has duplicates: {self.cameras}")
         require(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")

@@ -1,8 +1,9 @@
 """``build_datasets``: the training and validation datasets of a store, and a raw-source backend.
 
-``build_datasets(cfg, language=...)`` opens the store at ``cfg.path``, keeps the annotations of
+``build_datasets(cfg, policy, language=...)`` opens the store at ``cfg.path``, keeps the annotations of
 ``cfg.scenes``, holds out episodes for validation, builds the language pool from the *training*
-annotations (minus the exclusion list) and returns two :class:`WindowDataset`.
+annotations (minus the exclusion list) and returns two :class:`WindowDataset` whose windows are the
+policy's (its cameras, To and T: :meth:`WindowShape.of`).
 :class:`SourceFrames` serves the same samples straight from a source's per-frame files (as the
 official code reads CALVIN), which is slow and exists for comparison and small datasets.
 """
@@ -13,10 +14,11 @@ import functools
 from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from robobert.data.config import DataConfig, LanguageMode
+from robobert.data.config import DataConfig, LanguageMode, WindowShape
 from robobert.data.convert import plan_conversion
 from robobert.data.language import LanguagePool
 from robobert.data.sources import DataError, Source, match_scenes
@@ -112,13 +114,15 @@ def _frames(annotations: Iterable[StoredAnnotation]) -> int:
     return covered
 
 
-def describe_data(cfg: DataConfig) -> str:
+def describe_data(cfg: DataConfig, policy: WindowShape | Any) -> str:
     """Two lines naming where training and validation samples come from: annotated frames,
-    annotations and windows of each (what ``robobert train`` prints before it starts)."""
+    annotations and windows of each (what ``robobert train`` prints before it starts); ``policy``: the
+    PolicyConfig (or :class:`WindowShape`) whose windows are counted."""
+    shape = WindowShape.of(policy)
     store, train_anns, val_store, val_anns = _split(cfg)
 
     def part(anns: list[StoredAnnotation]) -> str:
-        windows = len(window_index(anns, cfg.n_obs_steps, cfg.horizon, cfg.window_end))
+        windows = len(window_index(anns, shape.n_obs_steps, shape.horizon, cfg.window_end))
         return f"{_frames(anns):,} frames ({len(anns):,} annotations, {windows:,} windows)"
 
     lines = [f"training data: {part(train_anns)} of {store.path}"
@@ -137,16 +141,18 @@ def describe_data(cfg: DataConfig) -> str:
     return "\n".join(lines)
 
 
-def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude: Iterable[str] = ()
-                   ) -> tuple[WindowDataset, WindowDataset | None]:
-    """``(train, val)`` datasets of the store at ``cfg.path`` (``val`` is None when nothing is held out).
+def build_datasets(cfg: DataConfig, policy: WindowShape | Any, language: LanguageMode = "standard",
+                   exclude: Iterable[str] = ()) -> tuple[WindowDataset, WindowDataset | None]:
+    """``(train, val)`` datasets of the store at ``cfg.path`` (``val`` is None when nothing is held out),
+    cut for ``policy``: a :class:`robobert.policy.PolicyConfig` (its cameras, To and T) or a :class:`WindowShape`.
 
     ``exclude`` adds sentences (e.g. evaluation sentences) to ``cfg.exclude_sentences``; excluded
     sentences never appear as instructions, in training or validation.
     """
+    shape = WindowShape.of(policy)
     store, train_anns, val_store, val_anns = _split(cfg)
     excluded = tuple(cfg.exclude_sentences) + tuple(exclude)
-    common = dict(cameras=cfg.cameras, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
+    common = dict(cameras=shape.cameras, n_obs_steps=shape.n_obs_steps, horizon=shape.horizon,
                   window_end=cfg.window_end, use_proprio=cfg.use_proprio, image_sizes=cfg.image_sizes)
     if cfg.use_proprio and "robot_obs" not in store.keys:
         raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")
@@ -154,8 +160,8 @@ def build_datasets(cfg: DataConfig, language: LanguageMode = "standard", exclude
                   mirror_signs=cfg.augment.mirror_action_signs)
     train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common, **mirror)
     if len(train) == 0:
-        raise DataError(f"{store.path}: no training window fits n_obs_steps={cfg.n_obs_steps}, "
-                        f"horizon={cfg.horizon}, window_end='{cfg.window_end}'")
+        raise DataError(f"{store.path}: no training window fits n_obs_steps={shape.n_obs_steps}, "
+                        f"horizon={shape.horizon}, window_end='{cfg.window_end}'")
     val = None
     if val_anns:
         val = WindowDataset(val_store, val_anns, make_pool(val_anns, language, excluded), **common)

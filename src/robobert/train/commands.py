@@ -195,7 +195,7 @@ def _train(args: argparse.Namespace) -> int:
             raise ConfigError("--resume continues RUN/run_config.json; --config starts a new run (drop one)")
         cfg = build_run_config(args)
         if os.environ.get("RANK", "0") == "0":  # one summary per run, not per DDP process
-            print(describe_data(cfg.data), flush=True)
+            print(describe_data(cfg.data, cfg.policy), flush=True)
         result = train(cfg, resume=args.resume, progress=not args.quiet, cpu=args.cpu, overwrite=args.overwrite,
                        threads=args.threads)
     except (ConfigError, DataError, CheckpointError, NonFiniteLossError, EncoderUnavailable, FileNotFoundError,

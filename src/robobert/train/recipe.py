@@ -44,24 +44,17 @@ class TrainResult:
 
 
 def align_data_with_policy(run_cfg: RunConfig) -> RunConfig:
-    """A copy whose data config cuts windows for this policy: its cameras, To, T and proprioception,
-    with images shrunk to the policy's input sizes as samples are made (``DataConfig.image_sizes``)."""
+    """A copy whose data config loads what this policy consumes: proprioception when it takes some, images
+    shrunk to its input sizes as samples are made (``DataConfig.image_sizes``). The windows themselves
+    (cameras, To, T) are not copied: ``build_datasets`` reads them from the policy config."""
     p = run_cfg.policy
     sizes = {c: p.vision.size_for(c) for c in p.cameras if p.vision.size_for(c) is not None}
-    data = run_cfg.data.replace(cameras=tuple(p.cameras), n_obs_steps=p.n_obs_steps, horizon=p.horizon,
-                                use_proprio=p.proprio_dim > 0, image_sizes=sizes)
-    return run_cfg.replace(data=data)
+    return run_cfg.replace(data=run_cfg.data.replace(use_proprio=p.proprio_dim > 0, image_sizes=sizes))
 
 
 def check_run_config(run_cfg: RunConfig) -> None:
     """Raise ConfigError when the data config cannot feed the policy config."""
     p, d = run_cfg.policy, run_cfg.data
-    missing = [c for c in p.cameras if c not in d.cameras]
-    if missing:
-        raise ConfigError(f"the policy needs camera(s) {missing} that data.cameras {list(d.cameras)} lacks")
-    if d.n_obs_steps != p.n_obs_steps or d.horizon != p.horizon:
-        raise ConfigError(f"data windows (n_obs_steps={d.n_obs_steps}, horizon={d.horizon}) differ from the "
-                          f"policy's (n_obs_steps={p.n_obs_steps}, horizon={p.horizon})")
     if p.proprio_dim > 0 and not d.use_proprio:
         raise ConfigError(f"the policy expects proprioception (proprio_dim={p.proprio_dim}); set data.use_proprio")
 

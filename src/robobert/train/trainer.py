@@ -152,7 +152,7 @@ def run_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerator:
     data_cfg = run_cfg.data
     if device.type == "cuda":  # the GPU resizes whole batches faster than the workers resize samples
         data_cfg = data_cfg.replace(image_sizes={})
-    train_ds, val_ds = build_datasets(data_cfg, language=stage.language)
+    train_ds, val_ds = build_datasets(data_cfg, run_cfg.policy, language=stage.language)
     tc = tc.resolve_steps(len(train_ds), world)
     if init_from is not None:
         policy = RoboBERTPolicy.from_pretrained(init_from)
