@@ -221,7 +221,7 @@ def test_policy_cameras_come_from_the_checkpoint(tmp_path, split):
     micro_config(cameras=("rgb_gripper",)).save(ckpt / "config.json")
     cfg = EvalConfig(env="calvin", policy="checkpoint", checkpoint=str(ckpt), calvin_dataset=str(split))
     assert calvin.policy_cameras(cfg) == ("rgb_gripper",)
-    assert calvin.policy_cameras(cfg.replace(video=1)) == ("rgb_gripper", "rgb_static")  # videos show the static one
+    assert calvin.policy_cameras(cfg.replace(video_chains=1)) == ("rgb_gripper", "rgb_static")  # videos show the static one
     assert calvin.policy_cameras(cfg.replace(policy="noop", checkpoint=None)) == calvin.DEFAULT_CAMERAS
 
 

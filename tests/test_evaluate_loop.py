@@ -255,14 +255,14 @@ def test_two_worker_processes_match_one(tmp_path):
 def test_video_of_first_chains(tmp_path):
     import imageio.v3 as iio
 
-    evaluate(_cfg(video=1), tmp_path, counting_env, solver_policy, chains=CHAINS[:2], progress=False)
+    evaluate(_cfg(video_chains=1), tmp_path, counting_env, solver_policy, chains=CHAINS[:2], progress=False)
     videos = sorted((tmp_path / "videos").iterdir())
     assert [v.name for v in videos] == ["chain_0000.gif"]
     frames = iio.imread(videos[0], index=None)
     # per subtask: steps 0 and 3 of 0..3 (one step in 3), then its outcome held for 8 frames (0.8 s at 10 fps),
     # which the GIF stores as one longer frame
     assert frames.shape[0] == 5 * (2 + 1)
-    cfg = _cfg(video=1, video_format="mp4")
+    cfg = _cfg(video_chains=1, video_format="mp4")
     evaluate(cfg, tmp_path / "mp4", counting_env, solver_policy, chains=CHAINS[:1], progress=False)
     mp4 = iio.imread(tmp_path / "mp4" / "videos" / "chain_0000.mp4", index=None, plugin="pyav")
     assert mp4.shape[0] == 5 * (2 + 8) and mp4.shape[1] % 2 == 0 and mp4.shape[2] % 2 == 0

@@ -18,7 +18,7 @@ EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 
 def _tiny(out) -> QuickstartConfig:
-    return plan(2.0, workers=1, out=str(out), tasks="open_drawer,turn_on_led", episodes_per_task=1, chain=0,
+    return plan(2.0, workers=1, out=str(out), tasks="open_drawer,turn_on_led", episodes_per_task=1, follow_up_tasks=0,
                 steps_stage1=6, steps_stage2=4, batch_size=4, chains=2, max_steps=12, video_chains=1)
 
 

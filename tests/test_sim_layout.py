@@ -121,7 +121,7 @@ def test_quickstart_and_collect_options_reach_the_recording(tmp_path):
     register(parser.add_subparsers())
     args = parser.parse_args(["quickstart", "--out", str(tmp_path / "qs"), "--fixture-jitter", "0.05",
                               "--fixture-swap", "0.5", "--tasks",
-                              "turn_on_led", "--episodes-per-task", "1", "--chain", "0", "--static-size", "32",
+                              "turn_on_led", "--episodes-per-task", "1", "--follow-up-tasks", "0", "--static-size", "32",
                               "--gripper-size", "16", "--workers", "1"])
     cfg = config_from_args(args)
     assert (cfg.fixture_jitter, cfg.fixture_swap) == (0.05, 0.5)

@@ -24,7 +24,7 @@ def _run_collect(out, *extra):
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("playtable")
-    proc = _run_collect(out, "--chain", "1")
+    proc = _run_collect(out, "--follow-up-tasks", "1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc
 
@@ -82,11 +82,11 @@ def test_resume_skips_finished_units(recording):
     units = sorted((out / ".units" / "training").glob("*.npz"))
     frames = sorted((out / "training").glob("episode_*.npz"))
     stamps = {u: u.stat().st_mtime_ns for u in units + frames}
-    proc = _run_collect(out, "--chain", "1")
+    proc = _run_collect(out, "--follow-up-tasks", "1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert {u: u.stat().st_mtime_ns for u in units + frames} == stamps  # nothing re-recorded or rewritten
     # resuming with settings that change what a unit records is refused
-    proc = _run_collect(out, "--chain", "1", "--noise", "0.2")
+    proc = _run_collect(out, "--follow-up-tasks", "1", "--noise", "0.2")
     assert proc.returncode != 0 and "noise=0.05" in proc.stderr
 
 

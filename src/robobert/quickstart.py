@@ -69,13 +69,16 @@ class QuickstartConfig(Config):
     Derived from a time budget by :func:`plan`; every field can be overridden from the command line.
     """
 
+    LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
+
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
     train_scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
     eval_scene: str = "D"
     tasks: str = "all"
     episodes_per_task: int = 3
-    chain: int = 1
+    follow_up_tasks: int = 1
+    """Extra recorded tasks chained after each demonstration's task (``CollectConfig.follow_up_tasks``)."""
     steps_stage1: int = 2000
     steps_stage2: int = 1000
     batch_size: int = 32
@@ -106,7 +109,7 @@ class QuickstartConfig(Config):
         require(self.eval_scene not in self.train_scenes or len(self.train_scenes) == 4,
                 "the evaluation scene should be unseen in training (ABC -> D); pass all four scenes for ABCD -> D")
         require(self.episodes_per_task >= 1, "episodes_per_task must be >= 1")
-        require(self.chain >= 0, "chain must be >= 0")
+        require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
@@ -141,8 +144,8 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
 
         n_tasks = len(parse_tasks(overrides.get("tasks") or "all"))
     n_scenes = len(overrides.get("train_scenes", ["A", "B", "C"]))
-    chain = overrides.get("chain", 1)
-    demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + chain))
+    follow_ups = overrides.get("follow_up_tasks", 1)
+    demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + follow_ups))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
     step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if overrides.get("grounding_weight", 0) > 0 else 1.0)
     steps = max(20, int(seconds * SHARE_TRAIN / step_s))
@@ -161,8 +164,8 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     n_tasks = len(TASKS) if cfg.tasks == "all" else len(parse_tasks(cfg.tasks))
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
     return {
-        "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.chain) / cfg.workers,
-        "convert": max(5.0, demos * (1 + cfg.chain) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
+        "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks) / cfg.workers,
+        "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
         "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32
                  * (GROUNDING_STEP_FACTOR if cfg.grounding_weight > 0 else 1.0),
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
@@ -237,7 +240,8 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
     from robobert.sim.tasks import parse_tasks
 
     ccfg = CollectConfig(out=str(data), split="training", scenes=list(cfg.train_scenes),
-                         tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task, chain=cfg.chain,
+                         tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task,
+                         follow_up_tasks=cfg.follow_up_tasks,
                          workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
                          fixture_swap=cfg.fixture_swap, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
@@ -363,9 +367,12 @@ def register(subparsers) -> None:
                    help="time budget in minutes on 2 CPU cores; scales demos, steps and chains (default 40)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     for name, typ in (("episodes-per-task", int), ("steps-stage1", int), ("steps-stage2", int), ("chains", int),
-                      ("max-steps", int), ("batch-size", int), ("chain", int), ("video-chains", int),
+                      ("max-steps", int), ("batch-size", int), ("video-chains", int),
                       ("seed", int), ("static-size", int), ("gripper-size", int)):
         p.add_argument(f"--{name}", type=typ, default=None, help="override the budget's plan")
+    p.add_argument("--follow-up-tasks", "--chain", dest="follow_up_tasks", type=int, default=None, metavar="K",
+                   help="extra recorded tasks chained after each demonstration's task (--chain: the same; "
+                        "override the budget's plan)")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
     p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",

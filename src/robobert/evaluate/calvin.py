@@ -185,7 +185,7 @@ def policy_cameras(cfg: Any) -> tuple[str, ...]:
         from robobert.policy.configuration import PolicyConfig
 
         cams = tuple(PolicyConfig.load(Path(cfg.checkpoint or "") / "config.json").cameras)
-    if cfg.video and "rgb_static" not in cams:
+    if cfg.video_chains and "rgb_static" not in cams:
         cams += ("rgb_static",)
     return cams
 

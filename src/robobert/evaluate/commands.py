@@ -27,7 +27,8 @@ def register(subparsers) -> None:
     p.add_argument("--scene", default="D", help="play-table scene A..D (default: the unseen D)")
     p.add_argument("--chains", type=int, default=NUM_CHAINS, help="evaluate the first N fixed chains (default 1000)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    p.add_argument("--video", type=int, default=0, metavar="N", help="record videos of the first N chains")
+    p.add_argument("--video-chains", "--video", dest="video_chains", type=int, default=0, metavar="N",
+                   help="record videos of the first N chains (--video: the same)")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
     p.add_argument("--max-steps", type=int, default=EP_LEN, help="step limit per subtask (default 360)")
     p.add_argument(
@@ -118,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
             chains=args.chains,
             workers=args.workers,
             max_steps=args.max_steps,
-            video=args.video,
+            video_chains=args.video_chains,
             video_format=args.video_format,
             policy=args.policy,
             checkpoint=str(Path(args.checkpoint).resolve()) if args.checkpoint and args.policy == "checkpoint" else None,

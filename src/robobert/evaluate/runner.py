@@ -8,7 +8,7 @@ policy, seeds, camera sizes, device type, and a SHA-256 of the checkpoint's weig
 ``OUT/eval_key.json``; finished chains are reused only under the same key. Each chain seeds
 torch and NumPy with ``seed + chain index``, so its result does not depend on which worker ran it.
 At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
-selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
+selected chains (``robobert.evaluate.report``); rollout videos of the first ``video_chains`` chains go to
 ``OUT/videos/``.
 
 Over ranks (``shard``, see :mod:`robobert.ranks`) each rank evaluates every N-th chain and appends to
@@ -48,7 +48,7 @@ from robobert.ranks import Shard, folder_lock, rank_device
 
 CONFIG_FILE = "eval_config.json"
 KEY_FILE = "eval_key.json"
-# settings that change what a chain's result means; the others (chains, workers, video, threads) may change
+# settings that change what a chain's result means; the others (chains, workers, video_chains, threads) may change
 # on resume. The resume key adds the device type and a SHA-256 of the checkpoint's weights and config.
 RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset",
                "static_size", "gripper_size")
@@ -64,7 +64,7 @@ class EvalConfig(Config):
     total_chains: size of the fixed list (CALVIN: 1000, split evenly over the 192 initial states).
     workers: parallel worker processes (each builds its own environment and policy).
     max_steps: step limit per subtask (CALVIN's EP_LEN, 360).
-    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4";
+    video_chains: record rollout videos of the first ``video_chains`` chains; video_format "gif" or "mp4";
     video_size: (height, width) of the play table's render-only view in the videos (the policy's
     cameras are shown beside it at their native sizes, scaled up).
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
@@ -78,13 +78,15 @@ class EvalConfig(Config):
     (``robobert.evaluate.defaults``); :func:`evaluate` fills them in before anything runs.
     """
 
+    LEGACY_FIELDS = {"video": "video_chains"}  # saved before video_chains had its name
+
     env: Literal["playtable", "calvin"] = "playtable"
     scene: str = "D"
     chains: int = NUM_CHAINS
     total_chains: int = NUM_CHAINS
     workers: int = 1
     max_steps: int = EP_LEN
-    video: int = 0
+    video_chains: int = 0
     video_format: Literal["gif", "mp4"] = "gif"
     video_size: tuple[int, int] = (360, 480)
     policy: Literal["checkpoint", "expert", "noop"] = "checkpoint"
@@ -102,7 +104,7 @@ class EvalConfig(Config):
         require(1 <= self.chains <= self.total_chains, f"chains must be in 1..{self.total_chains}, got {self.chains}")
         require(self.workers >= 1, f"workers must be at least 1, got {self.workers}")
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
-        require(self.video >= 0, f"video must be >= 0, got {self.video}")
+        require(self.video_chains >= 0, f"video_chains must be >= 0, got {self.video_chains}")
         require_image_size("video_size", self.video_size)
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
         for name in ("static_size", "gripper_size"):
@@ -237,10 +239,10 @@ def _seed_everything(seed: int) -> None:
 
 
 def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalConfig, out: Path) -> ChainResult:
-    """One chain with the run's seeding and, for the first ``cfg.video`` chains, a rollout video."""
+    """One chain with the run's seeding and, for the first ``cfg.video_chains`` chains, a rollout video."""
     _seed_everything(cfg.seed + chain.index)
     recorder = None
-    if chain.index < cfg.video:
+    if chain.index < cfg.video_chains:
         from robobert.evaluate.video import VideoRecorder
 
         recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}",
@@ -316,7 +318,7 @@ def evaluate(
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
     cfg = with_camera_sizes(cfg, log)
-    if cfg.video and cfg.env == "calvin":
+    if cfg.video_chains and cfg.env == "calvin":
         (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     calvin_setup = None
     if cfg.env == "calvin" and env_factory is build_env:

@@ -30,7 +30,8 @@ def register(subparsers) -> None:
     p.add_argument("--scenes", default="A,B,C", help="comma-separated scene variants (default A,B,C)")
     p.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
     p.add_argument("--episodes-per-task", type=int, default=4, help="demonstrations per task and scene")
-    p.add_argument("--chain", type=int, default=0, help="extra random tasks chained after each demo's task")
+    p.add_argument("--follow-up-tasks", "--chain", dest="follow_up_tasks", type=int, default=0, metavar="K",
+                   help="extra random tasks chained after each demo's task (--chain: the same)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--split", default="training", choices=("training", "validation"))
     p.add_argument("--seed", type=int, default=0)
@@ -73,7 +74,8 @@ def _collect(args) -> int:
 
 def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int:
     cfg = CollectConfig(out=args.out, split=args.split, scenes=parse_scenes(args.scenes), tasks=parse_tasks(args.tasks),
-                        episodes_per_task=args.episodes_per_task, chain=args.chain, workers=args.workers,
+                        episodes_per_task=args.episodes_per_task, follow_up_tasks=args.follow_up_tasks,
+                        workers=args.workers,
                         seed=args.seed, noise=args.noise, static_size=args.static_size,
                         gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb,
                         fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap)

@@ -3,7 +3,7 @@
 Work is split into *units*, one per (scene, task, index). A unit draws a random symbolic state in which
 its task can be done (for ``place_*`` / ``stack_block`` the robot first lifts a table block, for
 ``unstack_block`` it also stacks it), runs the scripted expert through those tasks and the target task,
-and then ``chain`` more randomly chosen feasible tasks (play-like chaining, as in CALVIN). Attempts whose
+and then ``follow_up_tasks`` more randomly chosen feasible tasks (play-like chaining, as in CALVIN). Attempts whose
 target task fails are discarded and retried with a new state; a failing follow-up task only ends the
 recording at the last success. Each successful subtask becomes one language annotation (a random training
 sentence of the task).
@@ -49,12 +49,14 @@ STATE_TRIES = 500
 class CollectConfig(Config):
     """Settings of one collection run (saved as ``OUT/collect_config.json``)."""
 
+    LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
+
     out: str = "playtable_data"
     split: str = "training"
     scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
     tasks: list[str] = dataclasses.field(default_factory=lambda: list(TASKS))
     episodes_per_task: int = 4
-    chain: int = 0  # extra random tasks after each unit's target task
+    follow_up_tasks: int = 0  # extra random tasks chained after each unit's target task
     workers: int = 1
     seed: int = 0
     noise: float = 0.05  # std of the expert's action noise (action units)
@@ -76,7 +78,7 @@ class CollectConfig(Config):
         for t in self.tasks:
             check_task(t)
         require(self.episodes_per_task >= 1, "episodes_per_task must be >= 1")
-        require(self.chain >= 0, "chain must be >= 0")
+        require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.workers >= 1, "workers must be >= 1")
         require(self.noise >= 0, "noise must be >= 0")
         require(self.max_steps >= 10, "max_steps must be >= 10")
@@ -204,7 +206,7 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
                             on_start=lambda obs: last_obs.append(obs))
         if not ok:
             continue
-        for _ in range(cfg.chain):
+        for _ in range(cfg.follow_up_tasks):
             options = [t for t in TASKS if expert.feasible(t)]
             if not options:
                 break
@@ -248,8 +250,8 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
 
 
 # Fields that change what a unit records: a resumed collection must keep them.
-RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth", "chain",
-                    "fixture_jitter", "fixture_swap")
+RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth",
+                    "follow_up_tasks", "fixture_jitter", "fixture_swap")
 
 
 def _check_resume(cfg: CollectConfig, path: Path) -> None:
