@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from robobert.config import ConfigError
+from robobert.data import Store
+from robobert.quickstart import config_from_args, evaluate_policy, prepare_store, train_policy
 
 # name -> (recipe, enabled augmentations, paper ABC->D average length +- spread, paper table row)
 AUGMENTATIONS = ("salt_pepper", "translate", "color_jitter", "mixup")
@@ -45,7 +47,7 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...], str, str]] = {
 
 def augment_config(enabled: tuple[str, ...]):
     """An AugmentConfig (paper parameters) with exactly the ``enabled`` augmentations switched on."""
-    from robobert.data import AugmentConfig
+    from robobert.data import AugmentConfig  # light for `robobert --help`: loaded when the verb runs
 
     return AugmentConfig(**{name: name in enabled for name in AUGMENTATIONS})
 
@@ -53,8 +55,6 @@ def augment_config(enabled: tuple[str, ...]):
 def run_variant(base, name: str, seed: int, out: Path, store: Path, progress: bool = True) -> dict[str, Any]:
     """Train and evaluate one (variant, seed) under ``base``'s budget; returns its evaluation summary
     with ``val_action_mse``, the held-out sampled-action error at the end of its last stage."""
-    from robobert.quickstart import evaluate_policy, train_policy
-
     recipe, enabled, _, _ = VARIANTS[name]
     folder = out / name / f"seed{seed}"
     cfg = base.replace(out=str(folder), seed=seed)
@@ -93,8 +93,7 @@ def summarize(out: Path, rows: dict[str, list[dict[str, float]]]) -> str:
 
 def store_camera_sizes(store: Path) -> tuple[int, int]:
     """(static, gripper) image sizes of a store's cameras (square images, as the play table records)."""
-    from robobert.data import Store
-    from robobert.policy.demonstrations import record_of_store
+    from robobert.policy.demonstrations import record_of_store  # light for `robobert --help`
 
     record = record_of_store(Store(store))
     sizes = []
@@ -112,8 +111,6 @@ def run_ablation(base, variants: list[str], seeds: list[int], out: Path, progres
                  store: Path | None = None) -> str:
     """Collect and convert once (the quickstart's first phases) unless ``store`` is given, then every
     variant and seed; a finished (variant, seed) is read back, not redone."""
-    from robobert.quickstart import prepare_store
-
     out.mkdir(parents=True, exist_ok=True)
     if store is None:
         store = prepare_store(base.replace(out=str(out / "data")), progress=progress)
@@ -150,8 +147,6 @@ def register(subparsers) -> None:
 
 
 def _cli(args: argparse.Namespace) -> int:
-    from robobert.quickstart import config_from_args
-
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:

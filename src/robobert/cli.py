@@ -12,6 +12,9 @@ import argparse
 import importlib
 import sys
 
+from robobert import __version__
+from robobert.runtime.threads import prepare_environment
+
 # (module, description) of every area that contributes verbs, in the order of the data flow.
 AREAS = [
     "robobert.policy.commands",     # info
@@ -30,7 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
         prog="robobert",
         description="RoboBERT: train, evaluate and serve language-conditioned diffusion policies.",
     )
-    from robobert import __version__
 
     parser.add_argument("--version", action="version", version=f"robobert {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -46,8 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from robobert.runtime.threads import prepare_environment
-
     prepare_environment()  # before torch loads: OpenMP threads sleep instead of spinning on a busy CPU
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from robobert.data.convert import make_plan
+from robobert.data.sources import DataError
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("convert", help="convert a dataset (CALVIN split folder, play-table recording, ...) "
@@ -35,9 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from robobert.data.convert import make_plan
-    from robobert.data.convert_ranks import convert_shard, merge
-    from robobert.data.sources import DataError
+    from robobert.data.convert_ranks import convert_shard, merge  # with robobert.ranks: not needed for --help
     from robobert.ranks import Shard
 
     scenes = tuple(s.strip() for s in args.scenes.split(",") if s.strip())
@@ -67,7 +68,6 @@ def _convert(args: argparse.Namespace) -> int:
 
 def _preview(args: argparse.Namespace) -> int:
     from robobert.data.preview import write_preview
-    from robobert.data.sources import DataError
 
     try:
         path = write_preview(args.store, args.out, index=args.index, seed=args.seed)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from robobert.data.sources import DataError
+from robobert.task_model import BLOCKS, OBJECTS
 
 LABEL_PREFIX = "labels_"
 IN_VIEW, OUT_OF_VIEW, UNKNOWN = 1.0, 0.0, -1.0
@@ -113,8 +114,6 @@ class CalvinStaticLabeller:
     them: red, blue, pink) in the static camera; every other label unknown (-1)."""
 
     def __init__(self) -> None:
-        from robobert.task_model import BLOCKS, OBJECTS
-
         self.objects = OBJECTS
         self._blocks = [OBJECTS.index(b) for b in BLOCKS]
 

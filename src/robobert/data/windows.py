@@ -24,6 +24,7 @@ from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_im
                                   mirrored_stats)
 from robobert.data.resize import resize_frames, resize_labels
 from robobert.data.store import StoredAnnotation
+from robobert.task_model import OBJECTS, task_object
 
 
 class FrameTable(Protocol):
@@ -146,8 +147,6 @@ class WindowDataset(Dataset):
     def _target_object(self, task: str) -> int:
         """Index into ``self.objects`` of the object ``task`` names, or -1."""
         if task not in self._task_objects:
-            from robobert.task_model import OBJECTS, task_object
-
             i = task_object(task)
             name = OBJECTS[i] if i >= 0 else None
             self._task_objects[task] = self.objects.index(name) if name in self.objects else -1

@@ -38,7 +38,9 @@ import numpy as np
 
 from robobert._optional import MissingDependency
 from robobert.evaluate.fnv import install_pyhash_stand_in
-from robobert.evaluate.sequences import EvalChain
+from robobert.evaluate.sequences import EvalChain, generate_chains
+from robobert.policy.configuration import PolicyConfig
+from robobert.sim.tasks import eval_sentence
 
 CALVIN_ENV_COMMIT = "797142c588c21e76717268b7b430958dbd13bf48"  # checked against; later master changes camera sizes
 DEFAULT_CAMERAS = ("rgb_static", "rgb_gripper")
@@ -101,8 +103,6 @@ def calvin_chains(total: int) -> list[EvalChain]:
     """CALVIN's own chains (calvin_models' generator) when importable, else the project's identical procedure."""
     mod, _ = calvin_models("calvin_agent.evaluation.multistep_sequences")
     if mod is None:
-        from robobert.evaluate.sequences import generate_chains
-
         return generate_chains(total)
     return [
         EvalChain(i, dict(state), tuple(str(t) for t in seq)) for i, (state, seq) in enumerate(mod.get_sequences(total))
@@ -182,8 +182,6 @@ def policy_cameras(cfg: Any) -> tuple[str, ...]:
     policies; the static camera too when videos are recorded (they show it)."""
     cams: tuple[str, ...] = DEFAULT_CAMERAS
     if cfg.policy == "checkpoint":
-        from robobert.policy.configuration import PolicyConfig
-
         cams = tuple(PolicyConfig.load(Path(cfg.checkpoint or "") / "config.json").cameras)
     if cfg.video_chains and "rgb_static" not in cams:
         cams += ("rgb_static",)
@@ -321,8 +319,6 @@ class CalvinEvalEnv:
             if task not in self.sentences:
                 raise KeyError(f"CALVIN's validation annotations have no sentence for {task!r}")
             return self.sentences[task]
-        from robobert.sim.tasks import eval_sentence
-
         return eval_sentence(task)
 
     def render(self) -> np.ndarray:

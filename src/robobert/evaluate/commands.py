@@ -4,10 +4,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
+from robobert.config import ConfigError
 from robobert.evaluate.rollout import EP_LEN
 from robobert.evaluate.sequences import NUM_CHAINS
+from robobert.runtime.threads import choose_threads
 from robobert.sim.commands import parse_image_size
 
 
@@ -71,8 +74,7 @@ def default_out(args: argparse.Namespace) -> Path:
 
 
 def _merge(out: Path) -> int:
-    import sys
-
+    # the runner (multiprocessing, the environments) and the report load when the verb runs, not for --help
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import CONFIG_FILE, EvalConfig, merge, report_title
 
@@ -88,9 +90,6 @@ def _merge(out: Path) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from robobert.config import ConfigError
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import EvalConfig, evaluate, report_title
     from robobert.ranks import Shard
@@ -109,7 +108,6 @@ def run(args: argparse.Namespace) -> int:
         if not Path(args.checkpoint).is_dir():
             print(f"robobert eval: checkpoint folder not found: {args.checkpoint}", file=sys.stderr)
             return 2
-    from robobert.runtime.threads import choose_threads
 
     try:
         threads = choose_threads(args.threads, workers=max(1, min(args.workers, args.chains)))

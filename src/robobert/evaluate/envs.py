@@ -68,9 +68,10 @@ class PlayTableEvalEnv:
 
     def __init__(self, scene: str = "D", seed: int = 0, static_size: tuple[int, int] = (200, 200),
                  gripper_size: tuple[int, int] = (84, 84), view_size: tuple[int, int] = (360, 480)) -> None:
+        # pybullet and the task oracle: loaded when a play table is built, not for `robobert --help`
         from robobert.sim import PlayTableEnv
-        from robobert.sim.oracle import TaskOracle
         from robobert.sim import tasks as sim_tasks
+        from robobert.sim.oracle import TaskOracle
 
         self.scene = scene
         self.env = PlayTableEnv(scene=scene, seed=seed, static_size=tuple(static_size),

@@ -17,6 +17,7 @@ from typing import Any, Iterable, Mapping
 
 from robobert.evaluate.rollout import ChainResult
 from robobert.files import atomic_write_json
+from robobert.task_model import CALVIN_TASK_ORDER, calvin_task_category
 
 
 def summarize(results: Iterable[ChainResult], chain_length: int = 5) -> dict[str, Any]:
@@ -114,16 +115,12 @@ CATEGORY_NAMES = {1: "rotate / push", 2: "slider", 3: "drawer", 4: "lift from ta
 def task_group(task: str) -> str:
     """The category a task's bar is grouped under: CALVIN's (:data:`CATEGORY_NAMES`) for CALVIN's tasks,
     "other" for any other benchmark's."""
-    from robobert.task_model import CALVIN_TASK_ORDER, calvin_task_category
-
     return CATEGORY_NAMES[calvin_task_category(task)] if task in CALVIN_TASK_ORDER else OTHER_CATEGORY
 
 
 def per_task_bars(summary: Mapping[str, Any]) -> list[TaskBar]:
     """The bars of :func:`plot_per_task`, in drawing order: CALVIN's categories in their order (then
     "other"), tasks within a category in CALVIN's task order (then by name). Only attempted tasks."""
-    from robobert.task_model import CALVIN_TASK_ORDER
-
     groups = {c: i for i, c in enumerate((*CATEGORY_NAMES.values(), OTHER_CATEGORY))}
     order = {t: i for i, t in enumerate(CALVIN_TASK_ORDER)}
     bars = [TaskBar(task_group(task), task, int(e["successes"]), int(e["attempts"]))

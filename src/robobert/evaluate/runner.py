@@ -35,15 +35,19 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from robobert.config import Config, ConfigError, require, require_image_size
-from robobert.files import atomic_write_json
-from robobert.evaluate.envs import EvalEnv
-from robobert.evaluate.policies import EvalPolicy
-from robobert.evaluate.report import write_report
-from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
+from robobert.evaluate import policies
+from robobert.evaluate.calvin import build_calvin_env, calvin_chains, check_setup, split_name
 from robobert.evaluate.chain_store import (  # noqa: F401  (PARTS_DIR, RESULTS_FILE, load_finished: re-exported)
     PARTS_DIR, RESULTS_FILE, already_merged, append_result, load_all_finished, load_finished, mark_merged,
     missing_hint, own_results_file, result_files)
+from robobert.evaluate.defaults import FALLBACK_SIZES, checkpoint_camera_sizes
+from robobert.evaluate.envs import EvalEnv, PlayTableEvalEnv, playtable_protocol
+from robobert.evaluate.policies import EvalPolicy
+from robobert.evaluate.report import write_report
+from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
+from robobert.evaluate.video import VideoRecorder
+from robobert.files import atomic_write_json
 from robobert.ranks import Shard, folder_lock, rank_device
 
 CONFIG_FILE = "eval_config.json"
@@ -127,22 +131,15 @@ PolicyFactory = Callable[[EvalConfig, EvalEnv], EvalPolicy]
 def build_env(cfg: EvalConfig) -> EvalEnv:
     """The environment ``cfg.env`` names."""
     if cfg.env == "playtable":
-        from robobert.evaluate.defaults import FALLBACK_SIZES
-        from robobert.evaluate.envs import PlayTableEvalEnv
-
         return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed,
                                 static_size=tuple(cfg.static_size or FALLBACK_SIZES["static_size"]),
                                 gripper_size=tuple(cfg.gripper_size or FALLBACK_SIZES["gripper_size"]),
                                 view_size=tuple(cfg.video_size))
-    from robobert.evaluate.calvin import build_calvin_env
-
     return build_calvin_env(cfg)
 
 
 def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
     """The policy ``cfg.policy`` names, for the environment ``env``."""
-    from robobert.evaluate import policies
-
     if cfg.policy == "noop":
         return policies.NoopPolicy()
     if cfg.policy == "expert":
@@ -154,10 +151,7 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
     """The chains the run evaluates: the first ``cfg.chains`` of the fixed list (CALVIN's own with ``--env calvin``
     when calvin_models is installed)."""
     if cfg.env == "calvin":
-        from robobert.evaluate.calvin import calvin_chains
-
         return calvin_chains(cfg.total_chains)[: cfg.chains]
-    from robobert.evaluate.envs import playtable_protocol
 
     return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
@@ -212,7 +206,6 @@ def with_camera_sizes(cfg: EvalConfig, log: Callable[[str], None] | None = None)
     :mod:`robobert.evaluate.defaults`); notes and mismatch warnings go to ``log`` (default: stderr)."""
     if cfg.env != "playtable":
         return cfg
-    from robobert.evaluate.defaults import checkpoint_camera_sizes
 
     log = log or _stderr
     given = {"static_size": cfg.static_size, "gripper_size": cfg.gripper_size}
@@ -243,8 +236,6 @@ def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalCo
     _seed_everything(cfg.seed + chain.index)
     recorder = None
     if chain.index < cfg.video_chains:
-        from robobert.evaluate.video import VideoRecorder
-
         recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}",
                                  max_steps=cfg.max_steps)
     try:
@@ -322,8 +313,6 @@ def evaluate(
         (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     calvin_setup = None
     if cfg.env == "calvin" and env_factory is build_env:
-        from robobert.evaluate.calvin import check_setup
-
         calvin_setup = check_setup(cfg)  # fail here, with the reason, rather than inside a worker
         if chains is not None:
             calvin_setup["chains"] = "given by the caller"
@@ -385,8 +374,6 @@ def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: l
 def report_title(cfg: EvalConfig) -> str:
     """The results table's title: environment and scene (play table) or split (CALVIN), and the policy."""
     if cfg.env == "calvin":
-        from robobert.evaluate.calvin import split_name
-
         return f"calvin {split_name(cfg.calvin_dataset or '')} ({cfg.policy})"
     return f"{cfg.env} {cfg.scene} ({cfg.policy})"
 

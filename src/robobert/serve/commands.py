@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from robobert.config import ConfigError
+from robobert.data.robot_sources.base import RobotSourceOptions
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -68,11 +71,8 @@ def _serve(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    from robobert.config import ConfigError
-    from robobert.serve.config import ServeConfig
+    from robobert.serve.config import ServeConfig  # with the server (asyncio, websockets): not needed for --help
     from robobert.serve.server import serve_forever
-
-    from robobert.data.robot_sources.base import RobotSourceOptions
 
     token = args.token if args.token is not None else os.environ.get("ROBOBERT_SERVE_TOKEN")
     if token is not None and not token.strip():

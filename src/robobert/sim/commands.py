@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from robobert.sim.scenes import parse_scenes
+
 
 def parse_image_size(text: str) -> tuple[int, int]:
     """"HxW" or "N" (square) -> (height, width), for image-size options."""
@@ -61,8 +63,8 @@ def register(subparsers) -> None:
 
 
 def _collect(args) -> int:
+    # loaded when the verb runs, not for `robobert --help`
     from robobert.sim.recorder import CollectConfig, collect
-    from robobert.sim.scenes import parse_scenes
     from robobert.sim.tasks import parse_tasks
 
     try:
@@ -86,7 +88,6 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
 
 def _preview(args) -> int:
     from robobert.sim.preview import write_previews
-    from robobert.sim.scenes import parse_scenes
 
     paths = write_previews(Path(args.out), parse_scenes(args.scenes), seed=args.seed,
                            static_size=args.static_size, gripper_size=args.gripper_size)

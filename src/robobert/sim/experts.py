@@ -21,11 +21,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from robobert.sim.assets import DOOR_HEIGHT, HANDLE_GAP, HANDLE_Z, KNOB_SIZE, SWITCH_KNOB, TRAY_HALF, BUTTON_CAP
+from robobert.sim.assets import BUTTON_CAP, DOOR_HEIGHT, HANDLE_GAP, HANDLE_Z, KNOB_SIZE, SWITCH_KNOB, TRAY_HALF
 from robobert.sim.env import ORN_SCALE, POS_SCALE
 from robobert.sim.robot import DOWN_EULER
 from robobert.sim.scenes import (BLOCKS, BUTTON_TRAVEL, DRAWER_RANGE, SHELF_LENGTH, SHELF_TOP, SLIDER_RANGE,
                                  SLIDER_Y, SWITCH_RANGE)
+from robobert.sim.oracle import TaskOracle
 from robobert.sim.symbolic import place_position, task_state
 from robobert.sim.tasks import check_task
 from robobert.task_model import PLAYTABLE
@@ -365,8 +366,6 @@ def run_expert(env: "PlayTableEnv", expert: ScriptedExpert, task: str, max_steps
     without success (then up to 10 more steps for things to settle) or ``max_steps`` pass.
 
     ``on_step(action, obs, info)`` is called after each step. Returns (success, steps taken)."""
-    from robobert.sim.oracle import TaskOracle
-
     oracle = TaskOracle([task])
     start_info = env.get_info()
     expert.start(task)

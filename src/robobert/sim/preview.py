@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
+from robobert.sim.env import PlayTableEnv
+
 
 def write_previews(out: Path, scenes: list[str], seed: int = 0, static_size: tuple[int, int] = (200, 200),
                    gripper_size: tuple[int, int] = (84, 84)) -> list[Path]:
     """Write ``scene_X_static.png``, ``scene_X_gripper.png`` per scene and ``scenes.png`` -> the paths."""
     from PIL import Image
-
-    from robobert.sim.env import PlayTableEnv
 
     out.mkdir(parents=True, exist_ok=True)
     paths, tiles = [], []

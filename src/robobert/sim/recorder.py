@@ -38,7 +38,10 @@ import numpy as np
 from robobert.config import Config, require
 from robobert.files import describe_entries
 from robobert.sim.calvin_format import WRITTEN_MANIFEST, save_unit, write_split
+from robobert.sim.env import PlayTableEnv
+from robobert.sim.experts import ScriptedExpert, TaskNotFeasible, run_expert
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
+from robobert.sim.symbolic import random_state
 from robobert.sim.tasks import TASKS, check_task, train_sentences
 from robobert.task_model import PLAYTABLE
 
@@ -127,8 +130,6 @@ def prerequisites(task: str, state: dict, rng: np.random.Generator) -> list[str]
 
 def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:
     """Impose a random symbolic state that suits ``task`` -> the prerequisite tasks to run first."""
-    from robobert.sim.symbolic import random_state
-
     for _ in range(STATE_TRIES):
         state = random_state(rng)
         pre = prerequisites(task, state, rng)
@@ -144,8 +145,6 @@ def run_expert_tasks(env: Any, expert: Any, tasks: list[str], max_steps: int = 3
 
     -> (success of all, annotations (first step, last step, task) of the successful subtasks, steps
     counted from the first task's start); stops at the first failed or infeasible task."""
-    from robobert.sim.experts import TaskNotFeasible, run_expert
-
     anns: list[tuple[int, int, str]] = []
     step = 0
     for sub in tasks:
@@ -174,8 +173,6 @@ def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_ste
 
 def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
     """Run one unit in ``env`` (a PlayTableEnv of ``unit.scene``) -> arrays + annotations, or None."""
-    from robobert.sim.experts import ScriptedExpert, run_expert
-
     rng = np.random.default_rng(unit.seed(cfg.seed))
     # Its own stream, so that the states drawn below are those of a recording without these options.
     layout = random_layout(get_scene(unit.scene), np.random.default_rng([unit.seed(cfg.seed), 1]),
@@ -236,7 +233,6 @@ def _unit_path(cfg: CollectConfig, unit: Unit) -> Path:
 def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
     cfg_dict, unit = args
     cfg = CollectConfig.from_dict(cfg_dict)
-    from robobert.sim.env import PlayTableEnv
 
     key = (unit.scene, cfg.seed, tuple(cfg.static_size), tuple(cfg.gripper_size), cfg.depth)
     env = _WORKER_ENVS.get(key)

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from robobert.data import language
 from robobert.task_model import CALVIN_TASK_ORDER, PLAYTABLE
 
 COLOURS = ("red", "blue", "pink")
@@ -46,9 +47,7 @@ def named_block(task: str) -> str | None:
 def standard_sentence(name: str) -> str:
     """RoboBERT's stage-1 "standard language" of a CALVIN task (checked): the training data's rule,
     :func:`robobert.data.language.standard_sentence`, so that evaluation and stage 1 use one sentence."""
-    from robobert.data.language import standard_sentence as rule  # here: importing robobert.data loads torch
-
-    return rule(check_task(name, supported_only=False))
+    return language.standard_sentence(check_task(name, supported_only=False))
 
 
 # Family templates: ({c} = colour). The last entry of each list is the evaluation sentence.
