@@ -323,7 +323,7 @@ def evaluate_policy(cfg: QuickstartConfig, policy_dir: Path, eval_dir: Path, pro
     choice = choose_threads(threads, workers=cfg.workers)
     print(f"[robobert] evaluation {choice.describe()}")
     ecfg = EvalConfig(env="playtable", scene=cfg.eval_scene, chains=cfg.chains, workers=cfg.workers,
-                      max_steps=cfg.max_steps, video=cfg.video_chains, policy="checkpoint",
+                      max_steps=cfg.max_steps, video_chains=cfg.video_chains, policy="checkpoint",
                       checkpoint=str(policy_dir), seed=cfg.seed, torch_threads=choice.threads, **cfg.camera_sizes)
     return evaluate(ecfg, eval_dir, progress=progress)
 
