@@ -27,11 +27,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from robobert.runtime.threads import configure, prepare_environment  # noqa: E402
-
-prepare_environment()
-
 import torch  # noqa: E402
+
+from robobert.runtime.threads import configure  # noqa: E402
 
 from _machine import machine_line  # noqa: E402
 from train_throughput import make_store  # noqa: E402

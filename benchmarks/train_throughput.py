@@ -119,13 +119,6 @@ while time.time() < deadline:
 
 def _worker(args) -> int:
     """One training in this process with whatever ``robobert`` is importable; one JSON line on stdout."""
-    threads = None
-    try:  # this tree: the thread choice robobert train makes (an earlier revision may not have one)
-        from robobert.runtime.threads import prepare_environment
-
-        prepare_environment()
-    except ImportError:
-        pass
     import torch
 
     t0 = time.perf_counter()
@@ -260,10 +253,7 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"machine: {machine_line()}", flush=True)
         return compare(args)
-    from robobert.runtime.threads import configure, prepare_environment
-
-    prepare_environment()
-    import torch
+    from robobert.runtime.threads import configure
 
     configure(args.threads)
     print(f"machine: {machine_line()}", flush=True)

@@ -80,7 +80,7 @@ def test_apply_sets_torch_threads():
         torch.set_num_threads(before)
 
 
-def test_cli_sets_the_wait_policy_before_torch_loads_and_reports_the_choice(tmp_path):
+def test_cli_leaves_the_wait_policy_to_the_user_and_reports_the_choice(tmp_path):
     from robobert.train.testing import micro_setup
 
     setup = micro_setup(tmp_path / "data")
@@ -93,7 +93,7 @@ def test_cli_sets_the_wait_policy_before_torch_loads_and_reports_the_choice(tmp_
                          env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "torch threads: 1" in out.stdout and "as asked with --threads" in out.stdout
-    assert "OMP_WAIT_POLICY=PASSIVE" in out.stdout  # set by robobert.cli before torch was imported
+    assert "OpenMP default (spinning)" in out.stdout  # PASSIVE made an idle 2-thread step 1.85x slower
     assert "THREADS 1" in out.stdout
 
 

@@ -46,9 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from robobert.runtime.threads import prepare_environment
-
-    prepare_environment()  # before torch loads: OpenMP threads sleep instead of spinning on a busy CPU
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

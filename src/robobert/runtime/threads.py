@@ -1,22 +1,20 @@
 """CPU thread counts that stay fast when other processes share the cores.
 
-torch's CPU kernels run on OpenMP (GNU libgomp in the CPU wheels). Two things make a step collapse
-on a busy machine:
+torch's CPU kernels run on OpenMP (GNU libgomp in the CPU wheels), and torch starts as many threads as
+there are cores, whether or not they are free. With more threads than free cores a step collapses: a
+barrier waits for a thread the kernel has descheduled while its partners spin (libgomp spins about
+300,000 times before it sleeps), and a `tiny` step has thousands of parallel regions.
 
-- libgomp's threads *spin* at every barrier before they sleep (``OMP_WAIT_POLICY`` unset: about
-  300,000 spins). With as many threads as cores and another process on one of them, a barrier
-  waits for a thread the kernel has descheduled while its partner burns its own time slice spinning;
-  a `tiny` step does thousands of parallel regions, so it can take ten times as long.
-- torch starts as many threads as there are cores, whether or not they are free.
-
-:func:`prepare_environment` sets ``OMP_WAIT_POLICY=PASSIVE`` (threads sleep at once; ``KMP_BLOCKTIME=0``
-for Intel's runtime) before torch is imported, unless the user set it. :func:`choose_threads`
-counts the cores this process may use (affinity and cgroup quota) and how busy the others keep them
-(sampled from ``/proc/stat`` minus this process's own time; niced background work that yields to this
-process is not counted), and picks one thread per free core;
-:func:`apply` sets it and :meth:`ThreadChoice.describe` says what was chosen and why.
-:class:`ThreadGovernor` re-checks during a long run, so a job that started on an idle machine
-drops to fewer threads when others start, and goes back up when they stop.
+:func:`choose_threads` counts the cores this process may use (affinity and cgroup quota) and how busy
+the others keep them (sampled from ``/proc/stat`` minus this process's own time; niced background work
+that yields to this process is not counted), and picks one thread per free core; :func:`apply` sets it
+and :meth:`ThreadChoice.describe` says what was chosen and why. :class:`ThreadGovernor` re-checks during
+a long run, so a job that started on an idle machine drops to fewer threads when others start, and goes
+back up when they stop. OpenMP's wait policy is left at its default (spinning) unless the user exported
+``OMP_WAIT_POLICY``: with threads matched to free cores the spinning costs nothing, and sleeping at every
+barrier (``OMP_WAIT_POLICY=PASSIVE``) made a 2-thread `tiny` step on an idle 2-core machine 1.85 times
+slower (1472 against 795 ms), slower than one thread; on a busy machine the choice is one thread, for
+which the policy does not matter (docs/train.md, "CPU threads on shared machines").
 
 Worker processes that run side by side (collection, evaluation) each get ``free // workers``
 threads (at least one): ``choose_threads(workers=n)``.
@@ -30,21 +28,6 @@ import os
 import sys
 import time
 from pathlib import Path
-
-#: Environment set before torch (and its OpenMP runtime) loads, unless the user chose otherwise.
-WAIT_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
-
-
-def prepare_environment() -> bool:
-    """Make OpenMP threads sleep instead of spinning (see the module docstring); True when it took effect.
-
-    Must run before ``import torch`` (the runtime reads the variables once, when it loads); values the
-    user exported are kept. Environment variables are inherited, so spawned workers get it too.
-    """
-    for key, value in WAIT_ENV.items():
-        os.environ.setdefault(key, value)
-    return "torch" not in sys.modules
-
 
 def wait_policy() -> str:
     """The OpenMP wait policy in effect, as :meth:`ThreadChoice.describe` prints it."""
