@@ -13,7 +13,6 @@ import importlib
 import sys
 
 from robobert import __version__
-from robobert.runtime.threads import prepare_environment
 
 # (module, description) of every area that contributes verbs, in the order of the data flow.
 AREAS = [
@@ -33,7 +32,6 @@ def build_parser() -> argparse.ArgumentParser:
         prog="robobert",
         description="RoboBERT: train, evaluate and serve language-conditioned diffusion policies.",
     )
-
     parser.add_argument("--version", action="version", version=f"robobert {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for name in AREAS:
@@ -48,7 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    prepare_environment()  # before torch loads: OpenMP threads sleep instead of spinning on a busy CPU
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
