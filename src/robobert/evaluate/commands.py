@@ -10,7 +10,6 @@ from pathlib import Path
 from robobert.config import ConfigError
 from robobert.evaluate.rollout import EP_LEN
 from robobert.evaluate.sequences import NUM_CHAINS
-from robobert.runtime.threads import choose_threads
 from robobert.sim.commands import parse_image_size
 
 
@@ -93,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import EvalConfig, evaluate, report_title
     from robobert.ranks import Shard
+    from robobert.runtime.threads import choose_threads
 
     if args.merge:
         return _merge(Path(args.merge))
