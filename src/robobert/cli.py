@@ -12,6 +12,8 @@ import argparse
 import importlib
 import sys
 
+from robobert import __version__
+
 # (module, description) of every area that contributes verbs, in the order of the data flow.
 AREAS = [
     "robobert.policy.commands",     # info
@@ -30,8 +32,6 @@ def build_parser() -> argparse.ArgumentParser:
         prog="robobert",
         description="RoboBERT: train, evaluate and serve language-conditioned diffusion policies.",
     )
-    from robobert import __version__
-
     parser.add_argument("--version", action="version", version=f"robobert {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for name in AREAS:

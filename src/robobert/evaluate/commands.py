@@ -4,8 +4,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
+from robobert.config import ConfigError
 from robobert.evaluate.rollout import EP_LEN
 from robobert.evaluate.sequences import NUM_CHAINS
 from robobert.sim.commands import parse_image_size
@@ -27,7 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--scene", default="D", help="play-table scene A..D (default: the unseen D)")
     p.add_argument("--chains", type=int, default=NUM_CHAINS, help="evaluate the first N fixed chains (default 1000)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    p.add_argument("--video", type=int, default=0, metavar="N", help="record videos of the first N chains")
+    p.add_argument("--video-chains", "--video", dest="video_chains", type=int, default=0, metavar="N",
+                   help="record videos of the first N chains (--video: the same)")
     p.add_argument("--video-format", choices=("gif", "mp4"), default="gif")
     p.add_argument("--max-steps", type=int, default=EP_LEN, help="step limit per subtask (default 360)")
     p.add_argument(
@@ -70,8 +73,7 @@ def default_out(args: argparse.Namespace) -> Path:
 
 
 def _merge(out: Path) -> int:
-    import sys
-
+    # the runner (multiprocessing, the environments) and the report load when the verb runs, not for --help
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import CONFIG_FILE, EvalConfig, merge, report_title
 
@@ -87,12 +89,10 @@ def _merge(out: Path) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from robobert.config import ConfigError
     from robobert.evaluate.report import markdown_table
     from robobert.evaluate.runner import EvalConfig, evaluate, report_title
     from robobert.ranks import Shard
+    from robobert.runtime.threads import choose_threads
 
     if args.merge:
         return _merge(Path(args.merge))
@@ -108,7 +108,6 @@ def run(args: argparse.Namespace) -> int:
         if not Path(args.checkpoint).is_dir():
             print(f"robobert eval: checkpoint folder not found: {args.checkpoint}", file=sys.stderr)
             return 2
-    from robobert.runtime.threads import choose_threads
 
     try:
         threads = choose_threads(args.threads, workers=max(1, min(args.workers, args.chains)))
@@ -118,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             chains=args.chains,
             workers=args.workers,
             max_steps=args.max_steps,
-            video=args.video,
+            video_chains=args.video_chains,
             video_format=args.video_format,
             policy=args.policy,
             checkpoint=str(Path(args.checkpoint).resolve()) if args.checkpoint and args.policy == "checkpoint" else None,

@@ -8,7 +8,7 @@ policy, seeds, camera sizes, device type, and a SHA-256 of the checkpoint's weig
 ``OUT/eval_key.json``; finished chains are reused only under the same key. Each chain seeds
 torch and NumPy with ``seed + chain index``, so its result does not depend on which worker ran it.
 At the end ``results.json``, ``results.md`` and ``success_by_length.png`` are written for the
-selected chains (``robobert.evaluate.report``); rollout videos of the first ``video`` chains go to
+selected chains (``robobert.evaluate.report``); rollout videos of the first ``video_chains`` chains go to
 ``OUT/videos/``.
 
 Over ranks (``shard``, see :mod:`robobert.ranks`) each rank evaluates every N-th chain and appends to
@@ -35,20 +35,24 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from robobert.config import Config, ConfigError, require, require_image_size
-from robobert.files import atomic_write_json
-from robobert.evaluate.envs import EvalEnv
-from robobert.evaluate.policies import EvalPolicy
-from robobert.evaluate.report import write_report
-from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
+from robobert.evaluate import policies
+from robobert.evaluate.calvin import build_calvin_env, calvin_chains, check_setup, split_name
 from robobert.evaluate.chain_store import (  # noqa: F401  (PARTS_DIR, RESULTS_FILE, load_finished: re-exported)
     PARTS_DIR, RESULTS_FILE, already_merged, append_result, load_all_finished, load_finished, mark_merged,
     missing_hint, own_results_file, result_files)
+from robobert.evaluate.defaults import FALLBACK_SIZES, checkpoint_camera_sizes
+from robobert.evaluate.envs import EvalEnv, PlayTableEvalEnv, playtable_protocol
+from robobert.evaluate.policies import EvalPolicy
+from robobert.evaluate.report import write_report
+from robobert.evaluate.rollout import EP_LEN, ChainResult, run_chain
 from robobert.evaluate.sequences import NUM_CHAINS, EvalChain, first_chains
+from robobert.evaluate.video import VideoRecorder
+from robobert.files import atomic_write_json
 from robobert.ranks import Shard, folder_lock, rank_device
 
 CONFIG_FILE = "eval_config.json"
 KEY_FILE = "eval_key.json"
-# settings that change what a chain's result means; the others (chains, workers, video, threads) may change
+# settings that change what a chain's result means; the others (chains, workers, video_chains, threads) may change
 # on resume. The resume key adds the device type and a SHA-256 of the checkpoint's weights and config.
 RESULT_KEYS = ("env", "scene", "max_steps", "total_chains", "seed", "policy", "checkpoint", "calvin_dataset",
                "static_size", "gripper_size")
@@ -64,7 +68,7 @@ class EvalConfig(Config):
     total_chains: size of the fixed list (CALVIN: 1000, split evenly over the 192 initial states).
     workers: parallel worker processes (each builds its own environment and policy).
     max_steps: step limit per subtask (CALVIN's EP_LEN, 360).
-    video: record rollout videos of the first ``video`` chains; video_format "gif" or "mp4";
+    video_chains: record rollout videos of the first ``video_chains`` chains; video_format "gif" or "mp4";
     video_size: (height, width) of the play table's render-only view in the videos (the policy's
     cameras are shown beside it at their native sizes, scaled up).
     policy: "checkpoint" (a trained RoboBERT folder), "expert" (play table's scripted experts), "noop".
@@ -78,13 +82,15 @@ class EvalConfig(Config):
     (``robobert.evaluate.defaults``); :func:`evaluate` fills them in before anything runs.
     """
 
+    LEGACY_FIELDS = {"video": "video_chains"}  # saved before video_chains had its name
+
     env: Literal["playtable", "calvin"] = "playtable"
     scene: str = "D"
     chains: int = NUM_CHAINS
     total_chains: int = NUM_CHAINS
     workers: int = 1
     max_steps: int = EP_LEN
-    video: int = 0
+    video_chains: int = 0
     video_format: Literal["gif", "mp4"] = "gif"
     video_size: tuple[int, int] = (360, 480)
     policy: Literal["checkpoint", "expert", "noop"] = "checkpoint"
@@ -102,7 +108,7 @@ class EvalConfig(Config):
         require(1 <= self.chains <= self.total_chains, f"chains must be in 1..{self.total_chains}, got {self.chains}")
         require(self.workers >= 1, f"workers must be at least 1, got {self.workers}")
         require(self.max_steps >= 1, f"max_steps must be positive, got {self.max_steps}")
-        require(self.video >= 0, f"video must be >= 0, got {self.video}")
+        require(self.video_chains >= 0, f"video_chains must be >= 0, got {self.video_chains}")
         require_image_size("video_size", self.video_size)
         require(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
         for name in ("static_size", "gripper_size"):
@@ -125,22 +131,15 @@ PolicyFactory = Callable[[EvalConfig, EvalEnv], EvalPolicy]
 def build_env(cfg: EvalConfig) -> EvalEnv:
     """The environment ``cfg.env`` names."""
     if cfg.env == "playtable":
-        from robobert.evaluate.defaults import FALLBACK_SIZES
-        from robobert.evaluate.envs import PlayTableEvalEnv
-
         return PlayTableEvalEnv(scene=cfg.scene, seed=cfg.seed,
                                 static_size=tuple(cfg.static_size or FALLBACK_SIZES["static_size"]),
                                 gripper_size=tuple(cfg.gripper_size or FALLBACK_SIZES["gripper_size"]),
                                 view_size=tuple(cfg.video_size))
-    from robobert.evaluate.calvin import build_calvin_env
-
     return build_calvin_env(cfg)
 
 
 def build_policy(cfg: EvalConfig, env: EvalEnv) -> EvalPolicy:
     """The policy ``cfg.policy`` names, for the environment ``env``."""
-    from robobert.evaluate import policies
-
     if cfg.policy == "noop":
         return policies.NoopPolicy()
     if cfg.policy == "expert":
@@ -152,10 +151,7 @@ def chains_for(cfg: EvalConfig) -> list[EvalChain]:
     """The chains the run evaluates: the first ``cfg.chains`` of the fixed list (CALVIN's own with ``--env calvin``
     when calvin_models is installed)."""
     if cfg.env == "calvin":
-        from robobert.evaluate.calvin import calvin_chains
-
         return calvin_chains(cfg.total_chains)[: cfg.chains]
-    from robobert.evaluate.envs import playtable_protocol
 
     return first_chains(cfg.chains, cfg.total_chains, playtable_protocol())
 
@@ -210,7 +206,6 @@ def with_camera_sizes(cfg: EvalConfig, log: Callable[[str], None] | None = None)
     :mod:`robobert.evaluate.defaults`); notes and mismatch warnings go to ``log`` (default: stderr)."""
     if cfg.env != "playtable":
         return cfg
-    from robobert.evaluate.defaults import checkpoint_camera_sizes
 
     log = log or _stderr
     given = {"static_size": cfg.static_size, "gripper_size": cfg.gripper_size}
@@ -237,12 +232,10 @@ def _seed_everything(seed: int) -> None:
 
 
 def evaluate_one(env: EvalEnv, policy: EvalPolicy, chain: EvalChain, cfg: EvalConfig, out: Path) -> ChainResult:
-    """One chain with the run's seeding and, for the first ``cfg.video`` chains, a rollout video."""
+    """One chain with the run's seeding and, for the first ``cfg.video_chains`` chains, a rollout video."""
     _seed_everything(cfg.seed + chain.index)
     recorder = None
-    if chain.index < cfg.video:
-        from robobert.evaluate.video import VideoRecorder
-
+    if chain.index < cfg.video_chains:
         recorder = VideoRecorder(out / "videos" / f"chain_{chain.index:04d}.{cfg.video_format}",
                                  max_steps=cfg.max_steps)
     try:
@@ -316,12 +309,10 @@ def evaluate(
         if not (ckpt / "config.json").is_file() or not (ckpt / "model.safetensors").is_file():
             raise FileNotFoundError(f"{ckpt} is not a policy folder (config.json + model.safetensors expected)")
     cfg = with_camera_sizes(cfg, log)
-    if cfg.video and cfg.env == "calvin":
+    if cfg.video_chains and cfg.env == "calvin":
         (log or _stderr)("note: calvin_env has no render-only camera: the videos show its static camera, scaled up")
     calvin_setup = None
     if cfg.env == "calvin" and env_factory is build_env:
-        from robobert.evaluate.calvin import check_setup
-
         calvin_setup = check_setup(cfg)  # fail here, with the reason, rather than inside a worker
         if chains is not None:
             calvin_setup["chains"] = "given by the caller"
@@ -383,8 +374,6 @@ def report(cfg: EvalConfig, out: Path, done: dict[int, ChainResult], selected: l
 def report_title(cfg: EvalConfig) -> str:
     """The results table's title: environment and scene (play table) or split (CALVIN), and the policy."""
     if cfg.env == "calvin":
-        from robobert.evaluate.calvin import split_name
-
         return f"calvin {split_name(cfg.calvin_dataset or '')} ({cfg.policy})"
     return f"{cfg.env} {cfg.scene} ({cfg.policy})"
 
