@@ -3,7 +3,7 @@
 Work is split into *units*, one per (scene, task, index). A unit draws a random symbolic state in which
 its task can be done (for ``place_*`` / ``stack_block`` the robot first lifts a table block, for
 ``unstack_block`` it also stacks it), runs the scripted expert through those tasks and the target task,
-and then ``chain`` more randomly chosen feasible tasks (play-like chaining, as in CALVIN). Attempts whose
+and then ``follow_up_tasks`` more randomly chosen feasible tasks (play-like chaining, as in CALVIN). Attempts whose
 target task fails are discarded and retried with a new state; a failing follow-up task only ends the
 recording at the last success. Each successful subtask becomes one language annotation (a random training
 sentence of the task).
@@ -38,7 +38,10 @@ import numpy as np
 from robobert.config import Config, require
 from robobert.files import describe_entries
 from robobert.sim.calvin_format import WRITTEN_MANIFEST, save_unit, write_split
+from robobert.sim.env import PlayTableEnv
+from robobert.sim.experts import ScriptedExpert, TaskNotFeasible, run_expert
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
+from robobert.sim.symbolic import random_state
 from robobert.sim.tasks import TASKS, check_task, train_sentences
 from robobert.task_model import PLAYTABLE
 
@@ -49,12 +52,14 @@ STATE_TRIES = 500
 class CollectConfig(Config):
     """Settings of one collection run (saved as ``OUT/collect_config.json``)."""
 
+    LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
+
     out: str = "playtable_data"
     split: str = "training"
     scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
     tasks: list[str] = dataclasses.field(default_factory=lambda: list(TASKS))
     episodes_per_task: int = 4
-    chain: int = 0  # extra random tasks after each unit's target task
+    follow_up_tasks: int = 0  # extra random tasks chained after each unit's target task
     workers: int = 1
     seed: int = 0
     noise: float = 0.05  # std of the expert's action noise (action units)
@@ -76,7 +81,7 @@ class CollectConfig(Config):
         for t in self.tasks:
             check_task(t)
         require(self.episodes_per_task >= 1, "episodes_per_task must be >= 1")
-        require(self.chain >= 0, "chain must be >= 0")
+        require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.workers >= 1, "workers must be >= 1")
         require(self.noise >= 0, "noise must be >= 0")
         require(self.max_steps >= 10, "max_steps must be >= 10")
@@ -125,8 +130,6 @@ def prerequisites(task: str, state: dict, rng: np.random.Generator) -> list[str]
 
 def prepare_state(env: Any, task: str, rng: np.random.Generator) -> list[str]:
     """Impose a random symbolic state that suits ``task`` -> the prerequisite tasks to run first."""
-    from robobert.sim.symbolic import random_state
-
     for _ in range(STATE_TRIES):
         state = random_state(rng)
         pre = prerequisites(task, state, rng)
@@ -142,8 +145,6 @@ def run_expert_tasks(env: Any, expert: Any, tasks: list[str], max_steps: int = 3
 
     -> (success of all, annotations (first step, last step, task) of the successful subtasks, steps
     counted from the first task's start); stops at the first failed or infeasible task."""
-    from robobert.sim.experts import TaskNotFeasible, run_expert
-
     anns: list[tuple[int, int, str]] = []
     step = 0
     for sub in tasks:
@@ -172,8 +173,6 @@ def run_demo(env: Any, expert: Any, task: str, rng: np.random.Generator, max_ste
 
 def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
     """Run one unit in ``env`` (a PlayTableEnv of ``unit.scene``) -> arrays + annotations, or None."""
-    from robobert.sim.experts import ScriptedExpert, run_expert
-
     rng = np.random.default_rng(unit.seed(cfg.seed))
     # Its own stream, so that the states drawn below are those of a recording without these options.
     layout = random_layout(get_scene(unit.scene), np.random.default_rng([unit.seed(cfg.seed), 1]),
@@ -204,7 +203,7 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
                             on_start=lambda obs: last_obs.append(obs))
         if not ok:
             continue
-        for _ in range(cfg.chain):
+        for _ in range(cfg.follow_up_tasks):
             options = [t for t in TASKS if expert.feasible(t)]
             if not options:
                 break
@@ -234,7 +233,6 @@ def _unit_path(cfg: CollectConfig, unit: Unit) -> Path:
 def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
     cfg_dict, unit = args
     cfg = CollectConfig.from_dict(cfg_dict)
-    from robobert.sim.env import PlayTableEnv
 
     key = (unit.scene, cfg.seed, tuple(cfg.static_size), tuple(cfg.gripper_size), cfg.depth)
     env = _WORKER_ENVS.get(key)
@@ -248,8 +246,8 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
 
 
 # Fields that change what a unit records: a resumed collection must keep them.
-RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth", "chain",
-                    "fixture_jitter", "fixture_swap")
+RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth",
+                    "follow_up_tasks", "fixture_jitter", "fixture_swap")
 
 
 def _check_resume(cfg: CollectConfig, path: Path) -> None:

@@ -133,7 +133,7 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     data_cfg = run_cfg.data
     if device.type == "cuda":  # the GPU resizes whole batches faster than the workers resize samples
         data_cfg = data_cfg.replace(image_sizes={})
-    train_ds, val_ds = build_datasets(data_cfg, language=stage.language)
+    train_ds, val_ds = build_datasets(data_cfg, run_cfg.policy, language=stage.language)
     tc = tc.resolve_steps(len(train_ds), world)
     policy = _build_policy(run_cfg, init_from, train_ds)
     check_grounding(tc, policy, train_ds)
