@@ -167,7 +167,8 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     from robobert.train.batches import to_device
     from robobert.train.optim import build_optimizer
     from robobert.train.sampler import BatchStream, DataPosition
-    from robobert.train.trainer import make_augmenter
+    from robobert.train.config import STAGE_FREEZING
+    from robobert.train.stage import make_augmenter
 
     cfg = make_preset(args.preset)
     sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}
@@ -175,7 +176,7 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     ds, _ = build_datasets(data, cfg)
     policy = RoboBERTPolicy(cfg)
     policy.set_action_stats(ds.action_stats)
-    policy.apply_freezing("stage1")
+    policy.freeze(STAGE_FREEZING["stage1"])
     policy.train()
     tc = TrainConfig(batch_size=args.batch_size)
     opt = build_optimizer(policy.parameter_groups(tc), tc)

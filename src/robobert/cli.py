@@ -16,10 +16,10 @@ from robobert import __version__
 
 # (module, description) of every area that contributes verbs, in the order of the data flow.
 AREAS = [
-    "robobert.policy.commands",     # info
+    "robobert.policy.commands",     # export-onnx
     "robobert.sim.commands",        # collect, sim-preview
     "robobert.data.commands",       # convert, augment-preview
-    "robobert.train.commands",      # train
+    "robobert.train.commands",      # info, train
     "robobert.evaluate.commands",   # eval
     "robobert.serve.commands",      # serve
     "robobert.quickstart",          # quickstart
