@@ -84,6 +84,6 @@ def test_overwrite_says_what_goes_and_keeps_a_users_old_folder(calvin, tmp_path,
 
 def test_a_store_parked_by_a_killed_install_is_cleaned_up(calvin, tmp_path):
     convert(calvin, tmp_path / "s", progress=False, workers=1)
-    parked = shutil.copytree(tmp_path / "s", tmp_path / f".s.replaced-{os.getpid() + 1}")
+    parked = shutil.copytree(tmp_path / "s", tmp_path / ".old-s")  # where robobert.files.install_folder parks it
     convert(calvin, tmp_path / "s", chunk_frames=16, overwrite=True, progress=False, workers=1)
     assert not parked.exists()

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,17 +172,19 @@ def test_collections_with_other_camera_sizes_in_one_process_do_not_share_an_env(
 
 
 def test_a_unit_being_written_never_looks_like_a_finished_unit(tmp_path, monkeypatch):
-    """An interrupted write leaves its temporary file; unit-name patterns (scene_*.npz) must not see it."""
+    """A write interrupted before its rename leaves no file that unit-name patterns (scene_*.npz) see."""
+    from robobert import files
     from robobert.sim import calvin_format
 
     def interrupted(src, dst):
+        assert Path(src).name.startswith(".") and Path(src).is_file()  # written under a hidden name first
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(calvin_format.os, "replace", interrupted)
+    monkeypatch.setattr(files.os, "replace", interrupted)
     with pytest.raises(KeyboardInterrupt):
         calvin_format.save_unit(tmp_path / "C_0003.npz", None)
-    assert [p.name for p in tmp_path.iterdir()] == ["tmp-C_0003.npz"]
     assert not list(tmp_path.glob("C_*.npz"))
+    assert not list(tmp_path.iterdir()), "the temporary file is removed"
 
 
 def test_collect_refuses_a_split_folder_it_did_not_write(tmp_path, capsys):

@@ -25,7 +25,7 @@ from numpy.lib.format import open_memmap
 from robobert.data.formats import open_source
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, match_scenes
 from robobert.data.stats import action_stats, stats_to_json
-from robobert.files import MARKER, atomic_write_json, is_owned, mark_owned
+from robobert.files import MARKER, atomic_write_json, install_folder, is_owned, mark_owned
 from robobert.data.store import MANIFEST, STORE_FORMAT, STORE_VERSION, Store, file_sha256, is_store
 
 PROGRESS = "progress.json"
@@ -330,20 +330,9 @@ def finish_store(plan: ConversionPlan, tmp: Path, dst: Path) -> Store:
 
 
 def _install(tmp: Path, dst: Path) -> None:
-    """Rename the finished ``tmp`` to ``dst``; an existing store at ``dst`` is removed only after the swap.
-
-    The replaced store is parked under a hidden name of this process (``.DST.replaced-PID``), never
-    under a name a user may have chosen (``DST.old``); parked stores of killed runs are removed."""
+    """Make the finished ``tmp`` the store ``dst`` (:func:`robobert.files.install_folder`: fsync'd, by two
+    renames); an existing ``dst`` is replaced only when it is a store or an empty folder."""
     (tmp / MARKER).unlink(missing_ok=True)  # the finished store carries no partial marker
-    old = None
-    if dst.exists():
-        if not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
-            raise DataError(f"{dst} exists and is not a store; refusing to replace it")
-        for stale in dst.parent.glob(f".{dst.name}.replaced-*"):
-            if is_store(stale) or (stale.is_dir() and not any(stale.iterdir())):
-                shutil.rmtree(stale)
-        old = dst.parent / f".{dst.name}.replaced-{os.getpid()}"
-        dst.rename(old)
-    tmp.rename(dst)
-    if old is not None:
-        shutil.rmtree(old)
+    if dst.exists() and not (is_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
+        raise DataError(f"{dst} exists and is not a store; refusing to replace it")
+    install_folder(tmp, dst)

@@ -32,17 +32,17 @@ WRITTEN_MANIFEST = ".written.json"  # the recorder's own list of units laid out 
 
 
 def save_unit(path: Path, result: dict | None) -> None:
-    """Write one unit's result atomically (a failed unit is saved as an empty marker). The temporary
-    file's name starts with ``tmp-``, so a pattern for unit names (``C_*.npz``) never matches one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("tmp-" + path.name)
+    """Write one unit's result atomically and durably (:func:`robobert.files.atomic_write_bytes`; a failed
+    unit is saved as an empty marker). The temporary file's name starts with a dot, so a pattern for unit
+    names (``C_*.npz``) never matches one."""
+    buf = io.BytesIO()
     if result is None:
-        np.savez(tmp, failed=np.array(1))
+        np.savez(buf, failed=np.array(1))
     else:
         meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"],
                            "layout": result.get("layout")})
-        np.savez_compressed(tmp, meta=np.array(meta), **result["arrays"])
-    os.replace(tmp, path)
+        np.savez_compressed(buf, meta=np.array(meta), **result["arrays"])
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_unit(path: Path) -> dict | None:
