@@ -51,9 +51,9 @@ GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the actio
 SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
                                 # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
-# about 1.11 of the budget (the default of 40 minutes finishes in about 44; 100 evaluation chains). The training share is the one
-# that gives the default budget the steps of the measured default run (half a step of margin so that
-# rounding down lands on them).
+# about 1.11 of the budget (the default of 40 minutes finishes in about 44; 100 evaluation chains). The
+# training share is the one that gives the default budget the steps of the measured default run (half a
+# step of margin so that rounding down lands on them).
 DEFAULT_BUDGET_MINUTES = 40.0
 MEASURED_DEFAULT_STEPS = 2899 + 1450  # stage 1 + stage 2 of the default run behind the README's table
 SHARE_COLLECT = 0.14
@@ -133,6 +133,11 @@ class QuickstartConfig(Config):
                 "gripper_size": (self.gripper_size, self.gripper_size)}
 
 
+def seconds_per_train_step(grounding_weight: float) -> float:
+    """One optimizer step at batch 32 under the measured rates, with the grounding loss when its weight > 0."""
+    return SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if grounding_weight > 0 else 1.0)
+
+
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
     """Turn a time budget into work sizes: ``SHARE_COLLECT`` of it collecting, ``SHARE_TRAIN`` training and
     ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%).
@@ -149,8 +154,7 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
     follow_ups = overrides.get("follow_up_tasks", 1)
     demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + follow_ups))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    grounded = overrides.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT) > 0
-    step_s = SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if grounded else 1.0)
+    step_s = seconds_per_train_step(overrides.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT))
     steps = max(20, int(seconds * SHARE_TRAIN / step_s))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
@@ -169,8 +173,8 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     return {
         "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
-        "train": (cfg.steps_stage1 + cfg.steps_stage2) * SECONDS_PER_TRAIN_STEP * cfg.batch_size / 32
-                 * (GROUNDING_STEP_FACTOR if cfg.grounding_weight > 0 else 1.0),
+        "train": (cfg.steps_stage1 + cfg.steps_stage2) * seconds_per_train_step(cfg.grounding_weight)
+                 * cfg.batch_size / 32,
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }
@@ -335,7 +339,7 @@ def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Ph
     summary = results["summary"]
     results["quickstart"] = {"config": cfg.to_dict(),
                              "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()}}
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    atomic_write_json(out / "results.json", results)
     for name in ("success_by_length.png", "success_by_task.png"):
         if (eval_dir / name).is_file():
             shutil.copy2(eval_dir / name, out / name)
