@@ -123,6 +123,45 @@ def test_a_batch_without_labels_or_a_zero_weight_is_the_plain_action_loss(bert):
     assert "action" not in logs and only.item() == pytest.approx(2.0 * logs["grounding"], rel=1e-5)
 
 
+@pytest.mark.parametrize("which", ["target", "all"])
+def test_the_readout_positions_condition_the_action_head_and_take_no_action_gradient(bert, which):
+    plain = _policy(bert)
+    cfg = plain.config.replace(grounding=plain.config.grounding.replace(condition=which))
+    per_cam = {"target": 1, "all": len(OBJS) + 1}[which]
+    assert cfg.cond_dim == plain.config.cond_dim + cfg.n_obs_steps * len(cfg.cameras) * per_cam * 2
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    batch = _batch()
+    emb, mask = policy.encode_instructions(batch["instruction"])
+    queries, qmask = policy.connector(emb, mask)
+    tokens = policy.encode_images(batch["images"], policy.vision_film(queries, qmask))
+    cond = policy.fuse(tokens, queries, qmask).reshape(len(batch["instruction"]), cfg.n_obs_steps, -1)
+    located = policy.grounding.locate(tokens)["rgb_static"]  # (B, To, K + 1, 2) in [0, 1]
+    want = located[:, :, -1:] if which == "target" else located
+    torch.testing.assert_close(cond[..., -per_cam * 2:], want.flatten(2) * 2 - 1)
+
+    # the action head follows the readout: a readout peaked elsewhere changes the condition
+    with torch.no_grad():
+        policy.grounding.scores["rgb_static"].bias[-1] += 50.0
+        policy.grounding.scores["rgb_static"].weight[-1].zero_()
+        moved = policy.fuse(tokens, queries, qmask).reshape_as(cond)
+    assert not torch.allclose(moved[..., -2:], cond[..., -2:])
+    # ... and the action loss leaves the readout to the labels
+    policy.zero_grad()
+    loss, _ = policy.loss(batch, grounding_weight=0.0)
+    loss.backward()
+    assert all(p.grad is None or not p.grad.any() for p in policy.grounding.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in policy.head.parameters())
+
+
+def test_a_readout_condition_needs_a_readout():
+    with pytest.raises(ConfigError, match="needs a grounding readout"):
+        GroundingConfig(condition="target")
+    with pytest.raises(ConfigError, match="none, target or all"):
+        GroundingConfig(objects=("a",), condition="near")
+
+
 def test_presets():
     assert make_preset("paper").grounding.objects == ()
     assert "button" in make_preset("tiny").grounding.objects

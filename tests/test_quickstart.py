@@ -150,6 +150,65 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
     assert json.loads((tmp_path / "ablation.json").read_text())["two-stage"][1]["avg_len"] == 3.0
 
 
+def test_the_plan_gives_a_slower_machine_fewer_steps_and_keeps_the_data_and_the_benchmark():
+    ref = plan(40)
+    total = sum(estimate_seconds(ref).values())
+    for speed in (0.7, 1.5, 2.0):
+        cfg = plan(40, speed=speed)
+        assert (cfg.episodes_per_task, cfg.chains, cfg.speed) == (ref.episodes_per_task, ref.chains, speed)
+        assert ((cfg.steps_stage1 > ref.steps_stage1) == (speed < 1)) and cfg.steps_stage2 * 2 == pytest.approx(
+            cfg.steps_stage1, abs=2)
+        assert sum(estimate_seconds(cfg).values()) == pytest.approx(total, rel=0.01)  # the same wall time
+    crawl = plan(40, speed=20.0)  # too slow to keep the time: a floor of the training share's steps
+    assert crawl.steps_stage1 + crawl.steps_stage2 >= int(0.25 * (ref.steps_stage1 + ref.steps_stage2) / 20) - 1
+    assert plan(40, speed=2.0, steps_stage1=7).steps_stage1 == 7  # explicit steps win
+    with pytest.raises(ConfigError, match="speed"):
+        plan(40, speed=0.0)
+
+
+def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
+    import argparse
+
+    import robobert.quickstart as qs
+
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    out = tmp_path / "qs"
+    measured = []
+    monkeypatch.setattr(qs, "measure_speed", lambda threads=None: measured.append(threads) or 1.7)
+    cfg = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(out), "--threads", "1"]))
+    assert measured == [1] and cfg.speed == 1.7 and cfg.steps_stage1 < plan(40).steps_stage1
+    out.mkdir()
+    cfg.save(out / qs.QUICKSTART_CONFIG)
+    again = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(out)]))
+    assert measured == [1] and again.to_dict() == cfg.to_dict()  # a resume plans exactly as before
+    given = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "b"), "--speed", "1"]))
+    fixed = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "c"), "--steps-stage1", "5",
+                                                   "--steps-stage2", "3"]))
+    assert measured == [1] and given.to_dict() == {**plan(40).to_dict(), "out": str(tmp_path / "b")}
+    assert (fixed.steps_stage1, fixed.steps_stage2, fixed.speed) == (5, 3, 1.0)
+
+
+def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_threads(bert):
+    import torch
+
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import micro_config
+    from robobert.train.speed import measure_step_seconds
+
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=bert))
+    policy.set_action_stats({"min": -torch.ones(7).numpy(), "max": torch.ones(7).numpy()})
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    threads = torch.get_num_threads()
+    seconds = measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32),
+                                                                           "rgb_gripper": (16, 16)},
+                                   repeats=2, threads=1)
+    assert 0 < seconds < 60 and torch.get_num_threads() == threads
+    assert any(not torch.equal(before[k], v) for k, v in policy.state_dict().items())  # it stepped the optimizer
+    with pytest.raises(ValueError, match="rgb_gripper"):
+        measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32)}, repeats=1, threads=1)
+
+
 def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget():
     plain, grounded = plan(40, grounding_weight=0.0), plan(40)
     assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0, "the objective is on by default"

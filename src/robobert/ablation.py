@@ -142,6 +142,8 @@ def register(subparsers) -> None:
     for name in ("episodes-per-task", "steps-stage1", "steps-stage2", "chains", "max-steps", "batch-size"):
         p.add_argument(f"--{name}", type=int, default=None, help="override the budget's plan")
     p.add_argument("--tasks", default=None)
+    p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
+                   help="this machine's training step time over the reference machine's (default: measured)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cli)
 

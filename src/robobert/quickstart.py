@@ -40,7 +40,8 @@ PHASES_FILE = "phases.json"
 
 # Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running) from the
 # phase times of the default quickstart (README): they turn a time budget into work sizes and estimate
-# the time left.
+# the time left. On another machine (or this one when busy) they are scaled by its ``speed``: the tiny
+# training step measured there (robobert.train.speed) over REFERENCE_STEP_SECONDS.
 SECONDS_PER_TASK_DEMO = 0.65    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
 SECONDS_PER_CONVERTED_FRAME = 0.0013  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
@@ -54,6 +55,8 @@ SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask,
 # about 1.11 of the budget (the default of 40 minutes finishes in about 44; 100 evaluation chains). The
 # training share is the one that gives the default budget the steps of the measured default run (half a
 # step of margin so that rounding down lands on them).
+REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
+MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
 MEASURED_DEFAULT_STEPS = 2899 + 1450  # stage 1 + stage 2 of the default run behind the README's table
 SHARE_COLLECT = 0.14
@@ -97,6 +100,9 @@ class QuickstartConfig(Config):
     not in the paper); 0: off."""
     chains: int = 20
     max_steps: int = 360
+    speed: float = 1.0
+    """This machine's tiny training step over the reference machine's (``REFERENCE_STEP_SECONDS``), measured
+    when the plan was made; every rate of the plan is multiplied by it. 1: as fast."""
     workers: int = 2
     video_chains: int = 1
     seed: int = 0
@@ -121,6 +127,7 @@ class QuickstartConfig(Config):
         require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
+        require(0.0 < self.speed < 100.0, f"speed is a ratio of step times in (0, 100), got {self.speed}")
         require(self.workers >= 1, "workers must be >= 1")
         require(self.video_chains >= 0, "video_chains must be >= 0")
         require(16 <= self.static_size <= 400 and 16 <= self.gripper_size <= 400,
@@ -138,13 +145,19 @@ def seconds_per_train_step(grounding_weight: float) -> float:
     return SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if grounding_weight > 0 else 1.0)
 
 
-def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **overrides: Any) -> QuickstartConfig:
+def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, speed: float = 1.0,
+         **overrides: Any) -> QuickstartConfig:
     """Turn a time budget into work sizes: ``SHARE_COLLECT`` of it collecting, ``SHARE_TRAIN`` training and
     ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%).
 
-    The rates are the module constants (measured on 2 cores); ``overrides`` win over the plan.
+    The rates are the module constants (measured on 2 cores) times ``speed`` (this machine's step time
+    over the reference's, :func:`measure_speed`). The demonstrations and the evaluation chains do not depend
+    on it (they are the dataset and the benchmark); the training steps absorb the difference, so that the
+    whole run takes about as long as on the reference machine (with at least ``MIN_TRAIN_FRACTION`` of
+    the training share's steps). ``overrides`` win over the plan.
     """
     require(budget_minutes > 0, f"budget must be positive, got {budget_minutes}")
+    require(0.0 < speed < 100.0, f"speed is a ratio of step times in (0, 100), got {speed}")
     seconds = budget_minutes * 60.0
     if n_tasks is None:
         from robobert.sim.tasks import parse_tasks
@@ -154,23 +167,36 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, **
     follow_ups = overrides.get("follow_up_tasks", 1)
     demos = seconds * SHARE_COLLECT * workers / (SECONDS_PER_TASK_DEMO * (1 + follow_ups))
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
-    step_s = seconds_per_train_step(overrides.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT))
-    steps = max(20, int(seconds * SHARE_TRAIN / step_s))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
-    fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes,
-                  steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)),
-                  chains=chains, workers=workers)
-    fields.update(overrides)
+    fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes, chains=chains, workers=workers,
+                  speed=float(speed))
+    fields.update({k: v for k, v in overrides.items() if k not in ("steps_stage1", "steps_stage2")})
+    # the time the other phases take here beyond the reference machine's comes out of training
+    others = estimate_seconds(QuickstartConfig(**{**fields, "speed": 1.0, "steps_stage1": 1, "steps_stage2": 1}))
+    extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
+    step_s = seconds_per_train_step(fields.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT)) * speed
+    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra)
+    steps = max(20, int(train_s / step_s))
+    fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
+    fields.update({k: v for k, v in overrides.items() if k in ("steps_stage1", "steps_stage2")})
     return QuickstartConfig(**fields)
 
 
+def measure_speed(threads: int | None = None) -> float:
+    """This machine's ``speed`` for :func:`plan`: the tiny preset's training step measured now
+    (:func:`robobert.train.speed.measure_step_seconds`, about 10 s) over ``REFERENCE_STEP_SECONDS``."""
+    from robobert.train.speed import measure_step_seconds
+
+    return measure_step_seconds(threads=threads) / REFERENCE_STEP_SECONDS
+
+
 def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
-    """Expected wall time of each phase under the measured rates."""
+    """Expected wall time of each phase under the measured rates, scaled by ``cfg.speed``."""
     from robobert.sim.tasks import TASKS, parse_tasks
 
     n_tasks = len(TASKS) if cfg.tasks == "all" else len(parse_tasks(cfg.tasks))
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
-    return {
+    reference = {
         "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
         "train": (cfg.steps_stage1 + cfg.steps_stage2) * seconds_per_train_step(cfg.grounding_weight)
@@ -178,6 +204,7 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }
+    return {k: v * cfg.speed for k, v in reference.items()}
 
 
 class Phases:
@@ -394,6 +421,9 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
                    help="train the vision encoder to locate the named objects too, with this weight beside the action "
                         f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
+    p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
+                   help="this machine's training step time over the reference machine's, for the plan (default: "
+                        "measured, about 10 s; a resumed run keeps its own)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 
@@ -405,7 +435,22 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
                  and k not in ("budget_minutes", "workers", "out")}
     if getattr(args, "no_augment", False):
         overrides["augment"] = False
+    if overrides.get("speed") is None and not {"steps_stage1", "steps_stage2"} <= set(overrides):
+        overrides["speed"] = planned_speed(Path(args.out), getattr(args, "threads", None))
     return plan(args.budget, workers=args.workers, out=args.out, **overrides)
+
+
+def planned_speed(out: Path, threads: int | None = None, log: Callable[[str], None] = print) -> float:
+    """The ``speed`` the plan of ``out`` uses: a resumed quickstart's own (from its saved config), else
+    :func:`measure_speed` now (printed)."""
+    saved = out / QUICKSTART_CONFIG
+    if saved.is_file():
+        return QuickstartConfig.load(saved).speed
+    seconds = measure_speed(threads) * REFERENCE_STEP_SECONDS
+    speed = round(seconds / REFERENCE_STEP_SECONDS, 3)
+    log(f"[robobert] a tiny training step takes {seconds:.2f} s here ({speed:.2f} x the reference machine's "
+        f"{REFERENCE_STEP_SECONDS:.2f} s): the plan's training steps are sized for that (--speed to set it)")
+    return speed
 
 
 def _cli(args: argparse.Namespace) -> int:

@@ -133,12 +133,25 @@ class GroundingConfig(Config):
     """Object grounding of the vision encoder (not in the paper; :mod:`robobert.policy.grounding`): a readout
     per camera that locates each of ``objects`` and the instruction's own object from the token grid,
     trained against object labels (how strongly and when: ``TrainConfig.grounding_weight`` /
-    ``grounding_only_steps``). Empty ``objects``: no readout (the ``paper`` preset: CLIP is pretrained)."""
+    ``grounding_only_steps``). Empty ``objects``: no readout (the ``paper`` preset: CLIP is pretrained).
+
+    ``condition`` feeds the readout's soft-argmax positions to the action head beside each fused frame
+    (:meth:`GroundingHead.condition`): ``"target"`` the instruction's object, ``"all"`` every named object and
+    it, ``"none"`` nothing (the readout then only shapes the encoder through its loss)."""
 
     objects: tuple[str, ...] = ()
+    condition: Literal["none", "target", "all"] = "none"
 
     def validate(self) -> None:
         require(len(set(self.objects)) == len(self.objects), f"grounding.objects has duplicates: {self.objects}")
+        require(self.condition in ("none", "target", "all"),
+                f"grounding.condition must be none, target or all, got {self.condition!r}")
+        require(self.condition == "none" or bool(self.objects),
+                f"grounding.condition={self.condition!r} needs a grounding readout (grounding.objects)")
+
+    def positions_per_camera(self) -> int:
+        """How many (x, y) positions per camera and frame the readout adds to the action head's condition."""
+        return {"none": 0, "target": 1, "all": len(self.objects) + 1}[self.condition]
 
 
 @dataclasses.dataclass
@@ -229,9 +242,9 @@ class PolicyConfig(Config):
     @property
     def cond_dim(self) -> int:
         """Width of the UNet's global condition: To fused frames (pooled vector + keypoint coordinates of every
-        camera) + To proprio vectors."""
-        return self.n_obs_steps * (self.fusion.d_model + 2 * self.fusion.keypoints * len(self.cameras)
-                                   + self.proprio_dim)
+        camera + the grounding readout's positions, ``grounding.condition``) + To proprio vectors."""
+        positions = self.fusion.keypoints + self.grounding.positions_per_camera()
+        return self.n_obs_steps * (self.fusion.d_model + 2 * positions * len(self.cameras) + self.proprio_dim)
 
     def executed_slice(self, whole_horizon: bool = False) -> slice:
         """Where the executed actions lie in a ``(T, A)`` chunk planned from To frames: ``[To-1, To-1+Ta)``

@@ -68,6 +68,20 @@ class GroundingHead(nn.Module):
             out[cam] = torch.einsum("btnk,nc->btkc", logits.softmax(dim=2), grid)
         return out
 
+    def condition(self, tokens: Mapping[str, torch.Tensor], which: str) -> torch.Tensor:
+        """What the action head is given of the readout (``GroundingConfig.condition``): ``(B, To, n_cam * P * 2)``,
+        camera by camera P positions as (x, y) in ``[-1, 1]`` (the keypoints' convention): ``"target"`` the
+        instruction's object (P = 1), ``"all"`` the K named objects, then it (P = K + 1).
+
+        Detached: the action loss does not move the readout, which stays what the labels taught it, so the
+        head learns to follow the place the encoder found rather than to reshape it."""
+        if which not in ("target", "all"):
+            raise ValueError(f"grounding condition must be 'target' or 'all', got {which!r}")
+        located = self.locate({cam: tokens[cam] for cam in self.cameras})
+        parts = [(located[cam][:, :, -1:] if which == "target" else located[cam]).detach() * 2.0 - 1.0
+                 for cam in self.cameras]
+        return torch.cat([p.flatten(2) for p in parts], dim=-1)
+
     def loss(self, tokens: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Tensor],
              image_sizes: Mapping[str, tuple[int, int]], target_object: torch.Tensor | None = None,
              mixup_lambda: torch.Tensor | float | None = None, mixup_perm: torch.Tensor | None = None,

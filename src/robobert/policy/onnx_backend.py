@@ -50,10 +50,17 @@ class _Vision(nn.Module):
         return self.vision(pixels, film)
 
 
+def _fusion_modules(policy: "RoboBERTPolicy") -> list[nn.Module]:
+    """The modules whose weights the fusion graph holds: the decoder, the normaliser (proprio) and, when the
+    action head is given its positions (``grounding.condition``), the grounding readout."""
+    extra = [policy.grounding] if policy.config.grounding.condition != "none" else []
+    return [policy.fusion, policy.normalizer, *extra]
+
+
 class _Fusion(nn.Module):
     def __init__(self, policy: "RoboBERTPolicy", with_proprio: bool):
         super().__init__()
-        self.policy_modules = nn.ModuleList([policy.fusion, policy.normalizer])
+        self.policy_modules = nn.ModuleList(_fusion_modules(policy))
         self._fuse = policy.fuse_eager
         self.cameras = tuple(policy.config.cameras)
         self.with_proprio = with_proprio
@@ -195,7 +202,7 @@ class OnnxBackend:
             example.append(torch.randn(2, *proprio.shape[1:]))
         names = [f"tokens_{c}" for c in cams] + ["queries", "query_mask"] + (["proprio"] if with_proprio else [])
         key = f"fusion_q{queries.shape[1]}_t" + "x".join(str(tokens[c].shape[2]) for c in cams)
-        g = self.graph(key, _Fusion(policy, with_proprio), [policy.fusion, policy.normalizer],
+        g = self.graph(key, _Fusion(policy, with_proprio), _fusion_modules(policy),
                        example, names, {n: {0: "batch"} for n in names})
         return g.run(*[x if x.dtype == torch.bool else x.float() for x in inputs]).to(queries.device)
 

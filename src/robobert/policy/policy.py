@@ -3,7 +3,8 @@
     instruction -> BERT (cached when frozen) -> perceiver connector -> queries (B, Lq, d)
     cameras (B, To, H, W, 3) -> shared vision encoder -> tokens {cam: (B, To, N, D_vis)}
         (with ``vision.language_film`` the conv encoder is FiLM-conditioned on the queries' masked mean)
-    fusion decoder + masked max-pool -> (B, To, d) [++ keypoints (B, To, n_cam*2K)] [++ proprio (B, To, P)]
+    fusion decoder + masked max-pool -> (B, To, d) [++ keypoints (B, To, n_cam*2K)]
+        [++ grounding positions (B, To, n_cam*2P), grounding.condition] [++ proprio (B, To, P)]
         -> condition (B, cond_dim)
     ConditionalUnet1D + DDPM/DDIM -> normalised chunk (B, T, A) -> raw actions (B, T, A)
 
@@ -212,13 +213,17 @@ class RoboBERTPolicy(nn.Module):
     def fuse(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
              proprio: torch.Tensor | None = None) -> torch.Tensor:
         """Fusion of connector queries ``(B, Lq, d)`` with image tokens -> condition ``(B, cond_dim)``
-        (``PolicyConfig.cond_dim``: To x (d + keypoint coordinates + P)), through the inference backend."""
+        (``PolicyConfig.cond_dim``: To x (d + keypoint coordinates + grounding positions + P)), through the
+        inference backend."""
         return self._runtime(queries.device).fuse(tokens, queries, query_mask, proprio)
 
     def fuse_eager(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
                    proprio: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`fuse` with the eager modules (what the backends export)."""
         fused = self.fusion(queries, query_mask, tokens)
+        if self.config.grounding.condition != "none":
+            fused = torch.cat([fused, self.grounding.condition(tokens, self.config.grounding.condition).to(fused.dtype)],
+                              dim=-1)
         if self.config.proprio_dim:
             fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
         return fused.flatten(1)

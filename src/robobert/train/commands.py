@@ -97,6 +97,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grounding-weight", type=float, metavar="W",
                    help="weight of the object-grounding loss beside the action loss in every stage (needs a policy "
                         "with a grounding head, e.g. tiny, and a store with object labels; not in the paper)")
+    p.add_argument("--grounding-condition", choices=("none", "target", "all"),
+                   help="give the action head the grounding readout's positions: of the instruction's object "
+                        "(target) or of every named object too (all); needs a grounding head")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--no-tensorboard", action="store_true")
@@ -132,7 +135,12 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 
 def _policy_overrides(policy, args: argparse.Namespace):
-    """``--text-encoder`` / ``--vision-model`` applied to a PolicyConfig."""
+    """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` applied to a PolicyConfig."""
+    if getattr(args, "grounding_condition", None):
+        if not policy.grounding.objects:
+            raise ConfigError(f"--grounding-condition needs a policy with a grounding head; preset {policy.name!r} "
+                              f"has none (grounding.objects is empty)")
+        policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:
