@@ -82,8 +82,32 @@ def test_overwrite_says_what_goes_and_keeps_a_users_old_folder(calvin, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s", "s.old", "training"]
 
 
-def test_a_store_parked_by_a_killed_install_is_cleaned_up(calvin, tmp_path):
+def test_a_store_parked_by_a_killed_install_is_cleaned_up(calvin, tmp_path, monkeypatch):
+    import robobert.files
+
     convert(calvin, tmp_path / "s", progress=False, workers=1)
-    parked = shutil.copytree(tmp_path / "s", tmp_path / ".old-s")  # where robobert.files.install_folder parks it
+    real_replace = os.replace
+
+    def killed_between_the_renames(src, dst):
+        if Path(dst) == tmp_path / "s":  # the old store went aside, the new one is not in place yet
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    monkeypatch.setattr(robobert.files.os, "replace", killed_between_the_renames)
+    with pytest.raises(KeyboardInterrupt):
+        convert(calvin, tmp_path / "s", chunk_frames=16, overwrite=True, progress=False, workers=1)
+    monkeypatch.setattr(robobert.files.os, "replace", real_replace)
+    parked = tmp_path / ".old-s"
+    assert (parked / "s" / "manifest.json").is_file()
     convert(calvin, tmp_path / "s", chunk_frames=16, overwrite=True, progress=False, workers=1)
-    assert not parked.exists()
+    assert not parked.exists() and (tmp_path / "s" / "manifest.json").is_file()
+
+
+def test_a_folder_of_that_name_that_robobert_did_not_park_is_kept(calvin, tmp_path):
+    convert(calvin, tmp_path / "s", progress=False, workers=1)
+    mine = tmp_path / ".old-s"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not left there by robobert"):
+        convert(calvin, tmp_path / "s", chunk_frames=16, overwrite=True, progress=False, workers=1)
+    assert (mine / "notes.txt").read_text() == "mine" and (tmp_path / "s" / "manifest.json").is_file()

@@ -31,7 +31,7 @@ from typing import Any, Iterator
 MARKER = ".robobert"
 LOCK_FILE = ".robobert.lock"
 STAGING_PREFIX = ".tmp-"    # a folder being written: ``<parent>/.tmp-<name>`` until it is installed as ``<name>``
-_ASIDE_PREFIX = ".old-"     # a replaced folder, between the two renames of install_folder(keep_others=False)
+_ASIDE_PREFIX = ".old-"     # holds a replaced folder between the two renames of install_folder(keep_others=False)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -133,10 +133,15 @@ def install_folder(staged: str | Path, dest: str | Path, *, keep_others: bool = 
         move_files_into(staged, dest)
         return dest
     aside = dest.with_name(f"{_ASIDE_PREFIX}{dest.name}")
-    if aside.exists():
+    if aside.exists():  # left by an install killed between its renames, or somebody else's folder
+        if not is_owned(aside, "aside"):
+            raise FileExistsError(f"{aside} is in the way of replacing {dest} and was not left there by robobert: "
+                                  f"move or remove it")
         shutil.rmtree(aside)
     if dest.exists():
-        os.replace(dest, aside)
+        aside.mkdir()
+        mark_owned(aside, "aside")  # before the old folder goes in: a later install knows it may remove it
+        os.replace(dest, aside / dest.name)
     os.replace(staged, dest)
     _fsync_dir(dest.parent)
     shutil.rmtree(aside, ignore_errors=True)
