@@ -71,6 +71,11 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                                  tmp_path / "mirror_run", tmp_path / "mirror_policy", progress=False)
     saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
     assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
+    # so is the readout as the action head's input
+    train_policy(cfg.replace(grounding_condition="target", steps_stage1=2, steps_stage2=2), out / "store",
+                 tmp_path / "cond_run", tmp_path / "cond_policy", progress=False)
+    policy_cfg = json.loads((tmp_path / "cond_policy" / "config.json").read_text())
+    assert policy_cfg["grounding"]["condition"] == "target"
     limits = json.loads((mirror_dir / "stats.json").read_text())
     for dim in (0, 3, 5):  # x, roll, yaw change sign in the mirror: the limits the policy learns cover both sides
         assert limits["min"][dim] == pytest.approx(-limits["max"][dim]), (dim, limits)

@@ -98,6 +98,9 @@ class QuickstartConfig(Config):
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
+    grounding_condition: str = "none"
+    """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
+    "target" (where the instruction's object is) or "all"."""
     chains: int = 20
     max_steps: int = 360
     speed: float = 1.0
@@ -125,6 +128,8 @@ class QuickstartConfig(Config):
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
+        require(self.grounding_condition in ("none", "target", "all"),
+                f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(0.0 < self.speed < 100.0, f"speed is a ratio of step times in (0, 100), got {self.speed}")
@@ -324,7 +329,9 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             augment = AugmentConfig() if cfg.augment else AugmentConfig.none()
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
-        run_cfg = RunConfig(out=str(run), recipe=recipe, policy=make_preset("tiny"),
+        policy = make_preset("tiny")
+        policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition))
+        run_cfg = RunConfig(out=str(run), recipe=recipe, policy=policy,
                             data=DataConfig(path=str(store), augment=augment))
 
         def stage_train(stage, steps: int, seed: int):
@@ -421,6 +428,9 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
                    help="train the vision encoder to locate the named objects too, with this weight beside the action "
                         f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
+    p.add_argument("--grounding-condition", choices=("none", "target", "all"), default=None,
+                   help="give the action head the grounding readout's positions: of the instruction's object "
+                        "(target) or of every named object too (all); default none")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
                         "measured, about 10 s; a resumed run keeps its own)")
