@@ -38,31 +38,29 @@ PHASES = ("collect", "convert", "train", "evaluate", "report")
 QUICKSTART_CONFIG = "quickstart_config.json"
 PHASES_FILE = "phases.json"
 
-# Rates measured on the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running) from the
-# phase times of the default quickstart (README): they turn a time budget into work sizes and estimate
-# the time left. On another machine (or this one when busy) they are scaled by its ``speed``: the tiny
-# training step measured there (robobert.train.speed) over REFERENCE_STEP_SECONDS.
-SECONDS_PER_TASK_DEMO = 0.65    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
-SECONDS_PER_CONVERTED_FRAME = 0.0013  # one frame into the store (cameras 96 + 84)
-FRAMES_PER_TASK_DEMO = 68       # frames one recorded subtask adds (measured mean)
-SECONDS_PER_TRAIN_STEP = 0.42   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
-                                # on, checkpoints and validation included (FiLM + keypoints: 4436 in 1861 s)
+# Rates of the reference machine (2 CPU cores, torch 2.13 CPU, nothing else running): they turn a time
+# budget into work sizes and estimate the time left. On another machine (or this one when busy) they are
+# scaled by its ``speed``: the tiny training step measured there (robobert.train.speed) over
+# REFERENCE_STEP_SECONDS. Derived from the phase times of the default quickstart of 2026-12-17 (revision
+# 92236c0, README), divided by the speed it measured (1.436).
+REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
+SECONDS_PER_TASK_DEMO = 0.82    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
+SECONDS_PER_CONVERTED_FRAME = 0.0020  # one frame into the store (cameras 96 + 84)
+FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mean)
+SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
+                                # on, checkpoints and validation included: 2454 steps in 2155 s at speed 1.436
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
-SECONDS_PER_CHAIN = 8.0         # one evaluation chain of 360 steps per subtask, per worker: 6.9 s measured at
-                                # an average length of 0.24, 8.2 s at 0.59; longer chains take longer
-# Shares of the budget each phase gets; converting takes what the demonstrations need. They add up to
-# about 1.11 of the budget (the default of 40 minutes finishes in about 44; 100 evaluation chains). The
-# training share is the one that gives the default budget the steps of the measured default run (half a
-# step of margin so that rounding down lands on them).
-REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
+SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask, per worker (at an average length of 0.21);
+                                # longer chains take longer
+# Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
+# records 5 demonstrations per task and scene and evaluates 100 chains; training gets what keeps the whole
+# run near 44 minutes at the reference speed (on a slower machine it gets less: :func:`plan`).
 MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
-MEASURED_DEFAULT_STEPS = 2899 + 1450  # stage 1 + stage 2 of the default run behind the README's table
-SHARE_COLLECT = 0.14
-SHARE_TRAIN = ((MEASURED_DEFAULT_STEPS + 0.5) * SECONDS_PER_TRAIN_STEP * GROUNDING_STEP_FACTOR
-               / (DEFAULT_BUDGET_MINUTES * 60.0))
-SHARE_EVALUATE = 0.167          # 100 chains at SECONDS_PER_CHAIN on 2 workers
+SHARE_COLLECT = 0.172
+SHARE_TRAIN = 0.73
+SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
