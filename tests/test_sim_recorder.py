@@ -139,8 +139,10 @@ def test_interrupted_collect_resumes(tmp_path):
     cmd = [sys.executable, "-m", "robobert.cli", "collect", str(tmp_path), "--scenes", "C",
            "--tasks", ",".join(tasks), "--episodes-per-task", "1", "--static-size", "32",
            "--gripper-size", "16", "--workers", "1"]
+    # a shell's background job inherits an ignored SIGINT; Ctrl-C is what this test is about, so restore it
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+                            env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     units = tmp_path / ".units" / "training"
     deadline = time.time() + 300
     while time.time() < deadline and not (units.is_dir() and list(units.glob("C_*.npz"))):
