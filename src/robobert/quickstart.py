@@ -32,6 +32,7 @@ from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
 from robobert.files import atomic_write_json, copy_folder
+from robobert.policy.configuration import GROUNDING_CONDITIONS, GroundingCondition
 from robobert.sim.scenes import MAX_JITTER
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
@@ -96,7 +97,7 @@ class QuickstartConfig(Config):
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
-    grounding_condition: str = "none"
+    grounding_condition: GroundingCondition = "none"
     """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
     "target" (where the instruction's object is) or "all"."""
     chains: int = 20
@@ -126,7 +127,7 @@ class QuickstartConfig(Config):
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
-        require(self.grounding_condition in ("none", "target", "all"),
+        require(self.grounding_condition in GROUNDING_CONDITIONS,
                 f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
@@ -426,7 +427,7 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
                    help="train the vision encoder to locate the named objects too, with this weight beside the action "
                         f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
-    p.add_argument("--grounding-condition", choices=("none", "target", "all"), default=None,
+    p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS, default=None,
                    help="give the action head the grounding readout's positions: of the instruction's object "
                         "(target) or of every named object too (all); default none")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
@@ -454,9 +455,8 @@ def planned_speed(out: Path, threads: int | None = None, log: Callable[[str], No
     saved = out / QUICKSTART_CONFIG
     if saved.is_file():
         return QuickstartConfig.load(saved).speed
-    seconds = measure_speed(threads) * REFERENCE_STEP_SECONDS
-    speed = round(seconds / REFERENCE_STEP_SECONDS, 3)
-    log(f"[robobert] a tiny training step takes {seconds:.2f} s here ({speed:.2f} x the reference machine's "
+    speed = round(measure_speed(threads), 3)
+    log(f"[robobert] a tiny training step takes {speed * REFERENCE_STEP_SECONDS:.2f} s here ({speed:.2f} x the reference machine's "
         f"{REFERENCE_STEP_SECONDS:.2f} s): the plan's training steps are sized for that (--speed to set it)")
     return speed
 

@@ -9,6 +9,7 @@ It round-trips through ``config.json`` inside every checkpoint folder.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import field
 from typing import Any, Literal
 
@@ -128,6 +129,10 @@ class FusionConfig(Config):
         require(0.0 <= self.dropout < 1.0, "fusion.dropout must be in [0, 1)")
 
 
+GroundingCondition = Literal["none", "target", "all"]
+GROUNDING_CONDITIONS: tuple[str, ...] = typing.get_args(GroundingCondition)  # what the action head is given
+
+
 @dataclasses.dataclass
 class GroundingConfig(Config):
     """Object grounding of the vision encoder (not in the paper; :mod:`robobert.policy.grounding`): a readout
@@ -140,11 +145,11 @@ class GroundingConfig(Config):
     it, ``"none"`` nothing (the readout then only shapes the encoder through its loss)."""
 
     objects: tuple[str, ...] = ()
-    condition: Literal["none", "target", "all"] = "none"
+    condition: GroundingCondition = "none"
 
     def validate(self) -> None:
         require(len(set(self.objects)) == len(self.objects), f"grounding.objects has duplicates: {self.objects}")
-        require(self.condition in ("none", "target", "all"),
+        require(self.condition in GROUNDING_CONDITIONS,
                 f"grounding.condition must be none, target or all, got {self.condition!r}")
         require(self.condition == "none" or bool(self.objects),
                 f"grounding.condition={self.condition!r} needs a grounding readout (grounding.objects)")

@@ -77,7 +77,7 @@ class GroundingHead(nn.Module):
         head learns to follow the place the encoder found rather than to reshape it."""
         if which not in ("target", "all"):
             raise ValueError(f"grounding condition must be 'target' or 'all', got {which!r}")
-        located = self.locate({cam: tokens[cam] for cam in self.cameras})
+        located = self.locate(tokens)
         parts = [(located[cam][:, :, -1:] if which == "target" else located[cam]).detach() * 2.0 - 1.0
                  for cam in self.cameras]
         return torch.cat([p.flatten(2) for p in parts], dim=-1)

@@ -20,7 +20,7 @@ from robobert.config import ConfigError
 from robobert.data.config import AugmentConfig
 from robobert.data.sources import DataError
 from robobert.files import FolderBusyError
-from robobert.policy.configuration import PRESETS, make_preset
+from robobert.policy.configuration import GROUNDING_CONDITIONS, PRESETS, make_preset
 from robobert.policy.hub import EncoderUnavailable
 
 # Every ``robobert`` command imports this module to list its verbs: what loads torch (the policy, the data,
@@ -97,7 +97,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grounding-weight", type=float, metavar="W",
                    help="weight of the object-grounding loss beside the action loss in every stage (needs a policy "
                         "with a grounding head, e.g. tiny, and a store with object labels; not in the paper)")
-    p.add_argument("--grounding-condition", choices=("none", "target", "all"),
+    p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS,
                    help="give the action head the grounding readout's positions: of the instruction's object "
                         "(target) or of every named object too (all); needs a grounding head")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
@@ -136,10 +136,7 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 def _policy_overrides(policy, args: argparse.Namespace):
     """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` applied to a PolicyConfig."""
-    if getattr(args, "grounding_condition", None):
-        if not policy.grounding.objects:
-            raise ConfigError(f"--grounding-condition needs a policy with a grounding head; preset {policy.name!r} "
-                              f"has none (grounding.objects is empty)")
+    if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
