@@ -2,11 +2,12 @@
 
 One optimizer step (loss, backward, AdamW) on the same synthetic batch at the quickstart's sizes (static
 96x96, gripper 84x84, To=2, batch 32, labels for the 9 named objects in both cameras), alternating the
-plain action loss and the action loss plus the grounding loss (weight > 0), ``--repeats`` rounds of
-``--steps`` steps each; prints the median step time of each and their ratio. Run it beside other work
-only for the ratio: the two variants share the machine's state round by round.
+plain action loss, the action loss plus the grounding loss (weight > 0) and, with ``--frames N``, that plus
+the grounding loss of N labelled still frames (``train.grounding_frames``, To = 1), ``--repeats`` rounds of
+``--steps`` steps each; prints the median step time of each and their ratios. Run it beside other work
+only for the ratios: the variants share the machine's state round by round.
 
-    python benchmarks/grounding_cost.py --threads 2
+    python benchmarks/grounding_cost.py --threads 2 --frames 16
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--weight", type=float, default=0.2)
+    ap.add_argument("--frames", type=int, default=0, help="also time the step with N grounding frames beside it")
     args = ap.parse_args(argv)
 
     import torch
@@ -62,30 +64,40 @@ def main(argv: list[str] | None = None) -> int:
              "object_labels": {"rgb_static": labels(96), "rgb_gripper": labels(84)},
              "target_object": torch.from_numpy(rng.integers(-1, k, b))}
 
-    def step(weight: float) -> None:
+    n = args.frames
+    frames = {"images": {"rgb_static": torch.from_numpy(rng.integers(0, 256, (n, 1, 96, 96, 3), dtype=np.uint8)),
+                         "rgb_gripper": torch.from_numpy(rng.integers(0, 256, (n, 1, 84, 84, 3), dtype=np.uint8))},
+              "object_labels": {"rgb_static": labels(96)[:n, :1], "rgb_gripper": labels(84)[:n, :1]},
+              "instruction": ["push the button"] * n, "target_object": torch.full((n,), 3)}
+
+    def step(variant: str) -> None:
+        weight = 0.0 if variant == "plain" else args.weight
         loss, _ = policy.loss(batch, grounding_weight=weight)
+        if variant == "frames":
+            loss = loss + weight * policy.frames_grounding_loss(frames)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    for w in (0.0, args.weight):  # warm-up
-        step(w)
-    times: dict[float, list[float]] = {0.0: [], args.weight: []}
+    variants = ["plain", "grounded"] + (["frames"] if n else [])
+    for v in variants:  # warm-up
+        step(v)
+    times: dict[str, list[float]] = {v: [] for v in variants}
     for _ in range(args.repeats):
-        for w in times:
+        for v in times:
             t0 = time.perf_counter()
             for _ in range(args.steps):
-                step(w)
-            times[w].append((time.perf_counter() - t0) / args.steps)
-    plain, grounded = statistics.median(times[0.0]), statistics.median(times[args.weight])
-    print(f"machine: {machine_line()}; torch threads {args.threads} (shared machine: compare the ratio)")
+                step(v)
+            times[v].append((time.perf_counter() - t0) / args.steps)
+    med = {v: statistics.median(t) for v, t in times.items()}
+    names = {"plain": "action loss", "grounded": f"action + grounding (weight {args.weight})",
+             "frames": f"action + grounding + {n} grounding frames"}
+    print(f"machine: {machine_line()}; torch threads {args.threads} (shared machine: compare the ratios)")
     print(f"tiny, batch {b}, static 96 + gripper 84, To 2; {args.repeats} rounds x {args.steps} steps, alternating")
-    print("| variant | median s per step | rounds |")
-    print("|---|---:|---|")
-    print(f"| action loss | {plain:.3f} | {', '.join(f'{t:.3f}' for t in times[0.0])} |")
-    print(f"| action + grounding (weight {args.weight}) | {grounded:.3f} | "
-          f"{', '.join(f'{t:.3f}' for t in times[args.weight])} |")
-    print(f"ratio grounded / plain: {grounded / plain:.3f}")
+    print("| variant | median s per step | ratio to the action loss | rounds |")
+    print("|---|---:|---:|---|")
+    for v in variants:
+        print(f"| {names[v]} | {med[v]:.3f} | {med[v] / med['plain']:.3f} | {', '.join(f'{t:.3f}' for t in times[v])} |")
     return 0
 
 

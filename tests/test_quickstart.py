@@ -19,7 +19,8 @@ EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 def _tiny(out) -> QuickstartConfig:
     return plan(2.0, workers=1, out=str(out), tasks="open_drawer,turn_on_led", episodes_per_task=1, follow_up_tasks=0,
-                steps_stage1=6, steps_stage2=4, batch_size=4, chains=2, max_steps=12, video_chains=1)
+                steps_stage1=6, steps_stage2=4, batch_size=4, chains=2, max_steps=12, video_chains=1,
+                grounding_frames=6, grounding_frames_per_batch=2)
 
 
 def test_plan_scales_with_budget():
@@ -58,6 +59,12 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                  "policy/config.json", "policy/model.safetensors", "policy/demonstrations.json"):
         assert (out / name).is_file(), name
     assert list(out.glob("rollout.*")), "a rollout video of the first chain"
+    # grounding frames rendered beside the data, at the store's sizes, and drawn by both stages
+    frames = json.loads((out / "grounding_frames" / "manifest.json").read_text())
+    assert frames["n_frames"] == 6 and frames["sizes"] == {"rgb_static": [96, 96], "rgb_gripper": [84, 84]}
+    run_cfg = json.loads((out / "train" / "run_config.json").read_text())
+    assert run_cfg["data"]["grounding_frames"] == str(out / "grounding_frames")
+    assert run_cfg["stage1"]["train"]["grounding_frames"] == run_cfg["stage2"]["train"]["grounding_frames"] == 2
     # cameras rendered at the sizes the tiny preset consumes, in collection and in evaluation alike
     assert store_camera_sizes(out / "store") == (cfg.static_size, cfg.gripper_size) == (96, 84)
     assert json.loads((out / "eval" / "results.json").read_text())["meta"]["config"]["static_size"] == [96, 96]
@@ -220,3 +227,15 @@ def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
     assert steps(grounded) < steps(plain) and steps(grounded) / steps(plain) == pytest.approx(1 / 1.02, abs=0.002)
     assert abs(estimate_seconds(grounded)["train"] - estimate_seconds(plain)["train"]) < 5.0
+
+
+def test_grounding_frames_cost_their_render_and_their_steps():
+    plain, framed = plan(40), plan(40, grounding_frames=20000)
+    steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
+    assert framed.grounding_frames == 20000 and plain.grounding_frames == 0
+    assert steps(framed) < steps(plain) / 1.2  # the step's measured factor (16 frames) and the render's time
+    assert estimate_seconds(framed)["collect"] - estimate_seconds(plain)["collect"] == pytest.approx(
+        20000 * 0.020 / 2, rel=0.01)
+    assert abs(sum(estimate_seconds(framed).values()) - sum(estimate_seconds(plain).values())) < 60
+    with pytest.raises(ConfigError, match="grounding_weight"):
+        QuickstartConfig(grounding_frames=10, grounding_weight=0.0)

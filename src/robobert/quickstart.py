@@ -52,6 +52,8 @@ SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch
                                 # on, checkpoints and validation included: 2454 steps in 2155 s at speed 1.436
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
+SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobert grounding-frames), per worker
+GROUNDING_FRAMES_STEP_FACTOR = 1.25  # a step with 16 grounding frames beside the batch, relative to one without
 SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask, per worker (at an average length of 0.21);
                                 # longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
@@ -97,6 +99,11 @@ class QuickstartConfig(Config):
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
+    grounding_frames: int = 0
+    """Labelled still frames in random fixture layouts rendered after the demonstrations
+    (``robobert.sim.grounding_frames``, not in the paper or CALVIN) for the grounding loss; 0: none."""
+    grounding_frames_per_batch: int = 16
+    """Grounding frames drawn beside every training batch (``train.grounding_frames``) when there are any."""
     grounding_condition: GroundingCondition = "none"
     """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
     "target" (where the instruction's object is) or "all"."""
@@ -127,6 +134,11 @@ class QuickstartConfig(Config):
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
+        require(self.grounding_frames >= 0, f"grounding_frames must be >= 0, got {self.grounding_frames}")
+        require(self.grounding_frames_per_batch >= 1,
+                f"grounding_frames_per_batch must be >= 1, got {self.grounding_frames_per_batch}")
+        require(self.grounding_frames == 0 or self.grounding_weight > 0,
+                "grounding_frames need a grounding_weight > 0")
         require(self.grounding_condition in GROUNDING_CONDITIONS,
                 f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
         require(self.chains >= 1, "chains must be >= 1")
@@ -144,15 +156,23 @@ class QuickstartConfig(Config):
                 "gripper_size": (self.gripper_size, self.gripper_size)}
 
 
-def seconds_per_train_step(grounding_weight: float) -> float:
-    """One optimizer step at batch 32 under the measured rates, with the grounding loss when its weight > 0."""
-    return SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR if grounding_weight > 0 else 1.0)
+def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0) -> float:
+    """One optimizer step at batch 32 under the measured rates, with the grounding loss when its weight > 0 and
+    ``frames_per_batch`` grounding frames beside it (their cost taken as proportional to their number)."""
+    if grounding_weight <= 0:
+        return SECONDS_PER_TRAIN_STEP
+    return SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR + (GROUNDING_FRAMES_STEP_FACTOR - 1.0) * frames_per_batch / 16)
+
+
+def _step_seconds(cfg: QuickstartConfig) -> float:
+    return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0)
 
 
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, speed: float = 1.0,
          **overrides: Any) -> QuickstartConfig:
     """Turn a time budget into work sizes: ``SHARE_COLLECT`` of it collecting, ``SHARE_TRAIN`` training and
-    ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%).
+    ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%); rendering grounding frames
+    comes out of training's share.
 
     The rates are the module constants (measured on 2 cores) times ``speed`` (this machine's step time
     over the reference's, :func:`measure_speed`). The demonstrations and the evaluation chains do not depend
@@ -178,8 +198,9 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     # the time the other phases take here beyond the reference machine's comes out of training
     others = estimate_seconds(QuickstartConfig(**{**fields, "speed": 1.0, "steps_stage1": 1, "steps_stage2": 1}))
     extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
-    step_s = seconds_per_train_step(fields.get("grounding_weight", DEFAULT_GROUNDING_WEIGHT)) * speed
-    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra)
+    step_s = _step_seconds(QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1})) * speed
+    render = fields.get("grounding_frames", 0) * SECONDS_PER_GROUNDING_FRAME / workers * speed  # from training's share
+    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render)
     steps = max(20, int(train_s / step_s))
     fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
     fields.update({k: v for k, v in overrides.items() if k in ("steps_stage1", "steps_stage2")})
@@ -201,10 +222,10 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     n_tasks = len(TASKS) if cfg.tasks == "all" else len(parse_tasks(cfg.tasks))
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
     reference = {
-        "collect": demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks) / cfg.workers,
+        "collect": (demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks)
+                    + cfg.grounding_frames * SECONDS_PER_GROUNDING_FRAME) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
-        "train": (cfg.steps_stage1 + cfg.steps_stage2) * seconds_per_train_step(cfg.grounding_weight)
-                 * cfg.batch_size / 32,
+        "train": (cfg.steps_stage1 + cfg.steps_stage2) * _step_seconds(cfg) * cfg.batch_size / 32,
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }
@@ -226,6 +247,9 @@ class Phases:
 def _fmt(seconds: float) -> str:
     seconds = int(max(0, seconds))
     return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+GROUNDING_FRAMES = "grounding_frames"  # the rendered grounding frames, beside the data folder and the store
 
 
 def _paths(out: Path) -> dict[str, Path]:
@@ -283,7 +307,15 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
                          workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
                          fixture_swap=cfg.fixture_swap, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
-    return {"frames": len(list(split.glob("episode_*.npz")))}
+    done = {"frames": len(list(split.glob("episode_*.npz")))}
+    if cfg.grounding_frames:
+        from robobert.sim.grounding_frames import GroundingFramesConfig, render_grounding_frames
+
+        gcfg = GroundingFramesConfig(scenes=list(cfg.train_scenes), frames=cfg.grounding_frames, seed=cfg.seed,
+                                     workers=cfg.workers, static_size=(cfg.static_size, cfg.static_size),
+                                     gripper_size=(cfg.gripper_size, cfg.gripper_size))
+        done["grounding_frames"] = len(render_grounding_frames(gcfg, data.parent / GROUNDING_FRAMES, progress))
+    return done
 
 
 def _convert(data: Path, store_dir: Path, progress: bool) -> dict[str, Any]:
@@ -330,13 +362,16 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         policy = make_preset("tiny")
         policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition))
+        frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         run_cfg = RunConfig(out=str(run), recipe=recipe, policy=policy,
-                            data=DataConfig(path=str(store), augment=augment))
+                            data=DataConfig(path=str(store), augment=augment,
+                                            grounding_frames=None if frames is None else str(frames)))
 
         def stage_train(stage, steps: int, seed: int):
             return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed, lr=LEARNING_RATE,
                                        warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10),
-                                       grounding_weight=cfg.grounding_weight)
+                                       grounding_weight=cfg.grounding_weight,
+                                       grounding_frames=cfg.grounding_frames_per_batch if frames is not None else 0)
 
         run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
@@ -427,6 +462,11 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
                    help="train the vision encoder to locate the named objects too, with this weight beside the action "
                         f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
+    p.add_argument("--grounding-frames", type=int, default=None, metavar="N",
+                   help="render N labelled still frames in random fixture layouts after the demonstrations and train "
+                        "the grounding loss on them too (robobert.sim.grounding_frames; not in the paper; 0: none)")
+    p.add_argument("--grounding-frames-per-batch", type=int, default=None, metavar="N",
+                   help="grounding frames beside every training batch (default 16)")
     p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS, default=None,
                    help="give the action head the grounding readout's positions: of the instruction's object "
                         "(target) or of every named object too (all); default none")

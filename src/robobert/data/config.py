@@ -195,6 +195,10 @@ class DataConfig(Config):
     (``robobert.data.resize``); ``align_data_with_policy`` sets the policy's input sizes, and training on
     a GPU leaves the resize to the GPU. Empty: the stored size."""
 
+    grounding_frames: str | None = None
+    """A folder of labelled still frames in random fixture layouts (``robobert grounding-frames``,
+    :mod:`robobert.data.grounding_frames`) that ``train.grounding_frames`` draws from; None: none."""
+
     def validate(self) -> None:
         for cam, size in self.image_sizes.items():
             require(size >= 8, f"image_sizes[{cam!r}] too small: {size}")

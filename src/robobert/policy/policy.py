@@ -292,6 +292,21 @@ class RoboBERTPolicy(nn.Module):
         logs["loss"] = float(total.detach())
         return total, logs
 
+    def frames_grounding_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """The grounding loss alone on a batch of labelled still frames (no actions; :mod:`robobert.data.grounding_frames`):
+        ``images {cam: (B, To, H, W, 3)}``, ``object_labels {cam: (B, To, K, 3)}``, ``target_object (B,)`` and
+        ``instruction`` (or ``lang_emb`` / ``lang_mask``); ``translate_shift`` / ``warped`` as the augmenter
+        records them. Scalar."""
+        if self.grounding is None:
+            raise ValueError("grounding frames need a policy with a grounding head (grounding.objects)")
+        images = check_images(batch.get("images"), self.config.cameras, None)
+        b = next(iter(images.values())).shape[0]
+        queries, query_mask = self.connector(*self._language(batch, b))
+        tokens = self.encode_images(images, self.vision_film(queries, query_mask))
+        return self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
+                                   batch.get("target_object"), shifts=batch.get("translate_shift"),
+                                   warped=batch.get("warped"))
+
     def locate_objects(self, images: Mapping[str, Any], instruction: str | list[str]) -> dict[str, torch.Tensor]:
         """Where the grounding head puts each object: ``{cam: (B, To, K + 1, 2)}`` normalised (x, y) in [0, 1]
         of the image (the last row: the instruction's object), for frames ``{cam: (B, To, H, W, 3)}``."""

@@ -85,10 +85,13 @@ def gripper_view_from_tcp(tcp_pos: np.ndarray, tcp_euler: np.ndarray) -> tuple[f
     return gripper_view(np.asarray(tcp_pos, np.float64) - HAND_TO_TCP * rot[:, 2], rot)
 
 
-def _render(p, client: int, width: int, height: int, view, proj, depth: bool, near: float, far: float):
+def _render(p, client: int, width: int, height: int, view, proj, depth: bool, near: float, far: float,
+            mask: bool = False):
     out = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
-                           flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+                           flags=0 if mask else p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
     rgb = np.asarray(out[2], dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+    if mask:  # the body id seen at each pixel (-1: none)
+        return rgb, np.asarray(out[4], dtype=np.int32).reshape(height, width)
     if not depth:
         return rgb, None
     buf = np.asarray(out[3], dtype=np.float32).reshape(height, width)
@@ -123,6 +126,15 @@ class Cameras:
     def gripper_view(self, hand_pos: np.ndarray, hand_rot: np.ndarray):
         """The wrist camera's view matrix for a hand pose (see :func:`gripper_view`)."""
         return gripper_view(hand_pos, hand_rot)
+
+    def with_masks(self, hand_pos: np.ndarray, hand_rot: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Both cameras with the body id seen at each pixel: ``{camera: (rgb (H, W, 3) uint8, ids (H, W) int32)}``
+        (the same pixels as :meth:`static` / :meth:`gripper`; -1 where no body is)."""
+        (h, w), (gh, gw) = self.static_size, self.gripper_size
+        return {"rgb_static": _render(self.p, self.client, w, h, self._static_view, self._static_proj, False, NEAR,
+                                      FAR, mask=True),
+                "rgb_gripper": _render(self.p, self.client, gw, gh, gripper_view(hand_pos, hand_rot), self._gripper_proj,
+                                       False, GRIPPER_NEAR, GRIPPER_FAR, mask=True)}
 
     def gripper(self, hand_pos: np.ndarray, hand_rot: np.ndarray, depth: bool = False):
         """Wrist view from the hand pose (see :func:`gripper_view`)."""

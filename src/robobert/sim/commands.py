@@ -1,4 +1,5 @@
-"""``robobert collect`` and ``robobert sim-preview``: thin CLI wrappers over the play table."""
+"""``robobert collect``, ``robobert grounding-frames`` and ``robobert sim-preview``: thin CLI wrappers over the
+play table."""
 
 from __future__ import annotations
 
@@ -53,6 +54,28 @@ def register(subparsers) -> None:
                    help="delete an OUT/<split> folder this recorder did not write (e.g. a downloaded CALVIN split)")
     p.set_defaults(func=_collect)
 
+    g = subparsers.add_parser(
+        "grounding-frames", help="render labelled still frames in random fixture layouts (for the grounding loss)",
+        description="Render play-table frames with the fixtures rearranged at random (button and switch traded "
+                    "with probability --fixture-swap, every fixture moved by up to --fixture-jitter), random "
+                    "object states and arm poses, with every named object's label in both cameras; no expert. "
+                    "`robobert train --grounding-frames OUT` trains the grounding objective on them. Not in the "
+                    "paper or CALVIN. Re-running the same command resumes.")
+    g.add_argument("out", help="output folder")
+    g.add_argument("--scenes", default="A,B,C", help="comma-separated scene variants (default A,B,C)")
+    g.add_argument("--frames", type=int, default=20000, help="number of frames (default 20000)")
+    g.add_argument("--static-size", type=parse_image_size, default=(96, 96),
+                   help="static camera HxW (the training store's; default 96)")
+    g.add_argument("--gripper-size", type=parse_image_size, default=(84, 84), help="gripper camera HxW")
+    g.add_argument("--fixture-jitter", type=float, default=None, metavar="METRES",
+                   help="move each fixture by up to this much (default: the most the table allows)")
+    g.add_argument("--fixture-swap", type=float, default=0.5, metavar="PROB",
+                   help="probability that the button and the switch trade places (default 0.5)")
+    g.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--overwrite", action="store_true", help="replace frames of other settings in OUT")
+    g.set_defaults(func=_grounding_frames)
+
     q = subparsers.add_parser("sim-preview", help="PNGs of both cameras for each play-table scene variant")
     q.add_argument("out", help="output folder")
     q.add_argument("--scenes", default="A,B,C,D")
@@ -83,6 +106,22 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
                         fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap)
     root = collect(cfg, overwrite=args.overwrite)
     print(f"wrote {root}")
+    return 0
+
+
+def _grounding_frames(args) -> int:
+    from robobert.sim.grounding_frames import GroundingFramesConfig, render_grounding_frames
+
+    try:
+        extra = {} if args.fixture_jitter is None else {"fixture_jitter": args.fixture_jitter}
+        cfg = GroundingFramesConfig(scenes=parse_scenes(args.scenes), frames=args.frames,
+                                    static_size=args.static_size, gripper_size=args.gripper_size,
+                                    fixture_swap=args.fixture_swap, seed=args.seed, workers=args.workers, **extra)
+        frames = render_grounding_frames(cfg, args.out, overwrite=args.overwrite)
+    except (ValueError, FileExistsError) as e:
+        print(f"robobert grounding-frames: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {frames.root} ({len(frames)} frames)")
     return 0
 
 

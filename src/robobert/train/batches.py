@@ -63,8 +63,10 @@ class TrainStep(nn.Module):
         self.augmenter = augmenter
         self.generator = generator
 
-    def forward(self, batch: dict[str, Any], grounding_weight: float = 0.0, action_loss: bool = True
-                ) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
+                frames: dict[str, Any] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """``frames``: a batch of labelled still frames (:meth:`robobert.data.grounding_frames.GroundingFrames.batch`)
+        whose grounding loss, times ``grounding_weight``, is added (augmented like the images, never mixed)."""
         if self.augmenter is not None:
             batch = self.augmenter.images(batch, self.generator)
         batch = dict(batch)
@@ -73,4 +75,12 @@ class TrainStep(nn.Module):
             batch = self.augmenter.mixup(batch, self.generator)
         if grounding_weight == 0 and action_loss:
             return self.policy.loss(batch)  # the plain contract: any policy with loss(batch)
-        return self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss)
+        loss, logs = self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss)
+        if frames is not None and grounding_weight > 0:
+            if self.augmenter is not None:
+                frames = self.augmenter.images(frames, self.generator)
+            g = self.policy.frames_grounding_loss(frames)
+            logs["grounding_frames"] = float(g.detach())
+            loss = loss + grounding_weight * g
+            logs["loss"] = float(loss.detach())
+        return loss, logs

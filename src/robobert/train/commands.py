@@ -102,6 +102,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(target) or of every named object too (all); needs a grounding head")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
+    p.add_argument("--grounding-frames", metavar="DIR",
+                   help="labelled still frames in random fixture layouts (robobert grounding-frames) for the "
+                        "grounding loss; with --grounding-frames-per-batch")
+    p.add_argument("--grounding-frames-per-batch", type=int, metavar="N",
+                   help="grounding frames drawn beside every micro-batch, in every stage (default with "
+                        "--grounding-frames: 16)")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is present")
@@ -128,10 +134,13 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_FRAMES_PER_BATCH = 16  # grounding frames beside each micro-batch when --grounding-frames is given
+
 _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "encoder_lr": "encoder_lr",
               "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
-              "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight"}
+              "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight",
+              "grounding_frames_per_batch": "grounding_frames"}
 
 
 def _policy_overrides(policy, args: argparse.Namespace):
@@ -178,6 +187,10 @@ def build_run_config(args: argparse.Namespace):
         data = data.replace(augment=AugmentConfig.none())
     if args.mirror is not None:
         data = data.replace(augment=data.augment.replace(mirror=args.mirror > 0, mirror_prob=args.mirror))
+    if args.grounding_frames:
+        data = data.replace(grounding_frames=args.grounding_frames)
+        if args.grounding_frames_per_batch is None:
+            args.grounding_frames_per_batch = DEFAULT_FRAMES_PER_BATCH
     if not data.path:
         raise ConfigError("no training data: pass --data STORE (a folder written by `robobert convert`)")
     stages = {}

@@ -79,6 +79,8 @@ class TrainConfig(Config):
     grounding_weight: float = 0.0            # weight of the object-grounding loss beside the action loss (policy
                                              # with a grounding head, store with object labels; else ignored)
     grounding_only_steps: int = 0            # the stage's first optimizer steps train the grounding loss alone
+    grounding_frames: int = 0                # labelled still frames (data.grounding_frames) per micro-batch for the
+                                             # grounding loss beside the batch's own labels (0: none)
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -104,6 +106,9 @@ class TrainConfig(Config):
                 f"train.grounding_only_steps must be in [0, steps={self.steps}], got {self.grounding_only_steps}")
         require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
                 "train.grounding_only_steps needs train.grounding_weight > 0")
+        require(self.grounding_frames >= 0, f"train.grounding_frames must be >= 0, got {self.grounding_frames}")
+        require(self.grounding_frames == 0 or self.grounding_weight > 0,
+                "train.grounding_frames needs train.grounding_weight > 0")
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows

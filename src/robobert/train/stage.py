@@ -51,6 +51,7 @@ class StageSetup:
     step_module: Any                     # TrainStep, prepared (DDP-wrapped over several processes)
     generators: dict[str, torch.Generator]   # saved with every checkpoint ("augment")
     rates: list[float]                   # each parameter group's base learning rate as configured
+    frames: Any | None = None            # GroundingFrameSampler of train.grounding_frames (None: none)
 
     @property
     def ckpt_root(self) -> Path:
@@ -105,6 +106,34 @@ def check_grounding(tc: Any, policy: Any, dataset: Any) -> None:
         raise ConfigError(f"the store labels objects {list(objects)}, the policy's grounding head {list(head)}")
 
 
+def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any | None:
+    """The sampler of ``tc.grounding_frames`` labelled still frames per micro-batch from ``data_cfg.grounding_frames``
+    (None when ``tc.grounding_frames`` is 0); refuses (ConfigError) a folder the policy or the store cannot use."""
+    from robobert.data.grounding_frames import GroundingFrames, GroundingFrameSampler, instructions_by_object
+    from robobert.data.sources import DataError
+
+    if not tc.grounding_frames:
+        return None
+    head = tuple(policy.config.grounding.objects)
+    if not head:
+        raise ConfigError(f"train.grounding_frames={tc.grounding_frames} needs a policy with a grounding head "
+                          "(grounding.objects)")
+    if not data_cfg.grounding_frames:
+        raise ConfigError(f"train.grounding_frames={tc.grounding_frames} needs data.grounding_frames, a folder "
+                          "written by robobert grounding-frames")
+    try:
+        frames = GroundingFrames(data_cfg.grounding_frames)
+        frames.check_matches(head, {c: dataset.frames.get(c, 0, 1).shape[1:3] for c in policy.config.cameras})
+    except DataError as e:
+        raise ConfigError(str(e)) from e
+    instructions = instructions_by_object(dataset.pool)
+    if not instructions:
+        raise ConfigError(f"grounding frames need instructions that name an object; the training tasks "
+                          f"{list(dataset.pool.tasks)} name none")
+    return GroundingFrameSampler(frames, tc.grounding_frames, instructions, tuple(policy.config.cameras),
+                                 data_cfg.image_sizes, seed=tc.seed)
+
+
 def _build_policy(run_cfg: RunConfig, init_from: str | Path | None, train_ds: Any) -> Any:
     """The stage's policy, fed the data's action (and proprioception) statistics and demonstration record."""
     policy = RoboBERTPolicy.from_pretrained(init_from) if init_from is not None else RoboBERTPolicy(run_cfg.policy)
@@ -137,6 +166,7 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     tc = tc.resolve_steps(len(train_ds), world)
     policy = _build_policy(run_cfg, init_from, train_ds)
     check_grounding(tc, policy, train_ds)
+    frames = grounding_frames(tc, data_cfg, policy, train_ds)
     policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
     policy.freeze(stage.freezing)
     groups = policy.parameter_groups(tc)
@@ -146,7 +176,8 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     augmenter, aug_gen = make_augmenter(run_cfg.data.augment.for_stage(name), device, tc.seed * 1000 + rank + 1)
     step_module, optimizer = accelerator.prepare(TrainStep(policy, augmenter, aug_gen), optimizer)
     return StageSetup(name, run_cfg, stage, tc, Path(stage_dir), accelerator, train_ds, val_ds, policy, optimizer,
-                      scheduler, EMA(policy, tc.ema), step_module, {"augment": aug_gen}, configured_rates(optimizer))
+                      scheduler, EMA(policy, tc.ema), step_module, {"augment": aug_gen}, configured_rates(optimizer),
+                      frames)
 
 
 def starting_point(setup: StageSetup, resume: bool) -> StartingPoint:

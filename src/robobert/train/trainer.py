@@ -235,9 +235,11 @@ class StageLoop:
             wait += time.perf_counter() - t0
             sync = micro == tc.grad_accum - 1
             with contextlib.nullcontext() if sync else s.accelerator.no_sync(s.step_module):
+                frames = (to_device(s.frames(self.step, micro, s.rank), s.device) if s.frames is not None
+                          else None)
                 with self.autocast():
                     loss, logs = s.step_module(batch, grounding_weight=tc.grounding_weight,
-                                               action_loss=self.step >= tc.grounding_only_steps)
+                                               action_loss=self.step >= tc.grounding_only_steps, frames=frames)
                 value = self._finite_loss(loss, stop_flag)
                 s.accelerator.backward(loss / tc.grad_accum)
             losses.append(value)
