@@ -243,3 +243,20 @@ def test_rendered_labels_in_view_never_sit_on_the_arm():
                         assert ids[min(int(y), ids.shape[0] - 1), min(int(x), ids.shape[1] - 1)] != env.handles.robot
             hidden += int((labels["rgb_static"][:, 2] == 0).sum())
     assert hidden < 12 * 9 / 2  # most objects stay in view of the static camera
+
+
+def test_mirrored_frames_carry_mirrored_labels(frames):
+    named = {OBJECTS.index("button"): ["press the button"]}
+    cams = ("rgb_static", "rgb_gripper")
+    plain = GroundingFrameSampler(frames, 5, named, cams, seed=2)(0)
+    flipped = GroundingFrameSampler(frames, 5, named, cams, seed=2, mirror=1.0)(0)
+    for cam in cams:
+        w = frames.sizes[cam][1]
+        assert torch.equal(flipped["images"][cam], plain["images"][cam].flip(3))
+        a, b = plain["object_labels"][cam], flipped["object_labels"][cam]
+        known = a[..., 2] != -1
+        assert torch.allclose(b[..., 0][known], w - a[..., 0][known]) and torch.equal(a[..., 1:], b[..., 1:])
+    half = GroundingFrameSampler(frames, 200, named, cams, seed=2, mirror=0.5)(0)
+    raw = GroundingFrameSampler(frames, 200, named, cams, seed=2)(0)
+    same = (half["images"]["rgb_static"] == raw["images"]["rgb_static"]).flatten(1).all(1)
+    assert 60 < int(same.sum()) < 140  # about half are shown in the mirror

@@ -74,16 +74,21 @@ class GroundingFrames:
                 raise DataError(f"{self.root}: {cam} frames are {self.sizes[cam]}, the store's {tuple(size)}")
 
     def batch(self, n: int, rng: np.random.Generator, instructions: dict[int, list[str]],
-              cameras: tuple[str, ...], image_sizes: dict[str, int] | None = None) -> dict[str, Any]:
+              cameras: tuple[str, ...], image_sizes: dict[str, int] | None = None, mirror: float = 0.0
+              ) -> dict[str, Any]:
         """``n`` random frames as a grounding batch (``To = 1``): ``{"images": {cam: (n, 1, H, W, 3) uint8},
         "object_labels": {cam: (n, 1, K, 3)}, "instruction": [n], "target_object": (n,) long}``.
 
         ``instructions`` maps an object index to sentences that name it; each frame names one object
         chosen at random among those the static camera sees (``target_object`` -1 and any sentence when
         no object in view has a sentence). ``image_sizes`` {camera: S} resizes frames and labels as the
-        training windows are (:mod:`robobert.data.resize`)."""
+        training windows are (:mod:`robobert.data.resize`). ``mirror``: each frame is shown flipped left <->
+        right with this probability (:mod:`robobert.data.mirror`; the play table's cameras are symmetric about
+        the robot's plane), so that every scene's look is seen with its fixtures on both sides."""
         import torch
 
+        from robobert.data.labels import mirror_labels
+        from robobert.data.mirror import mirror_images
         from robobert.data.resize import resize_frames, resize_labels
 
         if not instructions:
@@ -104,7 +109,12 @@ class GroundingFrames:
                 pool = instructions[named[int(rng.integers(len(named)))]]
                 sentences.append(pool[int(rng.integers(len(pool)))])
                 targets.append(-1)
-        images = {cam: np.asarray(self.images[cam][rows]) for cam in cameras}
+        images = {cam: np.array(self.images[cam][rows]) for cam in cameras}
+        flip = rng.random(n) < mirror
+        if flip.any():
+            for cam in cameras:
+                images[cam][flip] = mirror_images(images[cam][flip])
+                labels[cam][flip] = mirror_labels(labels[cam][flip], images[cam].shape[2])
         for cam, size in (image_sizes or {}).items():
             if cam in images:
                 labels[cam] = resize_labels(labels[cam], images[cam].shape[1:3], size)
@@ -132,12 +142,14 @@ class GroundingFrameSampler:
     of ``per_batch`` frames, a pure function of ``(seed, step, micro, rank)`` (a resumed run draws the same)."""
 
     def __init__(self, frames: GroundingFrames, per_batch: int, instructions: dict[int, list[str]],
-                 cameras: tuple[str, ...], image_sizes: dict[str, int] | None = None, seed: int = 0) -> None:
+                 cameras: tuple[str, ...], image_sizes: dict[str, int] | None = None, seed: int = 0,
+                 mirror: float = 0.0) -> None:
         if per_batch < 1:
             raise ValueError(f"per_batch must be >= 1, got {per_batch}")
         self.frames, self.per_batch, self.instructions = frames, per_batch, instructions
         self.cameras, self.image_sizes, self.seed = tuple(cameras), dict(image_sizes or {}), seed
+        self.mirror = mirror
 
     def __call__(self, step: int, micro: int = 0, rank: int = 0) -> dict[str, Any]:
         rng = np.random.default_rng([self.seed, step, micro, rank])
-        return self.frames.batch(self.per_batch, rng, self.instructions, self.cameras, self.image_sizes)
+        return self.frames.batch(self.per_batch, rng, self.instructions, self.cameras, self.image_sizes, self.mirror)

@@ -81,6 +81,8 @@ class TrainConfig(Config):
     grounding_only_steps: int = 0            # the stage's first optimizer steps train the grounding loss alone
     grounding_frames: int = 0                # labelled still frames (data.grounding_frames) per micro-batch for the
                                              # grounding loss beside the batch's own labels (0: none)
+    grounding_frames_mirror: float = 0.5     # probability that a grounding frame is shown left <-> right flipped
+                                             # (valid for the play table's symmetric cameras; 0: never)
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -107,6 +109,8 @@ class TrainConfig(Config):
         require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
                 "train.grounding_only_steps needs train.grounding_weight > 0")
         require(self.grounding_frames >= 0, f"train.grounding_frames must be >= 0, got {self.grounding_frames}")
+        require(0.0 <= self.grounding_frames_mirror <= 1.0,
+                f"train.grounding_frames_mirror is a probability in [0, 1], got {self.grounding_frames_mirror}")
         require(self.grounding_frames == 0 or self.grounding_weight > 0,
                 "train.grounding_frames needs train.grounding_weight > 0")
 

@@ -131,7 +131,7 @@ def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any |
         raise ConfigError(f"grounding frames need instructions that name an object; the training tasks "
                           f"{list(dataset.pool.tasks)} name none")
     return GroundingFrameSampler(frames, tc.grounding_frames, instructions, tuple(policy.config.cameras),
-                                 data_cfg.image_sizes, seed=tc.seed)
+                                 data_cfg.image_sizes, seed=tc.seed, mirror=tc.grounding_frames_mirror)
 
 
 def _build_policy(run_cfg: RunConfig, init_from: str | Path | None, train_ds: Any) -> Any:
