@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from robobert.policy import RoboBERTPolicy, make_preset
     from robobert.train.config import STAGE_FREEZING
-    from robobert.sim.objects import OBJECTS
+    from robobert.task_model import OBJECTS
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
