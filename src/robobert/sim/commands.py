@@ -71,6 +71,8 @@ def register(subparsers) -> None:
                    help="move each fixture by up to this much (default: the most the table allows)")
     g.add_argument("--fixture-swap", type=float, default=0.5, metavar="PROB",
                    help="probability that the button and the switch trade places (default 0.5)")
+    g.add_argument("--random-colours", type=float, default=0.5, metavar="PROB",
+                   help="probability that a frame's table tint and fixture colour are random (default 0.5)")
     g.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--overwrite", action="store_true", help="replace frames of other settings in OUT")
@@ -116,7 +118,8 @@ def _grounding_frames(args) -> int:
         extra = {} if args.fixture_jitter is None else {"fixture_jitter": args.fixture_jitter}
         cfg = GroundingFramesConfig(scenes=parse_scenes(args.scenes), frames=args.frames,
                                     static_size=args.static_size, gripper_size=args.gripper_size,
-                                    fixture_swap=args.fixture_swap, seed=args.seed, workers=args.workers, **extra)
+                                    fixture_swap=args.fixture_swap, random_colours=args.random_colours,
+                                    seed=args.seed, workers=args.workers, **extra)
         frames = render_grounding_frames(cfg, args.out, overwrite=args.overwrite)
     except (ValueError, FileExistsError) as e:
         print(f"robobert grounding-frames: error: {e}", file=sys.stderr)

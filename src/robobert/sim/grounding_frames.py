@@ -5,7 +5,9 @@ vision encoder where each named object is; trained on demonstrations alone, its 
 is at this scene's button place", and a from-scratch encoder learns the places, not the looks (the study
 in docs/results/2026-12-17-grounding.md). These frames break that tie: each one puts a training scene's
 fixtures somewhere else (:func:`robobert.sim.scenes.random_layout`: the button and the switch trade places
-with probability ``swap``, every fixture moves by up to ``jitter`` metres), draws a random symbolic state
+with probability ``swap``, every fixture moves by up to ``jitter`` metres; half of the frames get a random
+table tint and fixture colour, :func:`paint`, so that a look no training scene has is not a new thing),
+draws a random symbolic state
 (blocks, LED, lightbulb), sets the drawer, the sliding door and the switch to random joint values and
 puts the arm in a random pose (half of them with the hand above a random object, so the wrist camera sees
 it up close), then renders both cameras and computes the labels (:func:`robobert.sim.objects.frame_labels`);
@@ -55,6 +57,7 @@ class GroundingFramesConfig(Config):
     gripper_size: tuple[int, int] = (84, 84)
     fixture_jitter: float = MAX_JITTER  # metres each fixture moves at most (scenes.random_layout)
     fixture_swap: float = 0.5  # probability that the button and the switch trade places
+    random_colours: float = 0.5  # probability that a frame's table tint and fixture colour are drawn at random
     seed: int = 0
     workers: int = 1
 
@@ -68,6 +71,8 @@ class GroundingFramesConfig(Config):
         require(0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0 <= self.fixture_swap <= 1, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(0 <= self.random_colours <= 1,
+                f"random_colours is a probability in [0, 1], got {self.random_colours}")
         require(self.workers >= 1, f"workers must be >= 1, got {self.workers}")
 
     @property
@@ -82,14 +87,30 @@ class GroundingFramesConfig(Config):
         return min(SHARD_FRAMES, self.frames - shard * SHARD_FRAMES)
 
 
+def paint(env: Any, rng: np.random.Generator | None) -> None:
+    """Give ``env``'s table a random tint and its fixtures' bodies (the shelf, the drawer's housing, the button's
+    and the switch's bases, the lightbulb's post) one random colour; ``rng`` None: the scene's own colours.
+    The parts that name an object (the button's cap, the switch's knob, the handles, the lights, the
+    blocks) keep theirs."""
+    p, c, h = env.p, env.client, env.handles
+    table = (1.0, 1.0, 1.0, 1.0) if rng is None else (*rng.uniform(0.45, 1.0, 3), 1.0)
+    body = (*env.spec.fixture_rgb, 1.0) if rng is None else (*rng.uniform(0.1, 0.95, 3), 1.0)
+    p.changeVisualShape(h.table, -1, rgbaColor=table, physicsClientId=c)
+    for uid in (h.shelf, h.drawer, h.button, h.switch, h.lightbulb):
+        p.changeVisualShape(uid, -1, rgbaColor=body, physicsClientId=c)
+
+
 def random_frame(env: Any, base: Any, rng: np.random.Generator, jitter: float, swap: float,
-                 sizes: dict[str, tuple[int, int]]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Rearrange ``env`` (a :class:`~robobert.sim.env.PlayTableEnv` of scene ``base``) at random and render it
-    -> (images ``{camera: (H, W, 3) uint8}``, labels ``{camera: (K, 3) float32}``)."""
+                 sizes: dict[str, tuple[int, int]], colours: float = 0.0
+                 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Rearrange ``env`` (a :class:`~robobert.sim.env.PlayTableEnv` of scene ``base``) at random (with
+    probability ``colours`` in random colours too, :func:`paint`) and render it -> (images
+    ``{camera: (H, W, 3) uint8}``, labels ``{camera: (K, 3) float32}``)."""
     from robobert.sim import symbolic
     from robobert.sim.objects import frame_labels, object_points
 
     env.set_layout(random_layout(base, rng, jitter, swap))
+    paint(env, rng if rng.random() < colours else None)
     symbolic.impose(env, symbolic.random_state(rng), seed=int(rng.integers(2**31)))
     p, c, h = env.p, env.client, env.handles
     for uid, hi in ((h.shelf, SLIDER_RANGE), (h.drawer, DRAWER_RANGE), (h.switch, SWITCH_RANGE)):
@@ -142,7 +163,7 @@ def render_shard(cfg: GroundingFramesConfig, shard: int) -> dict[str, np.ndarray
             _ENVS[key] = PlayTableEnv(name, seed=cfg.seed, static_size=tuple(cfg.static_size),
                                       gripper_size=tuple(cfg.gripper_size))
         images, labels = random_frame(_ENVS[key], get_scene(name), rng, cfg.fixture_jitter, cfg.fixture_swap,
-                                      cfg.sizes)
+                                      cfg.sizes, cfg.random_colours)
         for cam in CAMERAS:
             out[cam].append(images[cam])
             out[label_key(cam)].append(labels[cam])
