@@ -45,6 +45,36 @@ def resolve(target: Path, store: str | None) -> tuple[Path, str, tuple[str, ...]
     raise SystemExit(f"{target}: neither a run folder (run_config.json + policy/) nor a policy folder (config.json)")
 
 
+def record_still(scene: str, tasks: list[str], n: int, sizes: dict[str, tuple[int, int]], seed: int,
+                 jitter: float, swap: float) -> dict:
+    """``n`` still frames of ``scene`` in random arm poses and object states (robobert.sim.grounding_frames,
+    the scene's own colours), its fixtures moved by up to ``jitter`` m and the button and the switch traded
+    with probability ``swap``; each frame's instruction is a random task's held-out sentence. Same keys as
+    :func:`record_frames`."""
+    from robobert.sim.env import PlayTableEnv
+    from robobert.sim.grounding_frames import random_frame
+    from robobert.sim.scenes import get_scene
+    from robobert.sim.tasks import eval_sentence
+    from robobert.task_model import task_object
+
+    out = {"images": {c: [] for c in sizes}, "labels": {c: [] for c in sizes}, "sentences": [], "tasks": [],
+           "target": []}
+    rng = np.random.default_rng(seed)
+    with PlayTableEnv(scene, seed=seed, static_size=sizes["rgb_static"], gripper_size=sizes["rgb_gripper"]) as env:
+        for _ in range(n):
+            images, labels = random_frame(env, get_scene(scene), rng, jitter, swap, sizes)
+            task = tasks[int(rng.integers(len(tasks)))]
+            for c in sizes:
+                out["images"][c].append(images[c])
+                out["labels"][c].append(labels[c])
+            out["sentences"].append(eval_sentence(task))
+            out["tasks"].append(task)
+            out["target"].append(task_object(task))
+    return {"images": {c: np.stack(v) for c, v in out["images"].items()},
+            "labels": {c: np.stack(v) for c, v in out["labels"].items()}, "sentences": out["sentences"],
+            "tasks": out["tasks"], "target": np.array(out["target"], dtype=np.int64)}
+
+
 def record_frames(scene: str, tasks: list[str], demos: int, every: int, sizes: dict[str, tuple[int, int]],
                   seed: int) -> dict:
     """Expert demonstrations in ``scene`` -> {"images": {cam: (F, H, W, 3)}, "labels": {cam: (F, K, 3)},
@@ -222,6 +252,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
+    ap.add_argument("--still", type=int, default=0, metavar="N",
+                    help="probe N still frames in random arm poses and object states instead of expert demonstrations")
+    ap.add_argument("--still-jitter", type=float, default=0.0, metavar="METRES",
+                    help="with --still: move the scene's fixtures by up to this much (default 0: its own layout)")
+    ap.add_argument("--still-swap", type=float, default=0.0, metavar="PROB",
+                    help="with --still: trade the button and the switch with this probability (default 0)")
     ap.add_argument("--frames", type=Path, default=None,
                     help="an .npz of recorded probe frames: loaded when it exists (same sizes), else written")
     args = ap.parse_args(argv)
@@ -251,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.frames is not None and args.frames.is_file():
         frames = load_frames(args.frames, sizes)
+    elif args.still:
+        frames = record_still(args.scene, tasks, args.still, sizes, args.seed, args.still_jitter, args.still_swap)
+        if args.frames is not None:
+            save_frames(args.frames, frames)
     else:
         frames = record_frames(args.scene, tasks, args.demos, args.every, sizes, args.seed)
         if args.frames is not None:
@@ -269,8 +309,10 @@ def main(argv: list[str] | None = None) -> int:
     from robobert.policy.precision import cpu_model
 
     cpu = cpu_model()
+    what = (f"in random still poses (fixtures moved by up to {args.still_jitter} m, swap {args.still_swap})" if args.still
+            else f"of {len(tasks)} tasks x {args.demos} demos")
     print(f"grounding probe: {args.target} in scene {args.scene}, readout {readout}, {len(frames['tasks'])} frames "
-          f"of {len(tasks)} tasks x {args.demos} demos (recorded in {t_record:.0f} s)")
+          f"{what} (recorded in {t_record:.0f} s)")
     print(f"machine: {cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
     print(text)
     if args.json:

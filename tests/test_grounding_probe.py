@@ -57,3 +57,14 @@ def test_a_policy_folder_needs_its_store(run):
     proc = subprocess.run([sys.executable, str(EXPERIMENTS / "grounding_probe.py"), str(run / "policy")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "pass --store" in proc.stderr
+
+
+def test_the_probe_on_still_frames_of_a_moved_layout(run, tmp_path):
+    out = tmp_path / "still.json"
+    proc = subprocess.run([sys.executable, str(EXPERIMENTS / "grounding_probe.py"), str(run), "--scene", "B",
+                           "--readout", "head", "--still", "6", "--still-jitter", "0.1", "--still-swap", "1",
+                           "--threads", "1", "--json", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "6 frames in random still poses (fixtures moved by up to 0.1 m, swap 1.0)" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["frames"] == 6 and data["errors"]["button"]["rgb_static"]["n"] >= 4  # the arm may hide it
