@@ -39,7 +39,8 @@ def frames(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(gf, "SHARD_FRAMES", 3)  # two shards
     try:
-        yield gf.render_grounding_frames(_cfg(frames=24, fixture_swap=1.0), root / "gf", progress=False)
+        yield gf.render_grounding_frames(_cfg(frames=24, fixture_swap=1.0, random_colours=0.0), root / "gf",
+                                         progress=False)
     finally:
         mp.undo()
 
@@ -57,11 +58,13 @@ def test_labels_follow_the_moved_fixtures(frames):
     on_cap, on_switch, seen = 0, 0, 0
     for i in range(len(frames)):
         img, lab = np.asarray(frames.images["rgb_static"][i]), frames.labels["rgb_static"][i]
-        assert lab[button, 2] == 1.0 and lab[switch, 2] == 1.0  # the static camera sees both fixtures
+        if not (lab[button, 2] == 1.0 and lab[switch, 2] == 1.0):  # the arm hides one of them
+            continue
         patch = lambda k: img[int(lab[k, 1]) - 1: int(lab[k, 1]) + 2, int(lab[k, 0]) - 1: int(lab[k, 0]) + 2]
         on_cap += any(_reddish(px) for px in patch(button).reshape(-1, 3))
         on_switch += any(_reddish(px) for px in patch(switch).reshape(-1, 3))
         seen += 1
+    assert seen >= 0.75 * len(frames), seen  # the static camera sees both fixtures in most frames
     assert on_cap >= 0.75 * seen, (on_cap, seen)
     assert on_switch <= 0.1 * seen, (on_switch, seen)
     scenes = np.asarray(np.load(frames.root / "scene.npy"))

@@ -26,6 +26,7 @@ import dataclasses
 import json
 import os
 import shutil
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -113,7 +114,8 @@ def random_texture(rng: np.random.Generator, size: int = 128) -> np.ndarray:
     return np.clip(base * (1.0 + contrast * wave)[..., None], 0, 255).astype(np.uint8)
 
 
-_TEXTURES: dict[int, tuple[int, list[int]]] = {}  # env client -> (its scene's own texture id, random texture ids)
+# env -> (its scene's own texture id, random texture ids); by the env object, since a closed env's client id is reused
+_TEXTURES: "weakref.WeakKeyDictionary[Any, tuple[int, list[int]]]" = weakref.WeakKeyDictionary()
 
 
 def _textures(env: Any, rng: np.random.Generator) -> tuple[int, list[int]]:
@@ -123,15 +125,15 @@ def _textures(env: Any, rng: np.random.Generator) -> tuple[int, list[int]]:
 
     from robobert.sim.assets import texture_image
 
-    if env.client not in _TEXTURES:
+    if env not in _TEXTURES:
         ids = []
         with tempfile.TemporaryDirectory(prefix="robobert_tex_") as tmp:
             for i, img in enumerate([texture_image(env.spec)] + [random_texture(rng) for _ in range(TEXTURES)]):
                 path = f"{tmp}/t{i}.png"
                 Image.fromarray(img).save(path)
                 ids.append(env.p.loadTexture(path, physicsClientId=env.client))
-        _TEXTURES[env.client] = (ids[0], ids[1:])
-    return _TEXTURES[env.client]
+        _TEXTURES[env] = (ids[0], ids[1:])
+    return _TEXTURES[env]
 
 
 def paint(env: Any, rng: np.random.Generator | None) -> None:
@@ -141,7 +143,7 @@ def paint(env: Any, rng: np.random.Generator | None) -> None:
     that name an object (the button's cap, the switch's knob, the handles, the lights, the blocks) keep
     their colours."""
     p, c, h = env.p, env.client, env.handles
-    own, pool = _textures(env, np.random.default_rng([env.client, 7]))
+    own, pool = _textures(env, np.random.default_rng([ord(env.spec.name[0]), 7]))  # the same pool in every process
     texture, tint = own, (1.0, 1.0, 1.0, 1.0)
     if rng is not None:
         if rng.random() < 0.5:
