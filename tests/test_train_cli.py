@@ -138,3 +138,19 @@ def test_two_process_ddp_run_on_cpu_and_resume_needs_the_same_world_size(setup, 
     (tmp_path / "run" / "stage1" / "DONE.json").unlink()
     with pytest.raises(Exception, match="2 process"):
         train(cfg, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("recipe,first", [("stage1", "stage1"), ("stage2", "stage2"), ("two-stage", "stage1"),
+                                          ("direct", "direct")])
+def test_init_from_starts_the_recipes_first_stage(tmp_path, recipe, first):
+    import argparse
+
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--recipe", recipe,
+                              "--init-from", str(tmp_path / "init")])
+    cfg = build_run_config(args)
+    assert {s: cfg.stage(s).init_from for s in ("stage1", "stage2", "direct")} == {
+        s: (str(tmp_path / "init") if s == first else None) for s in ("stage1", "stage2", "direct")}

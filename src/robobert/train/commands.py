@@ -67,7 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--vision-model", help="CLIP vision model (clip backbone): a hub id or a local folder")
     p.add_argument("--scenes", help="comma-separated scenes to train on, e.g. A,B,C")
     p.add_argument("--recipe", choices=["two-stage", "stage1", "stage2", "direct"], help="default: two-stage")
-    p.add_argument("--init-from", help="policy folder stage 2 starts from (recipe stage2)")
+    p.add_argument("--init-from", help="policy folder the recipe's first stage starts from (e.g. stage 2 of recipe "
+                                       "stage2, or stage 1 from a grounding pre-stage's policy)")
     p.add_argument("--steps-stage1", type=int, help="optimizer steps of stage 1")
     p.add_argument("--steps-stage2", type=int, help="optimizer steps of stage 2")
     p.add_argument("--steps", type=int, help="optimizer steps of every stage the recipe runs")
@@ -159,7 +160,7 @@ def _policy_overrides(policy, args: argparse.Namespace):
 
 def build_run_config(args: argparse.Namespace):
     """The RunConfig the command line describes (``--config`` file or defaults, then overrides)."""
-    from robobert.train.config import RunConfig, paper_recipe
+    from robobert.train.config import RunConfig, paper_recipe, recipe_stages
     from robobert.train.recipe import align_data_with_policy, load_run_config
 
     if args.split and (args.preset != "paper" or args.config or args.resume):
@@ -194,6 +195,7 @@ def build_run_config(args: argparse.Namespace):
     if not data.path:
         raise ConfigError("no training data: pass --data STORE (a folder written by `robobert convert`)")
     stages = {}
+    first = recipe_stages(args.recipe or cfg.recipe)[0]
     for name in ("stage1", "stage2", "direct"):
         stage = cfg.stage(name)
         tc = stage.train
@@ -217,7 +219,7 @@ def build_run_config(args: argparse.Namespace):
         stage = stage.replace(train=tc.replace(**changes))
         if name == "stage2" and args.stage2_language:
             stage = stage.replace(language=args.stage2_language)
-        if name == "stage2" and args.init_from:
+        if name == first and args.init_from:
             stage = stage.replace(init_from=args.init_from)
         stages[name] = stage
     return cfg.replace(out=args.out, recipe=args.recipe or cfg.recipe, data=data, **stages)

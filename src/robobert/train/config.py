@@ -39,6 +39,11 @@ STAGE_FREEZING: dict[str, Freezing] = {"stage1": Freezing(vision="leading"), "st
                                        "direct": Freezing()}
 
 
+def recipe_stages(recipe: str) -> list[str]:
+    """The stages recipe ``recipe`` runs, in order."""
+    return {"stage1": ["stage1"], "stage2": ["stage2"], "two-stage": ["stage1", "stage2"], "direct": ["direct"]}[recipe]
+
+
 def stage_freezing(stage: str) -> Freezing:
     """The :class:`Freezing` of training stage ``stage`` (ConfigError for a name that is not a stage)."""
     require(stage in STAGE_FREEZING, f"unknown training stage {stage!r}; known: {list(STAGES)}")
@@ -237,8 +242,7 @@ class RunConfig(Config):
 
     def stage_names(self) -> list[str]:
         """The stages this recipe runs, in order."""
-        return {"stage1": ["stage1"], "stage2": ["stage2"], "two-stage": ["stage1", "stage2"],
-                "direct": ["direct"]}[self.recipe]
+        return recipe_stages(self.recipe)
 
     def stage(self, name: str) -> StageConfig:
         require(name in STAGES, f"unknown stage {name!r}; known: {list(STAGES)}")
