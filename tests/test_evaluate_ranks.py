@@ -166,8 +166,9 @@ def test_each_rank_takes_its_own_gpu(monkeypatch, tmp_path):
 
 
 def _eval_cli(out: Path, *extra: str) -> list[str]:
+    # --threads fixed: the default choice counts the free cores, which differ between two ranks and one process
     return ["eval", "--policy", "noop", "--chains", "4", "--max-steps", "2", "--static-size", "32x32",
-            "--gripper-size", "16x16", "--no-progress", "--out", str(out), *extra]
+            "--gripper-size", "16x16", "--no-progress", "--threads", "1", "--out", str(out), *extra]
 
 
 def test_cli_under_torchrun_and_merge(tmp_path, capsys):
