@@ -100,15 +100,10 @@ class GroundingFrames:
         sentences, targets = [], []
         for i in range(n):
             choices = [k for k in named if seen[i, k]]
-            if choices:
-                k = choices[int(rng.integers(len(choices)))]
-                pool = instructions[k]
-                sentences.append(pool[int(rng.integers(len(pool)))])
-                targets.append(k)
-            else:
-                pool = instructions[named[int(rng.integers(len(named)))]]
-                sentences.append(pool[int(rng.integers(len(pool)))])
-                targets.append(-1)
+            k = (choices or named)[int(rng.integers(len(choices or named)))]
+            pool = instructions[k]
+            sentences.append(pool[int(rng.integers(len(pool)))])
+            targets.append(k if choices else -1)
         images = {cam: np.array(self.images[cam][rows]) for cam in cameras}
         flip = rng.random(n) < mirror
         if flip.any():

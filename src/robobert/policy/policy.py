@@ -270,9 +270,7 @@ class RoboBERTPolicy(nn.Module):
                 raise ValueError(f"action_is_pad must have shape ({b}, {cfg.horizon}), got {tuple(pad.shape)}")
             valid = ~pad.to(self.device).bool()
         proprio = check_proprio(batch.get("proprio"), cfg.proprio_dim, (b, cfg.n_obs_steps))
-        emb, mask = self._language(batch, b)
-        queries, query_mask = self.connector(emb, mask)
-        tokens = self.encode_images(images, self.vision_film(queries, query_mask))
+        queries, query_mask, tokens = self._encode(batch, images, b)
         grounded = grounding_weight > 0 and self.grounding is not None and batch.get("object_labels") is not None
         if not (action_loss or grounded):
             raise ValueError("loss(action_loss=False) needs a grounding head, object labels and grounding_weight > 0")
@@ -284,9 +282,7 @@ class RoboBERTPolicy(nn.Module):
             total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
             logs["action"] = float(total.detach())
         if grounded:
-            g = self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
-                                    batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
-                                    batch.get("translate_shift"), batch.get("warped"))
+            g = self._grounding_loss(tokens, batch, images)
             logs["grounding"] = float(g.detach())
             total = total + grounding_weight * g
         logs["loss"] = float(total.detach())
@@ -300,12 +296,21 @@ class RoboBERTPolicy(nn.Module):
         if self.grounding is None:
             raise ValueError("grounding frames need a policy with a grounding head (grounding.objects)")
         images = check_images(batch.get("images"), self.config.cameras, None)
-        b = next(iter(images.values())).shape[0]
+        return self._grounding_loss(self._encode(batch, images, next(iter(images.values())).shape[0])[2], batch, images)
+
+    def _encode(self, batch: Mapping[str, Any], images: Mapping[str, torch.Tensor], b: int
+                ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """The batch's language through the connector, and the images' tokens conditioned on it:
+        (queries, query_mask, ``{cam: (B, To, N_cam, D_vis)}``)."""
         queries, query_mask = self.connector(*self._language(batch, b))
-        tokens = self.encode_images(images, self.vision_film(queries, query_mask))
+        return queries, query_mask, self.encode_images(images, self.vision_film(queries, query_mask))
+
+    def _grounding_loss(self, tokens: Mapping[str, torch.Tensor], batch: Mapping[str, Any],
+                        images: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The grounding head's loss on ``tokens`` against the batch's labels (mixup, shifts and warps as recorded)."""
         return self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
-                                   batch.get("target_object"), shifts=batch.get("translate_shift"),
-                                   warped=batch.get("warped"))
+                                   batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
+                                   batch.get("translate_shift"), batch.get("warped"))
 
     def locate_objects(self, images: Mapping[str, Any], instruction: str | list[str]) -> dict[str, torch.Tensor]:
         """Where the grounding head puts each object: ``{cam: (B, To, K + 1, 2)}`` normalised (x, y) in [0, 1]
