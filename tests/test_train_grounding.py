@@ -79,3 +79,15 @@ def test_a_store_without_labels_trains_as_before(setup, tmp_path):
     with pytest.raises(ConfigError, match="no labels"):
         train(_config(setup, tmp_path / "run2", store=unlabelled, grounding_weight=1.0, grounding_only_steps=2),
               progress=False)
+
+
+def test_a_policy_started_from_init_from_keeps_its_saved_configuration_and_names_what_is_not_applied(
+        setup, tmp_path, capsys):
+    cfg = _config(setup, tmp_path / "run", grounding_weight=1.0)
+    saved = cfg.policy.replace(grounding=cfg.policy.grounding.replace(condition="target"))
+    RoboBERTPolicy(saved).save_pretrained(tmp_path / "init")
+    cfg = cfg.replace(stage1=cfg.stage1.replace(init_from=str(tmp_path / "init")))  # run's policy: condition none
+    assert train(cfg, progress=False).completed
+    assert RoboBERTPolicy.from_pretrained(tmp_path / "run" / "policy").config.grounding.condition == "target"
+    out = capsys.readouterr().out
+    assert "grounding.condition='none' (kept 'target')" in out and "not applied" in out

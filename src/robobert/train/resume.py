@@ -43,7 +43,7 @@ def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: data}
 
 
-def config_changes(old: RunConfig, new: RunConfig) -> list[tuple[str, Any, Any]]:
+def config_changes(old: Any, new: Any) -> list[tuple[str, Any, Any]]:
     """``[(dotted field, old value, new value), ...]`` of every field that differs."""
     a, b = _flatten(old.to_dict()), _flatten(new.to_dict())
     return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]

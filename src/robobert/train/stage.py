@@ -28,7 +28,7 @@ from robobert.train.checkpoint import latest_checkpoint, load_checkpoint
 from robobert.train.config import RunConfig, StageConfig, TrainConfig
 from robobert.train.ema import EMA
 from robobert.train.optim import build_optimizer, build_scheduler
-from robobert.train.resume import apply_rates, check_against_checkpoint, configured_rates
+from robobert.train.resume import apply_rates, check_against_checkpoint, config_changes, configured_rates
 from robobert.train.sampler import DataPosition
 
 
@@ -134,9 +134,21 @@ def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any |
                                  data_cfg.image_sizes, seed=tc.seed, mirror=tc.grounding_frames_mirror)
 
 
-def _build_policy(run_cfg: RunConfig, init_from: str | Path | None, train_ds: Any) -> Any:
-    """The stage's policy, fed the data's action (and proprioception) statistics and demonstration record."""
-    policy = RoboBERTPolicy.from_pretrained(init_from) if init_from is not None else RoboBERTPolicy(run_cfg.policy)
+def _build_policy(run_cfg: RunConfig, init_from: str | Path | None, train_ds: Any, main: bool = True) -> Any:
+    """The stage's policy, fed the data's action (and proprioception) statistics and demonstration record.
+
+    A policy started from ``init_from`` keeps the configuration saved there (its weights are built for it);
+    where the run's ``policy`` section says otherwise, the main process names the fields not applied."""
+    if init_from is None:
+        policy = RoboBERTPolicy(run_cfg.policy)
+    else:
+        policy = RoboBERTPolicy.from_pretrained(init_from)
+        changes = config_changes(policy.config, run_cfg.policy)
+        if main and changes:
+            shown = ", ".join(f"{k}={new!r} (kept {old!r})" for k, old, new in changes[:6])
+            more = f" and {len(changes) - 6} more" if len(changes) > 6 else ""
+            print(f"[robobert] the policy starts from {init_from} with the configuration saved there; the run's "
+                  f"policy section differs and is not applied: {shown}{more}", flush=True)
     action_dim = len(train_ds.action_stats["min"])
     if action_dim != policy.config.action_dim:
         raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
@@ -164,7 +176,7 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
         data_cfg = data_cfg.replace(image_sizes={})
     train_ds, val_ds = build_datasets(data_cfg, run_cfg.policy, language=stage.language)
     tc = tc.resolve_steps(len(train_ds), world)
-    policy = _build_policy(run_cfg, init_from, train_ds)
+    policy = _build_policy(run_cfg, init_from, train_ds, main=rank == 0)
     check_grounding(tc, policy, train_ds)
     frames = grounding_frames(tc, data_cfg, policy, train_ds)
     policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
