@@ -3,7 +3,8 @@
 One optimizer step (loss, backward, AdamW) on the same synthetic batch at the quickstart's sizes (static
 96x96, gripper 84x84, To=2, batch 32, labels for the 9 named objects in both cameras), alternating the
 plain action loss, the action loss plus the grounding loss (weight > 0) and, with ``--frames N``, that plus
-the grounding loss of N labelled still frames (``train.grounding_frames``, To = 1), ``--repeats`` rounds of
+the grounding loss of N labelled still frames (``train.grounding_frames``, To = 1), and with ``--only`` the
+grounding-only step of a pre-stage (``train.grounding_only_steps``: no action head), ``--repeats`` rounds of
 ``--steps`` steps each; prints the median step time of each and their ratios. Run it beside other work
 only for the ratios: the variants share the machine's state round by round.
 
@@ -32,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--weight", type=float, default=0.2)
     ap.add_argument("--frames", type=int, default=0, help="also time the step with N grounding frames beside it")
+    ap.add_argument("--only", action="store_true",
+                    help="also time the grounding-only step (the pre-stage's; with --frames, its frames too)")
     args = ap.parse_args(argv)
 
     import torch
@@ -72,14 +75,14 @@ def main(argv: list[str] | None = None) -> int:
 
     def step(variant: str) -> None:
         weight = 0.0 if variant == "plain" else args.weight
-        loss, _ = policy.loss(batch, grounding_weight=weight)
-        if variant == "frames":
+        loss, _ = policy.loss(batch, grounding_weight=weight, action_loss=variant != "only")
+        if variant in ("frames", "only") and n:
             loss = loss + weight * policy.frames_grounding_loss(frames)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    variants = ["plain", "grounded"] + (["frames"] if n else [])
+    variants = ["plain", "grounded"] + (["frames"] if n else []) + (["only"] if args.only else [])
     for v in variants:  # warm-up
         step(v)
     times: dict[str, list[float]] = {v: [] for v in variants}
@@ -91,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             times[v].append((time.perf_counter() - t0) / args.steps)
     med = {v: statistics.median(t) for v, t in times.items()}
     names = {"plain": "action loss", "grounded": f"action + grounding (weight {args.weight})",
-             "frames": f"action + grounding + {n} grounding frames"}
+             "frames": f"action + grounding + {n} grounding frames",
+             "only": "grounding only" + (f" + {n} grounding frames" if n else "")}
     print(f"machine: {machine_line()}; torch threads {args.threads} (shared machine: compare the ratios)")
     print(f"tiny, batch {b}, static 96 + gripper 84, To 2; {args.repeats} rounds x {args.steps} steps, alternating")
     print("| variant | median s per step | ratio to the action loss | rounds |")

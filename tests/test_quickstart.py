@@ -38,7 +38,7 @@ def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
     run); at the reference speed its estimate stays under the 45 minutes the default is allowed."""
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1908, 954, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1610, 805, 100)
     assert 40 * 60 <= sum(estimate_seconds(cfg).values()) < 45 * 60
 
 
@@ -222,7 +222,7 @@ def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_thread
 
 
 def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget():
-    plain, grounded = plan(40, grounding_weight=0.0), plan(40)
+    plain, grounded = plan(40, grounding_weight=0.0), plan(40, grounding_frames=0)
     assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0, "the objective is on by default"
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
     assert steps(grounded) < steps(plain) and steps(grounded) / steps(plain) == pytest.approx(1 / 1.02, abs=0.002)
@@ -230,7 +230,7 @@ def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget
 
 
 def test_grounding_frames_cost_their_render_and_their_steps():
-    plain, framed = plan(40), plan(40, grounding_frames=20000)
+    plain, framed = plan(40, grounding_frames=0), plan(40, grounding_frames=20000)
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
     assert framed.grounding_frames == 20000 and plain.grounding_frames == 0
     assert steps(framed) < steps(plain) / 1.2  # the step's measured factor (16 frames) and the render's time

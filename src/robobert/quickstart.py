@@ -66,6 +66,8 @@ SHARE_COLLECT = 0.172
 SHARE_TRAIN = 0.73
 SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
+DEFAULT_FIXTURE_SWAP = 0.5      # demonstrations with the button and the switch traded: their place no longer names them
+DEFAULT_GROUNDING_FRAMES = 10000  # labelled still frames in random layouts and looks (about 100 s on 2 workers)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -95,12 +97,12 @@ class QuickstartConfig(Config):
     fixture_jitter: float = 0.0
     """Metres each demonstration moves the drawer, button and switch by (``robobert.sim.scenes.random_layout``;
     not in CALVIN); 0: the scenes' own layouts."""
-    fixture_swap: float = 0.0
+    fixture_swap: float = DEFAULT_FIXTURE_SWAP
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
-    grounding_frames: int = 0
+    grounding_frames: int = DEFAULT_GROUNDING_FRAMES
     """Labelled still frames in random fixture layouts rendered after the demonstrations
     (``robobert.sim.grounding_frames``, not in the paper or CALVIN) for the grounding loss; 0: none."""
     grounding_frames_per_batch: int = 16
@@ -194,13 +196,16 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes, chains=chains, workers=workers,
-                  speed=float(speed))
+                  speed=float(speed), grounding_frames=DEFAULT_GROUNDING_FRAMES)
     fields.update({k: v for k, v in overrides.items() if k not in ("steps_stage1", "steps_stage2")})
+    if fields.get("grounding_weight") == 0 and "grounding_frames" not in overrides:
+        fields["grounding_frames"] = 0  # no grounding loss: no frames for it (rather than a refusal)
     # the time the other phases take here beyond the reference machine's comes out of training
     others = estimate_seconds(QuickstartConfig(**{**fields, "speed": 1.0, "steps_stage1": 1, "steps_stage2": 1}))
     extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
     step_s = _step_seconds(QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1})) * speed
-    render = fields.get("grounding_frames", 0) * SECONDS_PER_GROUNDING_FRAME / workers * speed  # from training's share
+    # rendering the frames comes out of training's share (at the reference speed: ``extra`` holds the rest)
+    render = fields.get("grounding_frames", 0) * SECONDS_PER_GROUNDING_FRAME / workers
     train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render)
     steps = max(20, int(train_s / step_s))
     fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
@@ -457,7 +462,7 @@ def register(subparsers) -> None:
                         "in x and y (not in CALVIN; default 0)")
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
-                        "PROB (not in CALVIN; default 0)")
+                        f"PROB (not in CALVIN; default {DEFAULT_FIXTURE_SWAP}; 0: the scenes' own layouts)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
@@ -465,7 +470,8 @@ def register(subparsers) -> None:
                         f"loss (robobert.policy.grounding; not in the paper; default {DEFAULT_GROUNDING_WEIGHT}; 0: off)")
     p.add_argument("--grounding-frames", type=int, default=None, metavar="N",
                    help="render N labelled still frames in random fixture layouts after the demonstrations and train "
-                        "the grounding loss on them too (robobert.sim.grounding_frames; not in the paper; 0: none)")
+                        "the grounding loss on them too (robobert.sim.grounding_frames; not in the paper; default "
+                        f"{DEFAULT_GROUNDING_FRAMES}; 0: none)")
     p.add_argument("--grounding-frames-per-batch", type=int, default=None, metavar="N",
                    help="grounding frames beside every training batch (default 16)")
     p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS, default=None,
