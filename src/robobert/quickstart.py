@@ -369,6 +369,10 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         policy = make_preset("tiny")
         policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
+        if frames is not None and not frames.is_dir():
+            raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "
+                              f"exist: render them with `robobert grounding-frames {frames} --frames "
+                              f"{cfg.grounding_frames}` or pass --grounding-frames 0")
         run_cfg = RunConfig(out=str(run), recipe=recipe, policy=policy,
                             data=DataConfig(path=str(store), augment=augment,
                                             grounding_frames=None if frames is None else str(frames)))
