@@ -53,8 +53,9 @@ SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
 SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobert grounding-frames), per worker
-GROUNDING_FRAMES_STEP_FACTOR = 1.12  # a step with 16 grounding frames beside the batch, relative to one without them
-                                    # (benchmarks/grounding_cost.py --frames 16, 2026-12-17: 1.560 / 1.380 s at load 2.7)
+GROUNDING_FRAMES_STEP_FACTOR = 1.27  # a step with 16 grounding frames beside the batch, relative to one without them
+                                    # (benchmarks/grounding_cost.py --threads 2 --frames 16 on an idle host: 0.959 /
+                                    # 0.754 s; the default quickstart's steps took 1.29 x the bare step's rate)
 SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask, per worker (at an average length of 0.21);
                                 # longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
