@@ -38,7 +38,7 @@ def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
     run); at the reference speed its estimate stays under the 45 minutes the default is allowed."""
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1422, 712, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1908, 954, 100)
     assert 40 * 60 <= sum(estimate_seconds(cfg).values()) < 45 * 60
 
 

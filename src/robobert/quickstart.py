@@ -67,8 +67,12 @@ SHARE_COLLECT = 0.172
 SHARE_TRAIN = 0.73
 SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
-DEFAULT_FIXTURE_SWAP = 0.5      # demonstrations with the button and the switch traded: their place no longer names them
-DEFAULT_GROUNDING_FRAMES = 10000  # labelled still frames in random layouts and looks (about 100 s on 2 workers)
+# Traded demonstrations and grounding frames fix the light tasks' grounding on a five-task store of 20
+# demonstrations per task and scene, but the default quickstart with them (--fixture-swap 0.5
+# --grounding-frames 10000, 1200 + 600 steps) scored 0.19 in D and 0.35 in A, against 0.21 and 0.60
+# without (1636 + 818 steps): off by default (docs/results/2026-12-17-default-quickstart.md).
+DEFAULT_FIXTURE_SWAP = 0.0      # probability that a demonstration trades the button and the switch
+DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
