@@ -242,7 +242,6 @@ def test_grounding_frames_cost_their_render_and_their_steps():
 
 
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):
-
     (tmp_path / "store").mkdir()  # a store from elsewhere, with no grounding frames beside it
     with pytest.raises(ConfigError, match="--grounding-frames 0"):
         train_policy(QuickstartConfig(grounding_frames=100), tmp_path / "store", tmp_path / "run", tmp_path / "policy")

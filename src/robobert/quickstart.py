@@ -201,16 +201,15 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     episodes = max(1, int(demos / (n_tasks * n_scenes)))
     chains = max(1, int(seconds * SHARE_EVALUATE * workers / SECONDS_PER_CHAIN))
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes, chains=chains, workers=workers,
-                  speed=float(speed), grounding_frames=DEFAULT_GROUNDING_FRAMES)
+                  speed=float(speed))
     fields.update({k: v for k, v in overrides.items() if k not in ("steps_stage1", "steps_stage2")})
-    if fields.get("grounding_weight") == 0 and "grounding_frames" not in overrides:
-        fields["grounding_frames"] = 0  # no grounding loss: no frames for it (rather than a refusal)
+    probe = QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1})  # the plan's sizes but its steps
     # the time the other phases take here beyond the reference machine's comes out of training
-    others = estimate_seconds(QuickstartConfig(**{**fields, "speed": 1.0, "steps_stage1": 1, "steps_stage2": 1}))
+    others = estimate_seconds(probe.replace(speed=1.0))
     extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
-    step_s = _step_seconds(QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1})) * speed
+    step_s = _step_seconds(probe) * speed
     # rendering the frames comes out of training's share (at the reference speed: ``extra`` holds the rest)
-    render = fields.get("grounding_frames", 0) * SECONDS_PER_GROUNDING_FRAME / workers
+    render = probe.grounding_frames * SECONDS_PER_GROUNDING_FRAME / probe.workers
     train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render)
     steps = max(20, int(train_s / step_s))
     fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))

@@ -100,7 +100,8 @@ class GroundingFrames:
         sentences, targets = [], []
         for i in range(n):
             choices = [k for k in named if seen[i, k]]
-            k = (choices or named)[int(rng.integers(len(choices or named)))]
+            among = choices or named  # an object in view, else any named one (its target then -1)
+            k = among[int(rng.integers(len(among)))]
             pool = instructions[k]
             sentences.append(pool[int(rng.integers(len(pool)))])
             targets.append(k if choices else -1)
