@@ -131,20 +131,26 @@ def load_frames(path: Path, sizes: dict[str, tuple[int, int]]) -> dict:
     return frames
 
 
-def encode(policy, images: dict[str, np.ndarray], sentences: list[str], batch: int = 64) -> dict:
-    """Frozen tokens ``{cam: (F, N, D)}`` of single frames ``{cam: (F, H, W, 3)}`` under their instructions."""
+def encode(policy, images: dict[str, np.ndarray], sentences: list[str], batch: int = 64) -> tuple[dict, tuple]:
+    """Frozen tokens ``{cam: (F, N, D)}`` of single frames ``{cam: (F, H, W, 3)}`` under their instructions,
+    and the connector's ``(queries (F, Lq, d), mask (F, Lq))`` of those instructions (padded to the longest)."""
     import torch
 
     parts: dict[str, list] = {c: [] for c in images}
+    language: list[tuple] = []
     n = len(sentences)
     with torch.no_grad():
         for i in range(0, n, batch):
             queries, mask = policy.connector(*policy.encode_instructions(sentences[i:i + batch]))
+            language.append((queries.float(), mask))
             frames = {c: torch.from_numpy(np.ascontiguousarray(x[i:i + batch]))[:, None] for c, x in images.items()}
             tokens = policy.encode_images(frames, policy.vision_film(queries, mask))
             for c, t in tokens.items():
                 parts[c].append(t[:, 0].float())
-    return {c: torch.cat(v) for c, v in parts.items()}
+    width = max(q.shape[1] for q, _ in language)
+    queries = torch.cat([torch.nn.functional.pad(q, (0, 0, 0, width - q.shape[1])) for q, _ in language])
+    masks = torch.cat([torch.nn.functional.pad(m, (0, width - m.shape[1])) for _, m in language])
+    return {c: torch.cat(v) for c, v in parts.items()}, (queries, masks)
 
 
 def training_frames(store_path: str, scenes: tuple[str, ...], n: int, seed: int) -> dict:
@@ -195,13 +201,15 @@ def fit_readout(tokens: dict, frames: dict, n_objects: int, steps: int, seed: in
     return head.eval()
 
 
-def pixel_errors(head, tokens: dict, frames: dict) -> dict:
-    """``{cam: (errors (F, K + 1) pixels, seen (F, K + 1) bool)}``; column K: the instruction's object."""
+def pixel_errors(head, encoded: tuple[dict, tuple], frames: dict) -> dict:
+    """``{cam: (errors (F, K + 1) pixels, seen (F, K + 1) bool)}``; column K: the instruction's object.
+    ``encoded``: what :func:`encode` returns."""
     import torch
 
+    tokens, language = encoded
     out = {}
     with torch.no_grad():
-        where = head.locate({c: t[:, None] for c, t in tokens.items()})
+        where = head.locate({c: t[:, None] for c, t in tokens.items()}, language if head.chooser is not None else None)
     for cam, xy in where.items():
         h, w = frames["images"][cam].shape[1:3]
         pred = xy[:, 0].numpy() * np.array([w, h])
@@ -298,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     t_record = time.perf_counter() - t0
     if readout == "fit":
         train_frames = training_frames(store_path, scenes, args.fit_frames, args.seed)
-        head = fit_readout(encode(policy, train_frames["images"], train_frames["sentences"]), train_frames,
+        head = fit_readout(encode(policy, train_frames["images"], train_frames["sentences"])[0], train_frames,
                            len(OBJECTS), args.fit_steps, args.seed)
     else:
         if tuple(policy.config.grounding.objects) != OBJECTS:

@@ -160,6 +160,68 @@ def test_a_readout_condition_needs_a_readout():
         GroundingConfig(condition="target")
     with pytest.raises(ConfigError, match="none, target or all"):
         GroundingConfig(objects=("a",), condition="near")
+    with pytest.raises(ConfigError, match="needs a grounding readout"):
+        GroundingConfig(target="named")
+    with pytest.raises(ConfigError, match="map or named"):
+        GroundingConfig(objects=("a",), target="chosen")
+
+
+def test_a_named_target_is_the_chosen_objects_position_and_its_choice_is_trained():
+    torch.manual_seed(0)
+    head = GroundingHead(4, ("cam",), 3, query_dim=5)
+    tokens = {"cam": torch.randn(2, 1, 16, 4)}
+    language = (torch.randn(2, 3, 5), torch.tensor([[True, True, False], [True, True, True]]))
+    with pytest.raises(ValueError, match="needs the instruction"):
+        head.locate(tokens)
+    with torch.no_grad():  # the chooser reads object 2 in the first sentence, object 0 in the second
+        head.chooser.weight.zero_()
+        head.chooser.bias.copy_(torch.tensor([0.0, 0.0, 0.0]))
+    where = head.locate(tokens, language)["cam"]  # (B, To, K + 1, 2)
+    torch.testing.assert_close(where[:, :, -1], where[:, :, :3].mean(dim=2))  # an even choice: the mean place
+    with torch.no_grad():
+        head.chooser.bias.copy_(torch.tensor([0.0, 0.0, 60.0]))
+    where = head.locate(tokens, language)["cam"]
+    torch.testing.assert_close(where[:, :, -1], where[:, :, 2])
+    # the choice's cross-entropy joins the maps' loss for samples that name an object, mixed under mixup
+    lab = torch.tensor([[[10.0, 10.0, 1.0], [5.0, 20.0, 1.0], [20.0, 3.0, 1.0]]]).repeat(2, 1, 1)[:, None]
+    sizes = {"cam": (32, 32)}
+    plain = GroundingHead(4, ("cam",), 3)
+    plain.scores.load_state_dict(head.scores.state_dict())
+    t = torch.tensor([2, 0])
+    scores = head.choose(language)
+    ce = torch.nn.functional.cross_entropy(scores, t)
+    maps = plain.loss(tokens, {"cam": lab}, sizes, t)
+    torch.testing.assert_close(head.loss(tokens, {"cam": lab}, sizes, t, language=language), maps + ce)
+    torch.testing.assert_close(head.choice_loss(scores, torch.tensor([2, -1])),
+                               torch.nn.functional.cross_entropy(scores[:1], t[:1]))
+    perm = torch.tensor([1, 0])
+    half = head.choice_loss(scores, t, 0.5, perm)
+    torch.testing.assert_close(half, 0.5 * ce + 0.5 * torch.nn.functional.cross_entropy(scores, t[perm]))
+
+
+def test_a_policy_with_a_named_target_learns_which_object_the_instruction_names(bert, tmp_path):
+    plain = _policy(bert)
+    cfg = plain.config.replace(grounding=plain.config.grounding.replace(condition="target", target="named"))
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    batch = _batch()
+    opt = torch.optim.Adam(policy.trainable_parameters(), lr=3e-3)
+    for _ in range(80):
+        loss, _ = policy.loss(batch, grounding_weight=1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    where = policy.locate_objects(batch["images"], batch["instruction"])["rgb_static"]
+    want = batch["object_labels"]["rgb_static"][..., :2] / 32
+    named = want.gather(2, batch["target_object"][:, None, None, None].expand(-1, 2, 1, 2))
+    assert (where[:, :, 2:] - named).abs().mul(32).median() < 4.0  # as the per-object readout (8 x 8 cells)
+    queries, qmask = policy.connector(*policy.encode_instructions(batch["instruction"]))
+    assert torch.equal(policy.grounding.choose((queries, qmask)).argmax(-1), batch["target_object"])
+    policy.save_pretrained(tmp_path / "p")
+    again = RoboBERTPolicy.from_pretrained(tmp_path / "p")
+    assert again.config.grounding.target == "named"
+    torch.testing.assert_close(again.locate_objects(batch["images"], batch["instruction"])["rgb_static"], where)
 
 
 def test_presets():

@@ -91,3 +91,16 @@ def test_a_policy_started_from_init_from_keeps_its_saved_configuration_and_names
     assert RoboBERTPolicy.from_pretrained(tmp_path / "run" / "policy").config.grounding.condition == "target"
     out = capsys.readouterr().out
     assert "grounding.condition='none' (kept 'target')" in out and "not applied" in out
+
+
+def test_a_policy_started_from_init_from_trains_on_windows_cut_for_its_saved_cameras_and_timing(setup, tmp_path):
+    cfg = _config(setup, tmp_path / "run", grounding_weight=0.5)
+    p = cfg.policy
+    assert len(p.cameras) == 2
+    saved = p.replace(cameras=p.cameras[:1], horizon=p.horizon + 2)
+    RoboBERTPolicy(saved).save_pretrained(tmp_path / "init")
+    cfg = cfg.replace(stage1=cfg.stage1.replace(init_from=str(tmp_path / "init")))  # the run's: two cameras
+    assert train(cfg, progress=False).completed
+    out = RoboBERTPolicy.from_pretrained(tmp_path / "run" / "policy").config
+    assert out.cameras == saved.cameras and out.horizon == saved.horizon
+    assert float(_rows(tmp_path / "run")[-1]["train/action"]) > 0

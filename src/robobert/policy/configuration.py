@@ -131,6 +131,8 @@ class FusionConfig(Config):
 
 GroundingCondition = Literal["none", "target", "all"]
 GROUNDING_CONDITIONS: tuple[str, ...] = typing.get_args(GroundingCondition)  # what the action head is given
+GroundingTarget = Literal["map", "named"]
+GROUNDING_TARGETS: tuple[str, ...] = typing.get_args(GroundingTarget)  # how the instruction's object is located
 
 
 @dataclasses.dataclass
@@ -142,10 +144,16 @@ class GroundingConfig(Config):
 
     ``condition`` feeds the readout's soft-argmax positions to the action head beside each fused frame
     (:meth:`GroundingHead.condition`): ``"target"`` the instruction's object, ``"all"`` every named object and
-    it, ``"none"`` nothing (the readout then only shapes the encoder through its loss)."""
+    it, ``"none"`` nothing (the readout then only shapes the encoder through its loss).
+
+    ``target`` says how the instruction's object is located: ``"map"`` by one more score map of the
+    (language-conditioned) tokens, ``"named"`` by the named objects' own positions, weighted by which object
+    a linear classifier of the connector's queries reads in the instruction (trained against the
+    instruction's object; it separates finding an object from choosing it)."""
 
     objects: tuple[str, ...] = ()
     condition: GroundingCondition = "none"
+    target: GroundingTarget = "map"
 
     def validate(self) -> None:
         require(len(set(self.objects)) == len(self.objects), f"grounding.objects has duplicates: {self.objects}")
@@ -153,6 +161,9 @@ class GroundingConfig(Config):
                 f"grounding.condition must be none, target or all, got {self.condition!r}")
         require(self.condition == "none" or bool(self.objects),
                 f"grounding.condition={self.condition!r} needs a grounding readout (grounding.objects)")
+        require(self.target in GROUNDING_TARGETS, f"grounding.target must be map or named, got {self.target!r}")
+        require(self.target == "map" or bool(self.objects),
+                f"grounding.target={self.target!r} needs a grounding readout (grounding.objects)")
 
     def positions_per_camera(self) -> int:
         """How many (x, y) positions per camera and frame the readout adds to the action head's condition."""

@@ -42,33 +42,61 @@ def soft_targets(xy: torch.Tensor, side: int) -> torch.Tensor:
     return (wy[..., :, None] * wx[..., None, :]).flatten(-2)
 
 
+Language = tuple[torch.Tensor, torch.Tensor]  # the connector's (queries (B, Lq, d), query_mask (B, Lq) bool)
+
+
 class GroundingHead(nn.Module):
     """``tokens {cam: (B, To, N_cam, D_vis)}`` -> score maps ``{cam: (B, To, N_cam, K + 1)}``: one per named
-    object and, last, the instruction's object."""
+    object and, last, the instruction's object.
 
-    def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int):
+    With ``query_dim`` (``GroundingConfig.target = "named"``) the instruction's object is located from the
+    named objects' positions instead: a linear classifier of the connector's mean query scores the K objects
+    (:meth:`choose`), and the last position is the named positions weighted by its softmax (the last score
+    map is then unused). Every method that returns that position takes ``language`` (queries, mask)."""
+
+    def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int, query_dim: int | None = None):
         super().__init__()
         if n_objects < 1:
             raise ValueError(f"GroundingHead needs at least one object, got {n_objects}")
         self.cameras = tuple(cameras)
         self.n_objects = n_objects
         self.scores = nn.ModuleDict({cam: nn.Linear(vision_dim, n_objects + 1) for cam in self.cameras})
+        self.chooser = nn.Linear(query_dim, n_objects) if query_dim else None
 
     def forward(self, tokens: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {cam: self.scores[cam](tokens[cam]).float() for cam in self.cameras if cam in tokens}
 
-    def locate(self, tokens: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Soft-argmax positions ``{cam: (B, To, K + 1, 2)}``, normalised (x, y) in [0, 1] of the image."""
+    def choose(self, language: Language) -> torch.Tensor:
+        """Scores ``(B, K)`` of which named object the instruction is about (``target = "named"`` only)."""
+        if self.chooser is None:
+            raise ValueError("this grounding head locates the instruction's object by its own map (target='map')")
+        queries, mask = language
+        m = mask.to(queries.dtype)[..., None]
+        pooled = (queries * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)
+        return self.chooser(pooled).float()
+
+    def locate(self, tokens: Mapping[str, torch.Tensor], language: Language | None = None) -> dict[str, torch.Tensor]:
+        """Soft-argmax positions ``{cam: (B, To, K + 1, 2)}``, normalised (x, y) in [0, 1] of the image; the
+        last row is the instruction's object (``language`` needed when it is chosen among the named ones)."""
+        if self.chooser is not None and language is None:
+            raise ValueError("a grounding head with target='named' needs the instruction (language) to locate")
+        choice = self.choose(language).softmax(dim=-1) if self.chooser is not None else None
         out = {}
         for cam, logits in self(tokens).items():
             side = grid_side(logits.shape[2], cam)
             centres = (torch.arange(side, device=logits.device, dtype=torch.float32) + 0.5) / side
             ys, xs = torch.meshgrid(centres, centres, indexing="ij")
             grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
-            out[cam] = torch.einsum("btnk,nc->btkc", logits.softmax(dim=2), grid)
+            xy = torch.einsum("btnk,nc->btkc", logits.softmax(dim=2), grid)
+            if choice is not None:
+                named = xy[:, :, :-1]
+                target = torch.einsum("btkc,bk->btc", named, choice.to(xy.dtype))
+                xy = torch.cat([named, target[:, :, None]], dim=2)
+            out[cam] = xy
         return out
 
-    def condition(self, tokens: Mapping[str, torch.Tensor], which: str) -> torch.Tensor:
+    def condition(self, tokens: Mapping[str, torch.Tensor], which: str, language: Language | None = None
+                  ) -> torch.Tensor:
         """What the action head is given of the readout (``GroundingConfig.condition``): ``(B, To, n_cam * P * 2)``,
         camera by camera P positions as (x, y) in ``[-1, 1]`` (the keypoints' convention): ``"target"`` the
         instruction's object (P = 1), ``"all"`` the K named objects, then it (P = K + 1).
@@ -77,7 +105,7 @@ class GroundingHead(nn.Module):
         head learns to follow the place the encoder found rather than to reshape it."""
         if which not in ("target", "all"):
             raise ValueError(f"grounding condition must be 'target' or 'all', got {which!r}")
-        located = self.locate(tokens)
+        located = self.locate(tokens, language)
         parts = [(located[cam][:, :, -1:] if which == "target" else located[cam]).detach() * 2.0 - 1.0
                  for cam in self.cameras]
         return torch.cat([p.flatten(2) for p in parts], dim=-1)
@@ -86,8 +114,9 @@ class GroundingHead(nn.Module):
              image_sizes: Mapping[str, tuple[int, int]], target_object: torch.Tensor | None = None,
              mixup_lambda: torch.Tensor | float | None = None, mixup_perm: torch.Tensor | None = None,
              shifts: Mapping[str, torch.Tensor] | None = None,
-             warped: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """Mean KL divergence of the score maps from the labels' targets, per map in view (0 when none is).
+             warped: Mapping[str, torch.Tensor] | None = None, language: Language | None = None) -> torch.Tensor:
+        """Mean KL divergence of the score maps from the labels' targets, per map in view (0 when none is);
+        with ``target = "named"`` plus the chooser's cross-entropy against ``target_object`` (samples with one).
 
         ``labels {cam: (B, To, K, 3)}`` pixel (x, y, state) at ``image_sizes[cam]`` (H, W), the images' size
         as the batch holds them; ``target_object`` ``(B,)`` index or -1; ``shifts {cam: (B, 2)}`` integer
@@ -134,4 +163,24 @@ class GroundingHead(nn.Module):
             weight = mass.sum() if weight is None else weight + mass.sum()
         if total is None:
             raise ValueError(f"no labels for the grounding head's cameras {list(self.cameras)}")
-        return total / weight.clamp_min(1.0)
+        loss = total / weight.clamp_min(1.0)
+        if self.chooser is not None and target_object is not None:
+            if language is None:
+                raise ValueError("a grounding head with target='named' needs the instruction (language) for its loss")
+            loss = loss + self.choice_loss(self.choose(language), target_object, mixup_lambda, mixup_perm)
+        return loss
+
+    @staticmethod
+    def choice_loss(scores: torch.Tensor, target_object: torch.Tensor, mixup_lambda: torch.Tensor | float | None = None,
+                    mixup_perm: torch.Tensor | None = None) -> torch.Tensor:
+        """Cross-entropy of the chooser's scores ``(B, K)`` against ``target_object`` ``(B,)`` (-1: none, left
+        out); with mixup (the language is a blend) ``lam`` of the sample's own object and ``1 - lam`` of its
+        partner's. 0 when no sample names an object."""
+        t = target_object.to(scores.device).long()
+        k = scores.shape[1]
+        onehot = torch.nn.functional.one_hot(t.clamp_min(0), k).float() * (t >= 0)[:, None]
+        if mixup_perm is not None and mixup_lambda is not None:
+            lam = float(mixup_lambda)
+            onehot = lam * onehot + (1.0 - lam) * onehot[mixup_perm.to(scores.device).long()]
+        mass = onehot.sum()
+        return -(onehot * scores.log_softmax(dim=-1)).sum() / mass.clamp_min(1.0)

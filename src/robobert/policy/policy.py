@@ -61,7 +61,8 @@ class RoboBERTPolicy(nn.Module):
                                            film_dim=cfg.fusion.d_model)
         self.preprocess = ImagePreprocessor(*default_normalization(cfg.vision))
         self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
-        self.grounding = (GroundingHead(self.vision.dim, cfg.cameras, len(cfg.grounding.objects))
+        self.grounding = (GroundingHead(self.vision.dim, cfg.cameras, len(cfg.grounding.objects),
+                                        cfg.fusion.d_model if cfg.grounding.target == "named" else None)
                           if cfg.grounding.objects else None)
         self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
                                       cfg.unet.n_groups, cfg.unet.step_embed_dim)
@@ -222,8 +223,8 @@ class RoboBERTPolicy(nn.Module):
         """:meth:`fuse` with the eager modules (what the backends export)."""
         fused = self.fusion(queries, query_mask, tokens)
         if self.config.grounding.condition != "none":
-            fused = torch.cat([fused, self.grounding.condition(tokens, self.config.grounding.condition).to(fused.dtype)],
-                              dim=-1)
+            where = self.grounding.condition(tokens, self.config.grounding.condition, (queries, query_mask))
+            fused = torch.cat([fused, where.to(fused.dtype)], dim=-1)
         if self.config.proprio_dim:
             fused = torch.cat([fused, self.normalizer.normalize_proprio(proprio.to(fused.device))], dim=-1)
         return fused.flatten(1)
@@ -282,7 +283,7 @@ class RoboBERTPolicy(nn.Module):
             total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
             logs["action"] = float(total.detach())
         if grounded:
-            g = self._grounding_loss(tokens, batch, images)
+            g = self._grounding_loss(tokens, batch, images, (queries, query_mask))
             logs["grounding"] = float(g.detach())
             total = total + grounding_weight * g
         logs["loss"] = float(total.detach())
@@ -296,7 +297,8 @@ class RoboBERTPolicy(nn.Module):
         if self.grounding is None:
             raise ValueError("grounding frames need a policy with a grounding head (grounding.objects)")
         images = check_images(batch.get("images"), self.config.cameras, None)
-        return self._grounding_loss(self._encode(batch, images, next(iter(images.values())).shape[0])[2], batch, images)
+        queries, query_mask, tokens = self._encode(batch, images, next(iter(images.values())).shape[0])
+        return self._grounding_loss(tokens, batch, images, (queries, query_mask))
 
     def _encode(self, batch: Mapping[str, Any], images: Mapping[str, torch.Tensor], b: int
                 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
@@ -306,11 +308,12 @@ class RoboBERTPolicy(nn.Module):
         return queries, query_mask, self.encode_images(images, self.vision_film(queries, query_mask))
 
     def _grounding_loss(self, tokens: Mapping[str, torch.Tensor], batch: Mapping[str, Any],
-                        images: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The grounding head's loss on ``tokens`` against the batch's labels (mixup, shifts and warps as recorded)."""
+                        images: Mapping[str, torch.Tensor], language: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """The grounding head's loss on ``tokens`` against the batch's labels (mixup, shifts and warps as
+        recorded); ``language`` the connector's (queries, mask), for a head that chooses the instruction's object."""
         return self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
                                    batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
-                                   batch.get("translate_shift"), batch.get("warped"))
+                                   batch.get("translate_shift"), batch.get("warped"), language)
 
     def locate_objects(self, images: Mapping[str, Any], instruction: str | list[str]) -> dict[str, torch.Tensor]:
         """Where the grounding head puts each object: ``{cam: (B, To, K + 1, 2)}`` normalised (x, y) in [0, 1]
@@ -322,7 +325,8 @@ class RoboBERTPolicy(nn.Module):
         sentences = [instruction] * b if isinstance(instruction, str) else list(instruction)
         with self._inference():
             queries, query_mask = self.connector(*self.encode_instructions(sentences))
-            return self.grounding.locate(self.encode_images(imgs, self.vision_film(queries, query_mask)))
+            return self.grounding.locate(self.encode_images(imgs, self.vision_film(queries, query_mask)),
+                                         (queries, query_mask))
 
     # ------------------------------------------------------------------ inference
     def _sample(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:

@@ -28,7 +28,16 @@ def make_tiny_bert(folder: str | Path, hidden_size: int = 32, layers: int = 2, h
     folder.mkdir(parents=True, exist_ok=True)
     vocab = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", *_WORDS]
     (folder / "vocab.txt").write_text("\n".join(vocab) + "\n")
-    BertTokenizerFast(vocab_file=str(folder / "vocab.txt"), do_lower_case=True).save_pretrained(folder)
+    try:  # transformers >= 5 takes the vocabulary itself (and reads only the special tokens of a vocab_file)
+        tokenizer = BertTokenizerFast(vocab={w: i for i, w in enumerate(vocab)}, do_lower_case=True)
+    except TypeError:
+        tokenizer = None
+    if tokenizer is None or tokenizer.convert_tokens_to_ids(_WORDS[0]) != len(vocab) - len(_WORDS):
+        tokenizer = BertTokenizerFast(vocab_file=str(folder / "vocab.txt"), do_lower_case=True)  # transformers 4
+    unknown = [w for w in _WORDS if tokenizer.convert_tokens_to_ids(w) == tokenizer.unk_token_id]
+    if unknown:
+        raise RuntimeError(f"the tiny tokenizer does not know {unknown[:5]}: every sentence would read the same")
+    tokenizer.save_pretrained(folder)
     torch.manual_seed(seed)
     cfg = BertConfig(vocab_size=len(vocab), hidden_size=hidden_size, num_hidden_layers=layers,
                      num_attention_heads=heads, intermediate_size=hidden_size * 2, max_position_embeddings=64)

@@ -20,7 +20,7 @@ from robobert.config import ConfigError
 from robobert.data.config import AugmentConfig
 from robobert.data.sources import DataError
 from robobert.files import FolderBusyError
-from robobert.policy.configuration import GROUNDING_CONDITIONS, PRESETS, make_preset
+from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGETS, PRESETS, make_preset
 from robobert.policy.hub import EncoderUnavailable
 
 # Every ``robobert`` command imports this module to list its verbs: what loads torch (the policy, the data,
@@ -101,6 +101,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS,
                    help="give the action head the grounding readout's positions: of the instruction's object "
                         "(target) or of every named object too (all); needs a grounding head")
+    p.add_argument("--grounding-target", choices=GROUNDING_TARGETS,
+                   help="how the readout finds the instruction's object: its own language-conditioned map (map), "
+                        "or the named objects' positions chosen by a classifier of the instruction (named)")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--grounding-frames", metavar="DIR",
@@ -145,9 +148,12 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 
 def _policy_overrides(policy, args: argparse.Namespace):
-    """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` applied to a PolicyConfig."""
+    """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` / ``--grounding-target`` applied to a
+    PolicyConfig."""
     if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
+    if getattr(args, "grounding_target", None):
+        policy = policy.replace(grounding=policy.grounding.replace(target=args.grounding_target))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:

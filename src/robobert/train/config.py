@@ -153,6 +153,14 @@ class StageConfig(Config):
         return stage_freezing(self.freeze)
 
 
+def data_for_policy(data: DataConfig, policy: PolicyConfig) -> DataConfig:
+    """A copy of ``data`` that loads what ``policy`` consumes: proprioception when it takes some, images
+    shrunk to its input sizes as samples are made (``DataConfig.image_sizes``). The windows themselves
+    (cameras, To, T) are not copied: ``build_datasets`` reads them from the policy config."""
+    sizes = {c: policy.vision.size_for(c) for c in policy.cameras if policy.vision.size_for(c) is not None}
+    return data.replace(use_proprio=policy.proprio_dim > 0, image_sizes=sizes)
+
+
 def _default_stage1() -> StageConfig:
     return StageConfig(freeze="stage1", language="standard")
 

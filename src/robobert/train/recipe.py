@@ -24,7 +24,7 @@ from typing import Any
 from robobert.config import STAGES, ConfigError
 from robobert.files import LOCK_FILE, MARKER, FolderLock, copy_folder, describe_entries, is_owned, mark_owned
 from robobert.runtime.threads import configure
-from robobert.train.config import RunConfig
+from robobert.train.config import RunConfig, data_for_policy
 from robobert.train.checkpoint import latest_checkpoint
 from robobert.train.resume import check_length, check_resume, stage_length
 from robobert.train.trainer import DONE, StageResult, run_stage
@@ -45,12 +45,8 @@ class TrainResult:
 
 
 def align_data_with_policy(run_cfg: RunConfig) -> RunConfig:
-    """A copy whose data config loads what this policy consumes: proprioception when it takes some, images
-    shrunk to its input sizes as samples are made (``DataConfig.image_sizes``). The windows themselves
-    (cameras, To, T) are not copied: ``build_datasets`` reads them from the policy config."""
-    p = run_cfg.policy
-    sizes = {c: p.vision.size_for(c) for c in p.cameras if p.vision.size_for(c) is not None}
-    return run_cfg.replace(data=run_cfg.data.replace(use_proprio=p.proprio_dim > 0, image_sizes=sizes))
+    """A copy whose data config loads what its policy consumes (:func:`robobert.train.config.data_for_policy`)."""
+    return run_cfg.replace(data=data_for_policy(run_cfg.data, run_cfg.policy))
 
 
 def check_run_config(run_cfg: RunConfig) -> None:

@@ -1,8 +1,9 @@
 """What one training stage is built from, and where it starts: the setup before its first step.
 
 :func:`build_stage` makes, in this order, everything the loop of :mod:`robobert.train.trainer` steps:
-the stage's datasets (windows cut for the policy), the policy (fresh, or the weights of ``init_from``)
-with the data's action statistics and the stage's freezing, the AdamW parameter groups and the
+a policy saved at ``init_from`` (first: it keeps its saved configuration), the stage's datasets (windows
+cut for the policy's cameras and timing: the saved one's, or the run's), a fresh policy when none is saved,
+the data's action statistics in the policy and the stage's freezing, the AdamW parameter groups and the
 schedule, the batched augmenter and its generator, the EMA, and the Accelerate-prepared training step.
 :func:`starting_point` then restores the newest checkpoint when resuming (parameters, optimizer,
 schedule, EMA, RNG states, data position, the loss window of the log line) or clears the stage's old
@@ -25,7 +26,7 @@ from robobert.policy.demonstrations import record_of_store
 from robobert.policy.normalize import check_raw_action_range
 from robobert.train.batches import TrainStep
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint
-from robobert.train.config import RunConfig, StageConfig, TrainConfig
+from robobert.train.config import RunConfig, StageConfig, TrainConfig, data_for_policy
 from robobert.train.ema import EMA
 from robobert.train.optim import build_optimizer, build_scheduler
 from robobert.train.resume import apply_rates, check_against_checkpoint, config_changes, configured_rates
@@ -134,21 +135,23 @@ def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any |
                                  data_cfg.image_sizes, seed=tc.seed, mirror=tc.grounding_frames_mirror)
 
 
-def _build_policy(run_cfg: RunConfig, init_from: str | Path | None, train_ds: Any, main: bool = True) -> Any:
-    """The stage's policy, fed the data's action (and proprioception) statistics and demonstration record.
-
-    A policy started from ``init_from`` keeps the configuration saved there (its weights are built for it);
+def _saved_policy(run_cfg: RunConfig, init_from: str | Path, main: bool = True) -> Any:
+    """The policy saved at ``init_from``, with the configuration saved there (its weights are built for it);
     where the run's ``policy`` section says otherwise, the main process names the fields not applied."""
-    if init_from is None:
-        policy = RoboBERTPolicy(run_cfg.policy)
-    else:
-        policy = RoboBERTPolicy.from_pretrained(init_from)
-        changes = config_changes(policy.config, run_cfg.policy)
-        if main and changes:
-            shown = ", ".join(f"{k}={new!r} (kept {old!r})" for k, old, new in changes[:6])
-            more = f" and {len(changes) - 6} more" if len(changes) > 6 else ""
-            print(f"[robobert] the policy starts from {init_from} with the configuration saved there; the run's "
-                  f"policy section differs and is not applied: {shown}{more}", flush=True)
+    policy = RoboBERTPolicy.from_pretrained(init_from)
+    changes = config_changes(policy.config, run_cfg.policy)
+    if main and changes:
+        shown = ", ".join(f"{k}={new!r} (kept {old!r})" for k, old, new in changes[:6])
+        more = f" and {len(changes) - 6} more" if len(changes) > 6 else ""
+        print(f"[robobert] the policy starts from {init_from} with the configuration saved there; the run's "
+              f"policy section differs and is not applied: {shown}{more}", flush=True)
+    return policy
+
+
+def _build_policy(run_cfg: RunConfig, saved: Any | None, train_ds: Any) -> Any:
+    """The stage's policy (``saved``, or a fresh one of ``run_cfg.policy``), fed the data's action (and
+    proprioception) statistics."""
+    policy = RoboBERTPolicy(run_cfg.policy) if saved is None else saved
     action_dim = len(train_ds.action_stats["min"])
     if action_dim != policy.config.action_dim:
         raise ConfigError(f"the data's actions have {action_dim} dimensions but the policy's action_dim is "
@@ -171,12 +174,16 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     device = accelerator.device
     rank, world = accelerator.process_index, accelerator.num_processes
     torch.manual_seed(tc.seed * 1000 + rank)
-    data_cfg = run_cfg.data
+    saved = None if init_from is None else _saved_policy(run_cfg, init_from, main=rank == 0)
+    # the data the policy that trains consumes: a saved one's cameras, timing, input sizes and proprioception
+    # (not the run's policy section), a fresh one's as the run's data config already has them
+    policy_cfg = run_cfg.policy if saved is None else saved.config
+    data_cfg = run_cfg.data if saved is None else data_for_policy(run_cfg.data, policy_cfg)
     if device.type == "cuda":  # the GPU resizes whole batches faster than the workers resize samples
         data_cfg = data_cfg.replace(image_sizes={})
-    train_ds, val_ds = build_datasets(data_cfg, run_cfg.policy, language=stage.language)
+    train_ds, val_ds = build_datasets(data_cfg, policy_cfg, language=stage.language)
     tc = tc.resolve_steps(len(train_ds), world)
-    policy = _build_policy(run_cfg, init_from, train_ds, main=rank == 0)
+    policy = _build_policy(run_cfg, saved, train_ds)
     check_grounding(tc, policy, train_ds)
     frames = grounding_frames(tc, data_cfg, policy, train_ds)
     policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
