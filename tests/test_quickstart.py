@@ -79,10 +79,10 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
     assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
     # so is the readout as the action head's input
-    train_policy(cfg.replace(grounding_condition="target", steps_stage1=2, steps_stage2=2), out / "store",
-                 tmp_path / "cond_run", tmp_path / "cond_policy", progress=False)
+    train_policy(cfg.replace(grounding_condition="target", grounding_target="named", steps_stage1=2, steps_stage2=2),
+                 out / "store", tmp_path / "cond_run", tmp_path / "cond_policy", progress=False)
     policy_cfg = json.loads((tmp_path / "cond_policy" / "config.json").read_text())
-    assert policy_cfg["grounding"]["condition"] == "target"
+    assert policy_cfg["grounding"]["condition"] == "target" and policy_cfg["grounding"]["target"] == "named"
     limits = json.loads((mirror_dir / "stats.json").read_text())
     for dim in (0, 3, 5):  # x, roll, yaw change sign in the mirror: the limits the policy learns cover both sides
         assert limits["min"][dim] == pytest.approx(-limits["max"][dim]), (dim, limits)
@@ -199,6 +199,10 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
                                                    "--steps-stage2", "3"]))
     assert measured == [1] and given.to_dict() == {**plan(40).to_dict(), "out": str(tmp_path / "b")}
     assert (fixed.steps_stage1, fixed.steps_stage2, fixed.speed) == (5, 3, 1.0)
+    named = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "d"), "--speed", "1",
+                                                   "--grounding-condition", "target", "--grounding-target", "named"]))
+    assert (named.grounding_condition, named.grounding_target) == ("target", "named")
+    assert given.grounding_target == "map"
 
 
 def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_threads(bert):

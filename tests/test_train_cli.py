@@ -154,3 +154,19 @@ def test_init_from_starts_the_recipes_first_stage(tmp_path, recipe, first):
     cfg = build_run_config(args)
     assert {s: cfg.stage(s).init_from for s in ("stage1", "stage2", "direct")} == {
         s: (str(tmp_path / "init") if s == first else None) for s in ("stage1", "stage2", "direct")}
+
+
+def test_the_grounding_options_reach_the_policy_config(tmp_path):
+    import argparse
+
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "tiny",
+                              "--grounding-condition", "target", "--grounding-target", "named"])
+    grounding = build_run_config(args).policy.grounding
+    assert (grounding.condition, grounding.target) == ("target", "named")
+    plain = build_run_config(parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "b"),
+                                                "--preset", "tiny"])).policy.grounding
+    assert (plain.condition, plain.target) == ("none", "map")

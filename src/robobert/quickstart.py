@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
 from robobert.files import atomic_write_json, copy_folder
-from robobert.policy.configuration import GROUNDING_CONDITIONS, GroundingCondition
+from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGETS, GroundingCondition, GroundingTarget
 from robobert.sim.scenes import MAX_JITTER
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
@@ -115,6 +115,8 @@ class QuickstartConfig(Config):
     grounding_condition: GroundingCondition = "none"
     """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
     "target" (where the instruction's object is) or "all"."""
+    grounding_target: GroundingTarget = "map"
+    """How the readout finds the instruction's object (``GroundingConfig.target``): "map" or "named"."""
     chains: int = 20
     max_steps: int = 360
     speed: float = 1.0
@@ -149,6 +151,8 @@ class QuickstartConfig(Config):
                 "grounding_frames need a grounding_weight > 0")
         require(self.grounding_condition in GROUNDING_CONDITIONS,
                 f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
+        require(self.grounding_target in GROUNDING_TARGETS,
+                f"grounding_target must be map or named, got {self.grounding_target!r}")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(0.0 < self.speed < 100.0, f"speed is a ratio of step times in (0, 100), got {self.speed}")
@@ -371,7 +375,8 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         policy = make_preset("tiny")
-        policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition))
+        policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition,
+                                                                   target=cfg.grounding_target))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         if frames is not None and not frames.is_dir():
             raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "
@@ -485,6 +490,9 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS, default=None,
                    help="give the action head the grounding readout's positions: of the instruction's object "
                         "(target) or of every named object too (all); default none")
+    p.add_argument("--grounding-target", choices=GROUNDING_TARGETS, default=None,
+                   help="how the readout finds the instruction's object: its own map (map, the default) or the "
+                        "named objects' positions chosen by a classifier of the instruction (named)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
                         "measured, about 10 s; a resumed run keeps its own)")
