@@ -209,7 +209,7 @@ def pixel_errors(head, encoded: tuple[dict, tuple], frames: dict) -> dict:
     tokens, language = encoded
     out = {}
     with torch.no_grad():
-        where = head.locate({c: t[:, None] for c, t in tokens.items()}, language if head.chooser is not None else None)
+        where = head.locate({c: t[:, None] for c, t in tokens.items()}, language)  # used by a head that chooses
     for cam, xy in where.items():
         h, w = frames["images"][cam].shape[1:3]
         pred = xy[:, 0].numpy() * np.array([w, h])

@@ -28,13 +28,16 @@ def make_tiny_bert(folder: str | Path, hidden_size: int = 32, layers: int = 2, h
     folder.mkdir(parents=True, exist_ok=True)
     vocab = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", *_WORDS]
     (folder / "vocab.txt").write_text("\n".join(vocab) + "\n")
+    def unknown_words(tok) -> list[str]:
+        return [w for w in _WORDS if tok.convert_tokens_to_ids(w) == tok.unk_token_id]
+
     try:  # transformers >= 5 takes the vocabulary itself (and reads only the special tokens of a vocab_file)
         tokenizer = BertTokenizerFast(vocab={w: i for i, w in enumerate(vocab)}, do_lower_case=True)
     except TypeError:
         tokenizer = None
-    if tokenizer is None or tokenizer.convert_tokens_to_ids(_WORDS[0]) != len(vocab) - len(_WORDS):
+    if tokenizer is None or unknown_words(tokenizer):
         tokenizer = BertTokenizerFast(vocab_file=str(folder / "vocab.txt"), do_lower_case=True)  # transformers 4
-    unknown = [w for w in _WORDS if tokenizer.convert_tokens_to_ids(w) == tokenizer.unk_token_id]
+    unknown = unknown_words(tokenizer)
     if unknown:
         raise RuntimeError(f"the tiny tokenizer does not know {unknown[:5]}: every sentence would read the same")
     tokenizer.save_pretrained(folder)
