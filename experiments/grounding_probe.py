@@ -266,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --still: move the scene's fixtures by up to this much (default 0: its own layout)")
     ap.add_argument("--still-swap", type=float, default=0.0, metavar="PROB",
                     help="with --still: trade the button and the switch with this probability (default 0)")
+    ap.add_argument("--grounding-window", type=int, default=None, metavar="R",
+                    help="read the policy's own head within R cells of each map's peak (default: as saved)")
     ap.add_argument("--frames", type=Path, default=None,
                     help="an .npz of recorded probe frames: loaded when it exists (same sizes), else written")
     args = ap.parse_args(argv)
@@ -280,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     policy_dir, store_path, scenes = resolve(args.target, args.store)
     policy = RoboBERTPolicy.from_pretrained(policy_dir).eval()
+    if args.grounding_window is not None:
+        policy.set_readout_window(args.grounding_window)
     store = Store(store_path)
     cams = tuple(c for c in policy.config.cameras if c in ("rgb_static", "rgb_gripper"))
     if set(cams) != {"rgb_static", "rgb_gripper"}:

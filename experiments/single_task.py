@@ -115,6 +115,8 @@ def main() -> None:
     p.add_argument("--gripper-size", type=int, default=84)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--grounding-window", type=int, default=None, metavar="R",
+                   help="read the policy's grounding maps within R cells of their peaks (default: as saved)")
     p.add_argument("--points", action="store_true",
                    help="after the table, list where each failed trial first went down (x, y in m)")
     args = p.parse_args()
@@ -164,9 +166,13 @@ def main() -> None:
     if layout != env.env.spec:
         env.env.set_layout(layout)
     policy = ExpertPolicy.for_env(env) if args.checkpoint == "expert" else CheckpointPolicy.from_pretrained(args.checkpoint)
+    if args.grounding_window is not None and args.checkpoint != "expert":
+        policy.policy.set_readout_window(args.grounding_window)
     expert = ScriptedExpert(env.env)
 
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
+    if args.grounding_window is not None:
+        print(f"grounding readout window: {args.grounding_window}")
     print(f"checkpoint: {args.checkpoint}, scene {args.scene}{' with ' + ', '.join(args.move) if args.move else ''}, "
           f"{args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")

@@ -88,7 +88,8 @@ FILM_KEYPOINTS = dict(vision=VisionConfig(backbone="conv", pretrained=False, ima
                                           camera_sizes={"rgb_static": 40}, conv_channels=(8, 16), conv_dim=16,
                                           language_film=True),
                       fusion=FusionConfig(d_model=32, layers=2, heads=2, ff_dim=64, dropout=0.1, keypoints=3),
-                      grounding=GroundingConfig(objects=("red_block", "button"), condition="all"), proprio_dim=3)
+                      grounding=GroundingConfig(objects=("red_block", "button"), condition="all", window=1),
+                      proprio_dim=3)
 
 
 AUTHORS_FUSION = FusionConfig(d_model=32, layers=2, heads=2, ff_dim=64, dropout=0.1, norm_first=False,

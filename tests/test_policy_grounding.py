@@ -9,7 +9,7 @@ import torch
 from robobert.config import ConfigError
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import GroundingConfig, VisionConfig, make_preset
-from robobert.policy.grounding import GroundingHead, soft_targets
+from robobert.policy.grounding import GroundingHead, cell_centres, peak_soft_argmax, soft_targets
 from robobert.policy.testing import make_tiny_bert, micro_config
 
 torch.set_num_threads(1)
@@ -155,6 +155,65 @@ def test_the_readout_positions_condition_the_action_head_and_take_no_action_grad
     assert any(p.grad is not None and p.grad.any() for p in policy.head.parameters())
 
 
+def _two_peaks(side=6):
+    """One map over a ``side x side`` grid: its peak at cell (row 1, col 2) with 0.66 around it, and 0.34 at
+    the far corner."""
+    p = torch.zeros(side, side)
+    p[1, 2] = 0.36
+    p[0, 2] = p[1, 1] = p[2, 3] = 0.1
+    p[side - 1, side - 1] = 0.34  # a distractor outside any small window around the peak
+    return p.flatten()[:, None]  # (N, 1): one map
+
+
+def test_the_windowed_readout_is_the_expectation_around_the_peak():
+    side = 6
+    probs = _two_peaks(side)
+    grid = cell_centres(side)
+    full = peak_soft_argmax(probs, side, 0)[0]
+    torch.testing.assert_close(full, (probs * grid).sum(0))
+    near = torch.zeros(side, side)  # the 3 x 3 cells around the peak at (1, 2): rows 0-2, columns 1-3
+    near[0:3, 1:4] = 1
+    kept = probs[:, 0] * near.flatten()
+    expected = (kept[:, None] * grid).sum(0) / kept.sum()
+    windowed = peak_soft_argmax(probs, side, 1)[0]
+    torch.testing.assert_close(windowed, expected)
+    assert (windowed - expected).abs().max() < 1e-6 and (full - windowed).norm() > 0.1  # the distractor pulls
+    # the window centres on the map's peak; a grid-wide window is the whole grid
+    torch.testing.assert_close(peak_soft_argmax(probs, side, side - 1), peak_soft_argmax(probs, side, 0))
+    with pytest.raises(ValueError, match=">= 0"):
+        peak_soft_argmax(probs, side, -1)
+
+
+def test_the_head_and_its_condition_read_within_the_window():
+    torch.manual_seed(0)
+    tokens = {"rgb_static": torch.randn(2, 2, 36, 8)}
+    whole, windowed = GroundingHead(8, ("rgb_static",), 2), GroundingHead(8, ("rgb_static",), 2, window=1)
+    windowed.load_state_dict(whole.state_dict())
+    probs = whole(tokens)["rgb_static"].softmax(dim=2)
+    torch.testing.assert_close(windowed.locate(tokens)["rgb_static"], peak_soft_argmax(probs, 6, 1))
+    torch.testing.assert_close(whole.locate(tokens)["rgb_static"], peak_soft_argmax(probs, 6, 0))
+    assert not torch.allclose(whole.locate(tokens)["rgb_static"], windowed.locate(tokens)["rgb_static"])
+    cond = windowed.condition(tokens, "all")
+    torch.testing.assert_close(cond, (peak_soft_argmax(probs, 6, 1) * 2 - 1).flatten(2))
+    with pytest.raises(ValueError, match=">= 0"):
+        GroundingHead(8, ("rgb_static",), 2, window=-1)
+
+
+def test_a_trained_policys_readout_window_can_be_changed_and_is_saved(bert, tmp_path):
+    policy = _policy(bert).eval()
+    batch = _batch(b=2)
+    before = policy.locate_objects(batch["images"], batch["instruction"])["rgb_static"]
+    policy.set_readout_window(1)
+    after = policy.locate_objects(batch["images"], batch["instruction"])["rgb_static"]
+    assert policy.config.grounding.window == 1 and not torch.allclose(before, after)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = RoboBERTPolicy.from_pretrained(tmp_path / "p").eval()
+    assert loaded.config.grounding.window == 1 and loaded.grounding.window == 1
+    torch.testing.assert_close(loaded.locate_objects(batch["images"], batch["instruction"])["rgb_static"], after)
+    with pytest.raises(ConfigError, match="window"):
+        policy.set_readout_window(-2)
+
+
 def test_a_readout_condition_needs_a_readout():
     with pytest.raises(ConfigError, match="needs a grounding readout"):
         GroundingConfig(condition="target")
@@ -164,6 +223,8 @@ def test_a_readout_condition_needs_a_readout():
         GroundingConfig(target="named")
     with pytest.raises(ConfigError, match="map or named"):
         GroundingConfig(objects=("a",), target="chosen")
+    with pytest.raises(ConfigError, match="window"):
+        GroundingConfig(objects=("a",), window=-1)
 
 
 def test_a_named_target_is_the_chosen_objects_position_and_its_choice_is_trained():
@@ -227,5 +288,6 @@ def test_a_policy_with_a_named_target_learns_which_object_the_instruction_names(
 def test_presets():
     assert make_preset("paper").grounding.objects == ()
     assert "button" in make_preset("tiny").grounding.objects
+    assert make_preset("tiny").grounding.window == 1 and GroundingConfig().window == 0  # saved policies keep 0
     with pytest.raises(ConfigError, match="conv backbone"):
         make_preset("paper", grounding=GroundingConfig(objects=("button",)))

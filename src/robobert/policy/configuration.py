@@ -149,11 +149,16 @@ class GroundingConfig(Config):
     ``target`` says how the instruction's object is located: ``"map"`` by one more score map of the
     (language-conditioned) tokens, ``"named"`` by the named objects' own positions, weighted by which object
     a linear classifier of the connector's queries reads in the instruction (trained against the
-    instruction's object; it separates finding an object from choosing it)."""
+    instruction's object; it separates finding an object from choosing it).
+
+    ``window`` says how a map is read as a position: 0 the soft-argmax over the whole grid, ``r > 0`` over
+    the ``(2r + 1)^2`` cells around its peak (:func:`robobert.policy.grounding.peak_soft_argmax`); the loss
+    does not depend on it, so it can be changed on a trained policy."""
 
     objects: tuple[str, ...] = ()
     condition: GroundingCondition = "none"
     target: GroundingTarget = "map"
+    window: int = 0
 
     def validate(self) -> None:
         require(len(set(self.objects)) == len(self.objects), f"grounding.objects has duplicates: {self.objects}")
@@ -164,6 +169,8 @@ class GroundingConfig(Config):
         require(self.target in GROUNDING_TARGETS, f"grounding.target must be map or named, got {self.target!r}")
         require(self.target == "map" or bool(self.objects),
                 f"grounding.target={self.target!r} needs a grounding readout (grounding.objects)")
+        require(isinstance(self.window, int) and self.window >= 0,
+                f"grounding.window must be an integer >= 0, got {self.window!r}")
 
     def positions_per_camera(self) -> int:
         """How many (x, y) positions per camera and frame the readout adds to the action head's condition."""
@@ -304,7 +311,7 @@ def _tiny() -> PolicyConfig:
                             camera_sizes={"rgb_static": 96}, conv_channels=(16, 32, 64, 128), conv_dim=128,
                             language_film=True),
         fusion=FusionConfig(d_model=128, layers=2, heads=4, ff_dim=256, dropout=0.0, keypoints=16),
-        grounding=GroundingConfig(objects=OBJECTS),
+        grounding=GroundingConfig(objects=OBJECTS, window=1),
         unet=UnetConfig(down_dims=(64, 128, 256), kernel_size=5, n_groups=8, step_embed_dim=64),
         diffusion=DiffusionConfig(scheduler="ddim", train_timesteps=100, inference_steps=10, prediction="sample"),
     )

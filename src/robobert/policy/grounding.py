@@ -15,6 +15,11 @@ resized crop or rotation warped (``warped``) are left out.
 
 Coordinates: grid cells are row-major (as the tokens); positions are normalised to ``[0, 1]`` of the image
 width / height (``x / W``, ``y / H`` of the continuous pixel coordinates), independent of resizing.
+
+Reading a position (``GroundingConfig.window``): the soft-argmax over the whole grid is pulled towards the
+image's middle by whatever mass a map leaves away from its peak; with ``window = r`` the expectation is taken
+over the ``(2r + 1)^2`` cells around each map's peak only (:func:`peak_soft_argmax`). The loss is the same
+either way; only :meth:`GroundingHead.locate` (and so the action head's condition) reads the window.
 """
 
 from __future__ import annotations
@@ -42,6 +47,33 @@ def soft_targets(xy: torch.Tensor, side: int) -> torch.Tensor:
     return (wy[..., :, None] * wx[..., None, :]).flatten(-2)
 
 
+def cell_centres(side: int, device: torch.device | None = None) -> torch.Tensor:
+    """Normalised (x, y) centres of a row-major ``side x side`` grid -> ``(side * side, 2)``."""
+    centres = (torch.arange(side, device=device, dtype=torch.float32) + 0.5) / side
+    ys, xs = torch.meshgrid(centres, centres, indexing="ij")
+    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
+
+
+def peak_soft_argmax(probs: torch.Tensor, side: int, window: int = 0) -> torch.Tensor:
+    """Positions of distributions over a row-major grid: ``probs (..., side * side, M)`` (each of the M maps
+    sums to one over the cells) -> ``(..., M, 2)`` normalised (x, y).
+
+    ``window = 0``: the expectation over the whole grid. ``window = r > 0``: the expectation over the cells
+    within ``r`` rows and columns of each map's most probable cell, its mass renormalised there (cut at the
+    grid's edge; a window of ``side - 1`` or more is the whole grid)."""
+    if window < 0:
+        raise ValueError(f"the readout's window must be >= 0, got {window}")
+    grid = cell_centres(side, probs.device).to(probs.dtype)
+    if window == 0 or window >= side - 1:
+        return torch.einsum("...nm,nc->...mc", probs, grid)
+    peak = probs.argmax(dim=-2, keepdim=True)  # (..., 1, M)
+    cells = torch.arange(side * side, device=probs.device)[:, None]  # (N, 1)
+    near = ((cells // side - peak // side).abs() <= window) & ((cells % side - peak % side).abs() <= window)
+    kept = probs * near.to(probs.dtype)
+    kept = kept / kept.sum(dim=-2, keepdim=True).clamp_min(1e-12)
+    return torch.einsum("...nm,nc->...mc", kept, grid)
+
+
 Language = tuple[torch.Tensor, torch.Tensor]  # the connector's (queries (B, Lq, d), query_mask (B, Lq) bool)
 
 
@@ -54,10 +86,14 @@ class GroundingHead(nn.Module):
     (:meth:`choose`), and the last position is the named positions weighted by its softmax (the last score
     map is then unused). Every method that returns that position takes ``language`` (queries, mask)."""
 
-    def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int, query_dim: int | None = None):
+    def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int, query_dim: int | None = None,
+                 window: int = 0):
         super().__init__()
         if n_objects < 1:
             raise ValueError(f"GroundingHead needs at least one object, got {n_objects}")
+        if window < 0:
+            raise ValueError(f"the readout's window must be >= 0, got {window}")
+        self.window = int(window)
         self.cameras = tuple(cameras)
         self.n_objects = n_objects
         self.scores = nn.ModuleDict({cam: nn.Linear(vision_dim, n_objects + 1) for cam in self.cameras})
@@ -76,18 +112,15 @@ class GroundingHead(nn.Module):
         return self.chooser(pooled).float()
 
     def locate(self, tokens: Mapping[str, torch.Tensor], language: Language | None = None) -> dict[str, torch.Tensor]:
-        """Soft-argmax positions ``{cam: (B, To, K + 1, 2)}``, normalised (x, y) in [0, 1] of the image; the
-        last row is the instruction's object (``language`` needed when it is chosen among the named ones)."""
+        """Soft-argmax positions ``{cam: (B, To, K + 1, 2)}``, normalised (x, y) in [0, 1] of the image, each
+        read within ``window`` cells of its map's peak (:func:`peak_soft_argmax`); the last row is the
+        instruction's object (``language`` needed when it is chosen among the named ones)."""
         if self.chooser is not None and language is None:
             raise ValueError("a grounding head with target='named' needs the instruction (language) to locate")
         choice = self.choose(language).softmax(dim=-1) if self.chooser is not None else None
         out = {}
         for cam, logits in self(tokens).items():
-            side = grid_side(logits.shape[2], cam)
-            centres = (torch.arange(side, device=logits.device, dtype=torch.float32) + 0.5) / side
-            ys, xs = torch.meshgrid(centres, centres, indexing="ij")
-            grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
-            xy = torch.einsum("btnk,nc->btkc", logits.softmax(dim=2), grid)
+            xy = peak_soft_argmax(logits.softmax(dim=2), grid_side(logits.shape[2], cam), self.window)
             if choice is not None:
                 named = xy[:, :, :-1]
                 target = torch.einsum("btkc,bk->btc", named, choice.to(xy.dtype))

@@ -202,6 +202,8 @@ class OnnxBackend:
             example.append(torch.randn(2, *proprio.shape[1:]))
         names = [f"tokens_{c}" for c in cams] + ["queries", "query_mask"] + (["proprio"] if with_proprio else [])
         key = f"fusion_q{queries.shape[1]}_t" + "x".join(str(tokens[c].shape[2]) for c in cams)
+        if policy.config.grounding.condition != "none":  # how the readout is read is not in its weights
+            key += f"_w{policy.config.grounding.window}"
         g = self.graph(key, _Fusion(policy, with_proprio), _fusion_modules(policy),
                        example, names, {n: {0: "batch"} for n in names})
         return g.run(*[x if x.dtype == torch.bool else x.float() for x in inputs]).to(queries.device)

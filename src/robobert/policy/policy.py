@@ -62,7 +62,8 @@ class RoboBERTPolicy(nn.Module):
         self.preprocess = ImagePreprocessor(*default_normalization(cfg.vision))
         self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
         self.grounding = (GroundingHead(self.vision.dim, cfg.cameras, len(cfg.grounding.objects),
-                                        cfg.fusion.d_model if cfg.grounding.target == "named" else None)
+                                        cfg.fusion.d_model if cfg.grounding.target == "named" else None,
+                                        cfg.grounding.window)
                           if cfg.grounding.objects else None)
         self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
                                       cfg.unet.n_groups, cfg.unet.step_embed_dim)
@@ -314,6 +315,15 @@ class RoboBERTPolicy(nn.Module):
         return self.grounding.loss(tokens, batch["object_labels"], {c: tuple(x.shape[2:4]) for c, x in images.items()},
                                    batch.get("target_object"), batch.get("mixup_lambda"), batch.get("mixup_perm"),
                                    batch.get("translate_shift"), batch.get("warped"), language)
+
+    def set_readout_window(self, window: int) -> None:
+        """Read the grounding maps within ``window`` cells of their peaks (``GroundingConfig.window``; 0: the
+        whole grid) from now on, and record it in the config that :meth:`save_pretrained` writes. The loss
+        does not depend on it, so a trained policy's readout can be read either way."""
+        if self.grounding is None:
+            raise ValueError("this policy has no grounding head (grounding.objects is empty)")
+        self.config = self.config.replace(grounding=self.config.grounding.replace(window=window))
+        self.grounding.window = self.config.grounding.window
 
     def locate_objects(self, images: Mapping[str, Any], instruction: str | list[str]) -> dict[str, torch.Tensor]:
         """Where the grounding head puts each object: ``{cam: (B, To, K + 1, 2)}`` normalised (x, y) in [0, 1]

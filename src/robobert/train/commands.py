@@ -104,6 +104,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grounding-target", choices=GROUNDING_TARGETS,
                    help="how the readout finds the instruction's object: its own language-conditioned map (map), "
                         "or the named objects' positions chosen by a classifier of the instruction (named)")
+    p.add_argument("--grounding-window", type=int, metavar="R",
+                   help="read each grounding map within R cells of its peak (0: the whole grid; tiny: 1)")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--grounding-frames", metavar="DIR",
@@ -148,12 +150,14 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 
 def _policy_overrides(policy, args: argparse.Namespace):
-    """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` / ``--grounding-target`` applied to a
-    PolicyConfig."""
+    """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` / ``--grounding-target`` /
+    ``--grounding-window`` applied to a PolicyConfig."""
     if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if getattr(args, "grounding_target", None):
         policy = policy.replace(grounding=policy.grounding.replace(target=args.grounding_target))
+    if getattr(args, "grounding_window", None) is not None:
+        policy = policy.replace(grounding=policy.grounding.replace(window=args.grounding_window))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:
