@@ -78,11 +78,15 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                                  tmp_path / "mirror_run", tmp_path / "mirror_policy", progress=False)
     saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
     assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
-    # so is the readout as the action head's input
-    train_policy(cfg.replace(grounding_condition="target", grounding_target="named", steps_stage1=2, steps_stage2=2),
+    # so is the readout as the action head's input, and a grounding-only pre-stage before stage 1
+    train_policy(cfg.replace(grounding_condition="target", grounding_target="named", steps_stage1=2, steps_stage2=2,
+                             grounding_only_steps=2),
                  out / "store", tmp_path / "cond_run", tmp_path / "cond_policy", progress=False)
     policy_cfg = json.loads((tmp_path / "cond_policy" / "config.json").read_text())
     assert policy_cfg["grounding"]["condition"] == "target" and policy_cfg["grounding"]["target"] == "named"
+    cond_run = json.loads((tmp_path / "cond_run" / "run_config.json").read_text())
+    assert (cond_run["stage1"]["train"]["steps"], cond_run["stage1"]["train"]["grounding_only_steps"]) == (4, 2)
+    assert (cond_run["stage2"]["train"]["steps"], cond_run["stage2"]["train"]["grounding_only_steps"]) == (2, 0)
     limits = json.loads((mirror_dir / "stats.json").read_text())
     for dim in (0, 3, 5):  # x, roll, yaw change sign in the mirror: the limits the policy learns cover both sides
         assert limits["min"][dim] == pytest.approx(-limits["max"][dim]), (dim, limits)
@@ -202,6 +206,9 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
     named = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "d"), "--speed", "1",
                                                    "--grounding-condition", "target", "--grounding-target", "named"]))
     assert (named.grounding_condition, named.grounding_target) == ("target", "named")
+    pre = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "e"), "--speed", "1",
+                                                 "--grounding-only-steps", "40"]))
+    assert pre.grounding_only_steps == 40 and given.grounding_only_steps == 0
     assert given.grounding_target == "map"
 
 
@@ -243,6 +250,20 @@ def test_grounding_frames_cost_their_render_and_their_steps():
     assert abs(sum(estimate_seconds(framed).values()) - sum(estimate_seconds(plain).values())) < 60
     with pytest.raises(ConfigError, match="grounding_weight"):
         QuickstartConfig(grounding_frames=10, grounding_weight=0.0)
+
+
+def test_a_grounding_only_pre_stage_costs_its_measured_share_of_the_training_budget():
+    from robobert.quickstart import GROUNDING_ONLY_STEP_FACTOR
+
+    plain, pre = plan(40, grounding_frames=10000), plan(40, grounding_frames=10000, grounding_only_steps=300)
+    steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
+    assert pre.grounding_only_steps == 300 and plain.grounding_only_steps == 0
+    assert steps(plain) - steps(pre) == pytest.approx(300 * GROUNDING_ONLY_STEP_FACTOR, abs=2)
+    assert abs(estimate_seconds(pre)["train"] - estimate_seconds(plain)["train"]) < 5.0  # the same budget
+    with pytest.raises(ConfigError, match="grounding_weight"):
+        QuickstartConfig(grounding_only_steps=10, grounding_weight=0.0)
+    with pytest.raises(ConfigError, match=">= 0"):
+        QuickstartConfig(grounding_only_steps=-1)
 
 
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):

@@ -56,6 +56,9 @@ SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobe
 GROUNDING_FRAMES_STEP_FACTOR = 1.27  # a step with 16 grounding frames beside the batch, relative to one without them
                                     # (benchmarks/grounding_cost.py --threads 2 --frames 16 on an idle host: 0.959 /
                                     # 0.754 s; the default quickstart's steps took 1.29 x the bare step's rate)
+GROUNDING_ONLY_STEP_FACTOR = 0.72  # a grounding-only step (the pre-stage's: no action head), relative to a step with the
+                                   # grounding loss beside the action loss, with the same 16 frames beside both
+                                   # (benchmarks/grounding_cost.py --frames 16 --only --threads 1: 1.180 / 1.631 s)
 SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask, per worker (at an average length of 0.21);
                                 # longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
@@ -117,6 +120,9 @@ class QuickstartConfig(Config):
     "target" (where the instruction's object is) or "all"."""
     grounding_target: GroundingTarget = "map"
     """How the readout finds the instruction's object (``GroundingConfig.target``): "map" or "named"."""
+    grounding_only_steps: int = 0
+    """Steps before stage 1 that train the grounding loss alone (a pre-stage: stage 1 runs ``steps_stage1``
+    more with ``train.grounding_only_steps`` of them first); their time comes out of training's share."""
     chains: int = 20
     max_steps: int = 360
     speed: float = 1.0
@@ -153,6 +159,9 @@ class QuickstartConfig(Config):
                 f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
         require(self.grounding_target in GROUNDING_TARGETS,
                 f"grounding_target must be map or named, got {self.grounding_target!r}")
+        require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")
+        require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
+                "grounding_only_steps need a grounding_weight > 0")
         require(self.chains >= 1, "chains must be >= 1")
         require(self.max_steps >= 1, "max_steps must be >= 1")
         require(0.0 < self.speed < 100.0, f"speed is a ratio of step times in (0, 100), got {self.speed}")
@@ -180,11 +189,17 @@ def _step_seconds(cfg: QuickstartConfig) -> float:
     return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0)
 
 
+def _train_reference_seconds(cfg: QuickstartConfig) -> float:
+    """The training phase at the reference speed: both stages' steps and the grounding-only pre-stage."""
+    steps = cfg.steps_stage1 + cfg.steps_stage2 + cfg.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR
+    return steps * _step_seconds(cfg) * cfg.batch_size / 32
+
+
 def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, speed: float = 1.0,
          **overrides: Any) -> QuickstartConfig:
     """Turn a time budget into work sizes: ``SHARE_COLLECT`` of it collecting, ``SHARE_TRAIN`` training and
     ``SHARE_EVALUATE`` evaluating (converting the demonstrations adds about 4%); rendering grounding frames
-    comes out of training's share.
+    and the grounding-only pre-stage (``grounding_only_steps``) come out of training's share.
 
     The rates are the module constants (measured on 2 cores) times ``speed`` (this machine's step time
     over the reference's, :func:`measure_speed`). The demonstrations and the evaluation chains do not depend
@@ -214,7 +229,8 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     step_s = _step_seconds(probe) * speed
     # rendering the frames comes out of training's share (at the reference speed: ``extra`` holds the rest)
     render = probe.grounding_frames * SECONDS_PER_GROUNDING_FRAME / probe.workers
-    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render)
+    pre_stage = probe.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR * step_s
+    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render - pre_stage)
     steps = max(20, int(train_s / step_s))
     fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
     fields.update({k: v for k, v in overrides.items() if k in ("steps_stage1", "steps_stage2")})
@@ -239,7 +255,7 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
         "collect": (demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks)
                     + cfg.grounding_frames * SECONDS_PER_GROUNDING_FRAME) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
-        "train": (cfg.steps_stage1 + cfg.steps_stage2) * _step_seconds(cfg) * cfg.batch_size / 32,
+        "train": _train_reference_seconds(cfg),
         "evaluate": cfg.chains * SECONDS_PER_CHAIN * cfg.max_steps / 360 / cfg.workers,
         "report": 1.0,
     }
@@ -386,15 +402,19 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
                             data=DataConfig(path=str(store), augment=augment,
                                             grounding_frames=None if frames is None else str(frames)))
 
-        def stage_train(stage, steps: int, seed: int):
-            return stage.train.replace(steps=steps, batch_size=cfg.batch_size, seed=seed, lr=LEARNING_RATE,
-                                       warmup_steps=min(100, steps // 10), checkpoint_every=max(50, steps // 10),
-                                       grounding_weight=cfg.grounding_weight,
+        def stage_train(stage, steps: int, seed: int, grounding_only: int = 0):
+            """The stage's training: ``grounding_only`` pre-stage steps first, then ``steps`` of both losses,
+            under one learning-rate schedule."""
+            return stage.train.replace(steps=grounding_only + steps, batch_size=cfg.batch_size, seed=seed,
+                                       lr=LEARNING_RATE, warmup_steps=min(100, steps // 10),
+                                       checkpoint_every=max(50, (grounding_only + steps) // 10),
+                                       grounding_weight=cfg.grounding_weight, grounding_only_steps=grounding_only,
                                        grounding_frames=cfg.grounding_frames_per_batch if frames is not None else 0)
 
-        run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed)
+        pre = cfg.grounding_only_steps
+        run_cfg.stage1.train = stage_train(run_cfg.stage1, cfg.steps_stage1, cfg.seed, pre)
         run_cfg.stage2.train = stage_train(run_cfg.stage2, cfg.steps_stage2, cfg.seed + 1)
-        run_cfg.direct.train = stage_train(run_cfg.direct, cfg.steps_stage1 + cfg.steps_stage2, cfg.seed)
+        run_cfg.direct.train = stage_train(run_cfg.direct, cfg.steps_stage1 + cfg.steps_stage2, cfg.seed, pre)
         result = train(align_data_with_policy(run_cfg), progress=progress, threads=threads)
     if not result.completed or result.policy_dir is None:
         raise RuntimeError(f"training in {run} did not complete; re-run to resume")
@@ -493,6 +513,9 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-target", choices=GROUNDING_TARGETS, default=None,
                    help="how the readout finds the instruction's object: its own map (map, the default) or the "
                         "named objects' positions chosen by a classifier of the instruction (named)")
+    p.add_argument("--grounding-only-steps", type=int, default=None, metavar="N",
+                   help="train the grounding loss alone for N steps before stage 1 (a pre-stage; needs a grounding "
+                        "weight > 0; its time comes out of training's share; default 0)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
                         "measured, about 10 s; a resumed run keeps its own)")
