@@ -56,6 +56,31 @@ def test_swap_trades_the_button_and_the_switch_and_leaves_the_lights(scene):
     assert math.dist(both.button_xy, base.switch_xy) <= 0.05 * math.sqrt(2)
 
 
+@pytest.mark.parametrize("scene", ["A", "D"])
+def test_lights_apart_moves_each_light_on_its_own(scene):
+    base = get_scene(scene)
+    radius = 0.12
+    rel_led, rel_bulb = [], []
+    for seed in range(40):
+        moved = random_layout(base, np.random.default_rng(seed), radius, lights_apart=True)
+        assert same_look(moved, base)
+        for light in ("led_xy", "lightbulb_xy"):
+            d = _offset(getattr(moved, light), getattr(base, light))
+            assert max(abs(d[0]), abs(d[1])) <= radius  # each light within the radius of its own place
+            for fixture in ("button_xy", "switch_xy", "drawer_xy"):  # and as clear of the fixtures as before
+                need = min(JITTER_CLEARANCE, math.dist(getattr(base, light), getattr(base, fixture))) - 1e-9
+                assert math.dist(getattr(moved, light), getattr(moved, fixture)) >= need
+        rel_led.append(_offset(moved.led_xy, moved.button_xy))
+        rel_bulb.append(_offset(moved.lightbulb_xy, moved.switch_xy))
+    # where a light stands relative to its fixture now varies (without the option it is fixed)
+    assert np.std(np.array(rel_led), axis=0).min() > radius / 4
+    assert np.std(np.array(rel_bulb), axis=0).min() > radius / 4
+    grouped = random_layout(base, np.random.default_rng(3), radius)
+    assert np.allclose(_offset(grouped.led_xy, base.led_xy), _offset(grouped.button_xy, base.button_xy))
+    swapped = random_layout(base, np.random.default_rng(3), radius, swap=1.0, lights_apart=True)
+    assert math.dist(swapped.button_xy, base.switch_xy) <= radius * math.sqrt(2)
+
+
 def test_bad_layout_options_are_refused():
     for bad in (-0.01, 0.5, float("nan")):
         with pytest.raises(ValueError, match="fixture jitter"):
@@ -67,6 +92,8 @@ def test_bad_layout_options_are_refused():
         CollectConfig(fixture_jitter=0.3)
     with pytest.raises(ValueError, match="fixture_swap"):
         CollectConfig(fixture_swap=2.0)
+    with pytest.raises(ValueError, match="fixture_lights_apart"):
+        CollectConfig(fixture_lights_apart=True)  # without a jitter it would move nothing
 
 
 def test_set_layout_moves_the_bodies_and_the_expert_follows():

@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=0.0, metavar="PROB",
                    help="let the button and the switch of a demonstration trade places with probability PROB "
                         "(not in CALVIN; default 0)")
+    p.add_argument("--lights-apart", action="store_true",
+                   help="with --fixture-jitter, move the LED and the lightbulb on their own rather than with "
+                        "their button and switch (not in CALVIN)")
     p.add_argument("--overwrite", action="store_true",
                    help="delete an OUT/<split> folder this recorder did not write (e.g. a downloaded CALVIN split)")
     p.set_defaults(func=_collect)
@@ -71,6 +74,8 @@ def register(subparsers) -> None:
                    help="move each fixture by up to this much (default: the most the table allows)")
     g.add_argument("--fixture-swap", type=float, default=0.5, metavar="PROB",
                    help="probability that the button and the switch trade places (default 0.5)")
+    g.add_argument("--lights-apart", action="store_true",
+                   help="move the LED and the lightbulb on their own rather than with their button and switch")
     g.add_argument("--random-colours", type=float, default=0.5, metavar="PROB",
                    help="probability that a frame's table tint and fixture colour are random (default 0.5)")
     g.add_argument("--workers", type=int, default=1, help="parallel worker processes")
@@ -105,7 +110,8 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
                         workers=args.workers,
                         seed=args.seed, noise=args.noise, static_size=args.static_size,
                         gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb,
-                        fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap)
+                        fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap,
+                        fixture_lights_apart=args.lights_apart)
     root = collect(cfg, overwrite=args.overwrite)
     print(f"wrote {root}")
     return 0
@@ -118,7 +124,8 @@ def _grounding_frames(args) -> int:
         extra = {} if args.fixture_jitter is None else {"fixture_jitter": args.fixture_jitter}
         cfg = GroundingFramesConfig(scenes=parse_scenes(args.scenes), frames=args.frames,
                                     static_size=args.static_size, gripper_size=args.gripper_size,
-                                    fixture_swap=args.fixture_swap, random_colours=args.random_colours,
+                                    fixture_swap=args.fixture_swap, lights_apart=args.lights_apart,
+                                    random_colours=args.random_colours,
                                     seed=args.seed, workers=args.workers, **extra)
         frames = render_grounding_frames(cfg, args.out, overwrite=args.overwrite)
     except (ValueError, FileExistsError) as e:

@@ -58,6 +58,7 @@ class GroundingFramesConfig(Config):
     gripper_size: tuple[int, int] = (84, 84)
     fixture_jitter: float = MAX_JITTER  # metres each fixture moves at most (scenes.random_layout)
     fixture_swap: float = 0.5  # probability that the button and the switch trade places
+    lights_apart: bool = False  # the LED and the lightbulb move on their own, not with their fixtures
     random_colours: float = 0.5  # probability that a frame's table tint and fixture colour are drawn at random
     seed: int = 0
     workers: int = 1
@@ -157,7 +158,7 @@ def paint(env: Any, rng: np.random.Generator | None) -> None:
 
 
 def random_frame(env: Any, base: Any, rng: np.random.Generator, jitter: float, swap: float,
-                 sizes: dict[str, tuple[int, int]], colours: float = 0.0
+                 sizes: dict[str, tuple[int, int]], colours: float = 0.0, lights_apart: bool = False
                  ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Rearrange ``env`` (a :class:`~robobert.sim.env.PlayTableEnv` of scene ``base``) at random (with
     probability ``colours`` in random colours too, :func:`paint`) and render it -> (images
@@ -165,7 +166,7 @@ def random_frame(env: Any, base: Any, rng: np.random.Generator, jitter: float, s
     from robobert.sim import symbolic
     from robobert.sim.objects import frame_labels, object_points
 
-    env.set_layout(random_layout(base, rng, jitter, swap))
+    env.set_layout(random_layout(base, rng, jitter, swap, lights_apart))
     paint(env, rng if rng.random() < colours else None)
     symbolic.impose(env, symbolic.random_state(rng), seed=int(rng.integers(2**31)))
     p, c, h = env.p, env.client, env.handles
@@ -219,7 +220,7 @@ def render_shard(cfg: GroundingFramesConfig, shard: int) -> dict[str, np.ndarray
             _ENVS[key] = PlayTableEnv(name, seed=cfg.seed, static_size=tuple(cfg.static_size),
                                       gripper_size=tuple(cfg.gripper_size))
         images, labels = random_frame(_ENVS[key], get_scene(name), rng, cfg.fixture_jitter, cfg.fixture_swap,
-                                      cfg.sizes, cfg.random_colours)
+                                      cfg.sizes, cfg.random_colours, cfg.lights_apart)
         for cam in CAMERAS:
             out[cam].append(images[cam])
             out[label_key(cam)].append(labels[cam])

@@ -71,6 +71,7 @@ class CollectConfig(Config):
     lang_emb: str = "zeros"  # "zeros" | "minilm"
     fixture_jitter: float = 0.0  # metres; > 0: each unit moves drawer, button and switch (scenes.random_layout)
     fixture_swap: float = 0.0  # probability that a unit's button and switch trade places (scenes.random_layout)
+    fixture_lights_apart: bool = False  # the LED and the lightbulb jitter on their own (scenes.random_layout)
 
     def validate(self) -> None:
         require(self.split in ("training", "validation"), f"split must be training or validation, got {self.split!r}")
@@ -89,6 +90,8 @@ class CollectConfig(Config):
         require(0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0 <= self.fixture_swap <= 1, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(not self.fixture_lights_apart or self.fixture_jitter > 0,
+                "fixture_lights_apart moves the lights by fixture_jitter: it needs fixture_jitter > 0")
         require(self.lang_emb in ("zeros", "minilm"), f"lang_emb must be zeros or minilm, got {self.lang_emb!r}")
 
 
@@ -176,7 +179,7 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
     rng = np.random.default_rng(unit.seed(cfg.seed))
     # Its own stream, so that the states drawn below are those of a recording without these options.
     layout = random_layout(get_scene(unit.scene), np.random.default_rng([unit.seed(cfg.seed), 1]),
-                           cfg.fixture_jitter, cfg.fixture_swap)
+                           cfg.fixture_jitter, cfg.fixture_swap, cfg.fixture_lights_apart)
     if env.spec != layout:
         env.set_layout(layout)
     for _attempt in range(cfg.attempts):
@@ -247,7 +250,8 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
 
 # Fields that change what a unit records: a resumed collection must keep them.
 RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth",
-                    "follow_up_tasks", "fixture_jitter", "fixture_swap")
+                    "follow_up_tasks", "fixture_jitter", "fixture_swap",
+                    "fixture_lights_apart")
 
 
 def _check_resume(cfg: CollectConfig, path: Path) -> None:

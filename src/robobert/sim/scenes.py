@@ -134,12 +134,16 @@ SCENES: dict[str, SceneSpec] = {
 
 # Fixtures that ``random_layout`` moves, each with what moves along with it (the light a fixture drives).
 JITTER_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy", "led_xy"), "switch": ("switch_xy", "lightbulb_xy")}
+# The same fixtures with each light in a group of its own (``random_layout(lights_apart=True)``).
+LIGHTS_APART_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy",), "led": ("led_xy",), "switch": ("switch_xy",),
+                       "lightbulb": ("lightbulb_xy",)}
 JITTER_CLEARANCE = 0.10  # metres kept between fixtures of different groups (or their original distance if less)
 JITTER_TRIES = 1000
 MAX_JITTER = 0.15  # metres: keeps the side fixtures (|x| >= 0.38) clear of the blocks' slots (|x| <= 0.16)
 
 
-def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0, swap: float = 0.0) -> SceneSpec:
+def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0, swap: float = 0.0,
+                  lights_apart: bool = False) -> SceneSpec:
     """A copy of ``spec`` (same name and look) with its fixtures rearranged at random.
 
     With probability ``swap`` the button and the switch trade places (the LED and the lightbulb, which
@@ -147,8 +151,12 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
     and the switch (with its lightbulb) each shift by their own offset, drawn uniformly from
     [-jitter, jitter]^2 metres; offsets that bring two groups closer than ``JITTER_CLEARANCE`` (or than
     they stood, if nearer) are drawn again. The sliding door's shelf and the blocks' table slots stay.
+
+    ``lights_apart``: the LED and the lightbulb get offsets of their own instead of their fixture's
+    (``LIGHTS_APART_GROUPS``), so that where a light stands says nothing of where its button or switch is
+    (each scene puts its LED on another side of the button: +y in A and B, -x in C, +x in D).
     Not part of CALVIN: collection options of the built-in table (``robobert collect --fixture-jitter
-    --fixture-swap``)."""
+    --fixture-swap --lights-apart``)."""
     if not (math.isfinite(jitter) and 0 <= jitter <= MAX_JITTER):
         raise ValueError(f"fixture jitter must be between 0 and {MAX_JITTER} m, got {jitter}")
     if not (math.isfinite(swap) and 0 <= swap <= 1):
@@ -157,13 +165,14 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
         spec = dataclasses.replace(spec, button_xy=spec.switch_xy, switch_xy=spec.button_xy)
     if jitter == 0:
         return spec
-    base = {f: getattr(spec, f) for fields in JITTER_GROUPS.values() for f in fields}
+    groups = LIGHTS_APART_GROUPS if lights_apart else JITTER_GROUPS
+    base = {f: getattr(spec, f) for fields in groups.values() for f in fields}
     pairs = [(a, b, max(0.0, min(JITTER_CLEARANCE, math.dist(base[a], base[b]) - 1e-9)))
-             for ga, fa in JITTER_GROUPS.items() for gb, fb in JITTER_GROUPS.items() if ga < gb
+             for ga, fa in groups.items() for gb, fb in groups.items() if ga < gb
              for a in fa for b in fb]
     for _ in range(JITTER_TRIES):
         moved = {}
-        for fields in JITTER_GROUPS.values():
+        for fields in groups.values():
             dx, dy = rng.uniform(-jitter, jitter, size=2)
             moved.update({f: (base[f][0] + float(dx), base[f][1] + float(dy)) for f in fields})
         if all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
