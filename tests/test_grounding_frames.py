@@ -77,6 +77,21 @@ def test_layouts_vary_from_frame_to_frame(frames):
     assert np.ptp(xs[::2]) > 4.0  # the same scene, its button moved by the jitter (pixels at 48 px)
 
 
+def test_lights_apart_moves_the_led_away_from_its_button(tmp_path):
+    """``lights_apart``: the LED's label no longer keeps one offset from the button's (it does without)."""
+    button, led = OBJECTS.index("button"), OBJECTS.index("led")
+    spread = {}
+    for apart in (False, True):
+        out = gf.render_grounding_frames(_cfg(scenes=["A"], frames=8, fixture_swap=0.0, random_colours=0.0,
+                                              lights_apart=apart), tmp_path / str(apart), progress=False)
+        labels = out.labels["rgb_static"]
+        both = (labels[:, button, 2] == 1.0) & (labels[:, led, 2] == 1.0)
+        assert both.sum() >= 5
+        offset = labels[both][:, led, :2] - labels[both][:, button, :2]
+        spread[apart] = float(offset.std(axis=0).max())
+    assert spread[False] < 1.5 and spread[True] > 3.0, spread  # pixels at 48 px
+
+
 def test_an_interrupted_render_resumes_from_its_shards(tmp_path, monkeypatch):
     monkeypatch.setattr(gf, "SHARD_FRAMES", 3)
     cfg = _cfg(frames=5)

@@ -167,3 +167,13 @@ def test_collect_cli_refuses_a_jitter_too_large(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "fixture_jitter must be between 0 and 0.15 m" in proc.stderr
     assert not (tmp_path / "d" / "training").exists()
+
+
+def test_collect_cli_refuses_lights_apart_without_a_jitter(tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "robobert.cli", "collect", str(tmp_path / "d"), "--lights-apart"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "needs fixture_jitter > 0" in proc.stderr
+    assert not (tmp_path / "d" / "training").exists()
