@@ -210,6 +210,40 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
                                                  "--grounding-only-steps", "40"]))
     assert pre.grounding_only_steps == 40 and given.grounding_only_steps == 0
     assert given.grounding_target == "map"
+    apart = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "f"), "--speed", "1",
+                                                   "--fixture-jitter", "0.1", "--lights-apart"]))
+    assert apart.fixture_lights_apart and not given.fixture_lights_apart
+
+
+def test_lights_apart_reaches_the_demonstrations_and_the_frames(tmp_path, monkeypatch):
+    """``fixture_lights_apart`` goes to the recorder (only with a jitter, which it needs there) and to the
+    grounding frames; without either it is refused."""
+    import robobert.quickstart as qs
+    import robobert.sim.grounding_frames as gf
+    import robobert.sim.recorder as recorder
+
+    seen = {}
+
+    def fake_collect(cfg, progress=True):
+        seen["collect"] = cfg
+        (tmp_path / "split").mkdir(exist_ok=True)
+        return tmp_path / "split"
+
+    def fake_render(cfg, out, progress=True):
+        seen["frames"] = cfg
+        return []
+
+    monkeypatch.setattr(recorder, "collect", fake_collect)
+    monkeypatch.setattr(gf, "render_grounding_frames", fake_render)
+    for jitter, frames in ((0.1, 0), (0.0, 100), (0.1, 100)):
+        seen.clear()
+        cfg = QuickstartConfig(out=str(tmp_path / "q"), fixture_jitter=jitter, grounding_frames=frames,
+                               fixture_lights_apart=True)
+        qs._collect(cfg, tmp_path / "q" / "data", progress=False)
+        assert seen["collect"].fixture_lights_apart == (jitter > 0)
+        assert ("frames" in seen) == (frames > 0) and (not frames or seen["frames"].lights_apart)
+    with pytest.raises(ConfigError, match="fixture_lights_apart"):
+        QuickstartConfig(fixture_lights_apart=True)
 
 
 def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_threads(bert):

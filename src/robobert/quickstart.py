@@ -107,6 +107,9 @@ class QuickstartConfig(Config):
     not in CALVIN); 0: the scenes' own layouts."""
     fixture_swap: float = DEFAULT_FIXTURE_SWAP
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
+    fixture_lights_apart: bool = False
+    """The LED and the lightbulb move on their own rather than with their button and switch, in the jittered
+    demonstrations and in the grounding frames (``random_layout(lights_apart=True)``; not in CALVIN)."""
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
@@ -149,6 +152,9 @@ class QuickstartConfig(Config):
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(not self.fixture_lights_apart or self.fixture_jitter > 0 or self.grounding_frames > 0,
+                "fixture_lights_apart moves the lights of jittered demonstrations or of grounding frames: it needs "
+                "fixture_jitter > 0 or grounding_frames > 0")
         require(self.grounding_weight >= 0.0, f"grounding_weight must be >= 0, got {self.grounding_weight}")
         require(self.grounding_frames >= 0, f"grounding_frames must be >= 0, got {self.grounding_frames}")
         require(self.grounding_frames_per_batch >= 1,
@@ -335,14 +341,16 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task,
                          follow_up_tasks=cfg.follow_up_tasks,
                          workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
-                         fixture_swap=cfg.fixture_swap, **cfg.camera_sizes)
+                         fixture_swap=cfg.fixture_swap,
+                         fixture_lights_apart=cfg.fixture_lights_apart and cfg.fixture_jitter > 0, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
     done = {"frames": len(list(split.glob("episode_*.npz")))}
     if cfg.grounding_frames:
         from robobert.sim.grounding_frames import GroundingFramesConfig, render_grounding_frames
 
         gcfg = GroundingFramesConfig(scenes=list(cfg.train_scenes), frames=cfg.grounding_frames, seed=cfg.seed,
-                                     workers=cfg.workers, static_size=(cfg.static_size, cfg.static_size),
+                                     workers=cfg.workers, lights_apart=cfg.fixture_lights_apart,
+                                     static_size=(cfg.static_size, cfg.static_size),
                                      gripper_size=(cfg.gripper_size, cfg.gripper_size))
         done["grounding_frames"] = len(render_grounding_frames(gcfg, data.parent / GROUNDING_FRAMES, progress))
     return done
@@ -496,6 +504,9 @@ def register(subparsers) -> None:
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
                         f"PROB (not in CALVIN; default {DEFAULT_FIXTURE_SWAP}; 0: the scenes' own layouts)")
+    p.add_argument("--lights-apart", dest="fixture_lights_apart", action="store_true", default=None,
+                   help="move the LED and the lightbulb on their own rather than with their button and switch, in "
+                        "the jittered demonstrations and the grounding frames (not in CALVIN)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
