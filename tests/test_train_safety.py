@@ -157,7 +157,10 @@ def test_first_loss_logged_after_a_resume_averages_the_same_steps(setup, tmp_pat
             if "train/loss" in r}
     resumed = {r["step"]: r["train/loss"] for r in read_metrics(tmp_path / "part" / "stage1" / "metrics.csv")
                if "train/loss" in r}
-    assert sorted(full) == [4, 8] and resumed == full
+    # equal up to float rounding: the resumed process may pick another thread count on a busy machine
+    # (seen: 1.0486658 against 1.0486657); averaging other steps moves the figure by far more than 1e-5
+    assert sorted(full) == [4, 8] and sorted(resumed) == [4, 8]
+    assert [resumed[s] for s in (4, 8)] == pytest.approx([full[s] for s in (4, 8)], rel=1e-5)
 
 
 _HOLD = ("import sys, time; from robobert.files import FolderLock; FolderLock(sys.argv[1], 'training').acquire(); "
