@@ -9,7 +9,8 @@ import torch
 from robobert.config import ConfigError
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.configuration import GroundingConfig, VisionConfig, make_preset
-from robobert.policy.grounding import GroundingHead, cell_centres, peak_soft_argmax, soft_targets
+from robobert.policy.grounding import GroundingHead, peak_soft_argmax, soft_targets
+from robobert.policy.keypoints import cell_centres
 from robobert.policy.testing import make_tiny_bert, micro_config
 
 torch.set_num_threads(1)
@@ -168,7 +169,7 @@ def _two_peaks(side=6):
 def test_the_windowed_readout_is_the_expectation_around_the_peak():
     side = 6
     probs = _two_peaks(side)
-    grid = cell_centres(side)
+    grid = cell_centres(side, low=0.0)  # normalised positions in [0, 1]
     full = peak_soft_argmax(probs, side, 0)[0]
     torch.testing.assert_close(full, (probs * grid).sum(0))
     near = torch.zeros(side, side)  # the 3 x 3 cells around the peak at (1, 2): rows 0-2, columns 1-3

@@ -29,7 +29,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from robobert.policy.keypoints import grid_side
+from robobert.policy.keypoints import cell_centres, grid_side
 
 
 def tent_weights(u: torch.Tensor, side: int) -> torch.Tensor:
@@ -47,13 +47,6 @@ def soft_targets(xy: torch.Tensor, side: int) -> torch.Tensor:
     return (wy[..., :, None] * wx[..., None, :]).flatten(-2)
 
 
-def cell_centres(side: int, device: torch.device | None = None) -> torch.Tensor:
-    """Normalised (x, y) centres of a row-major ``side x side`` grid -> ``(side * side, 2)``."""
-    centres = (torch.arange(side, device=device, dtype=torch.float32) + 0.5) / side
-    ys, xs = torch.meshgrid(centres, centres, indexing="ij")
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
-
-
 def peak_soft_argmax(probs: torch.Tensor, side: int, window: int = 0) -> torch.Tensor:
     """Positions of distributions over a row-major grid: ``probs (..., side * side, M)`` (each of the M maps
     sums to one over the cells) -> ``(..., M, 2)`` normalised (x, y).
@@ -63,7 +56,7 @@ def peak_soft_argmax(probs: torch.Tensor, side: int, window: int = 0) -> torch.T
     grid's edge; a window of ``side - 1`` or more is the whole grid)."""
     if window < 0:
         raise ValueError(f"the readout's window must be >= 0, got {window}")
-    grid = cell_centres(side, probs.device).to(probs.dtype)
+    grid = cell_centres(side, probs.device, low=0.0).to(probs.dtype)
     if window == 0 or window >= side - 1:
         return torch.einsum("...nm,nc->...mc", probs, grid)
     peak = probs.argmax(dim=-2, keepdim=True)  # (..., 1, M)

@@ -27,9 +27,10 @@ def grid_side(n_tokens: int, camera: str) -> int:
     return side
 
 
-def cell_centres(side: int, device=None) -> torch.Tensor:
-    """Centres of a ``side x side`` grid's cells in row-major order, ``(side*side, 2)`` as (x, y) in [-1, 1]."""
-    c = (torch.arange(side, device=device, dtype=torch.float32) + 0.5) / side * 2.0 - 1.0
+def cell_centres(side: int, device=None, low: float = -1.0) -> torch.Tensor:
+    """Centres of a ``side x side`` grid's cells in row-major order, ``(side*side, 2)`` as (x, y) in
+    [low, 1]: [-1, 1] for the keypoints, [0, 1] (``low = 0``) for the grounding readout's normalised positions."""
+    c = (torch.arange(side, device=device, dtype=torch.float32) + 0.5) / side * (1.0 - low) + low
     ys, xs = torch.meshgrid(c, c, indexing="ij")
     return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
 

@@ -135,8 +135,7 @@ SCENES: dict[str, SceneSpec] = {
 # Fixtures that ``random_layout`` moves, each with what moves along with it (the light a fixture drives).
 JITTER_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy", "led_xy"), "switch": ("switch_xy", "lightbulb_xy")}
 # The same fixtures with each light in a group of its own (``random_layout(lights_apart=True)``).
-LIGHTS_APART_GROUPS = {"drawer": ("drawer_xy",), "button": ("button_xy",), "led": ("led_xy",), "switch": ("switch_xy",),
-                       "lightbulb": ("lightbulb_xy",)}
+LIGHTS_APART_GROUPS = {f.removesuffix("_xy"): (f,) for fields in JITTER_GROUPS.values() for f in fields}
 JITTER_CLEARANCE = 0.10  # metres kept between fixtures of different groups (or their original distance if less)
 JITTER_TRIES = 1000
 MAX_JITTER = 0.15  # metres: keeps the side fixtures (|x| >= 0.38) clear of the blocks' slots (|x| <= 0.16)
