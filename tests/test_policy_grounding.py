@@ -156,6 +156,33 @@ def test_the_readout_positions_condition_the_action_head_and_take_no_action_grad
     assert any(p.grad is not None and p.grad.any() for p in policy.head.parameters())
 
 
+def test_condition_dropout_drops_the_fused_features_and_keeps_the_readout_positions(bert):
+    plain = _policy(bert)
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(plain.config.replace(grounding=plain.config.grounding.replace(condition="target")))
+    policy.set_action_stats({"min": -np.ones(7), "max": np.ones(7)})
+    batch = _batch()
+    emb, mask = policy.encode_instructions(batch["instruction"])
+    queries, qmask = policy.connector(emb, mask)
+    tokens = policy.encode_images(batch["images"], policy.vision_film(queries, qmask))
+    b, to = len(batch["instruction"]), policy.config.n_obs_steps
+    with torch.no_grad():
+        full = policy.fuse_eager(tokens, queries, qmask).reshape(b, to, -1)
+        torch.manual_seed(3)
+        dropped = policy.fuse_eager(tokens, queries, qmask, feature_dropout=0.5).reshape(b, to, -1)
+    torch.testing.assert_close(dropped[..., -2:], full[..., -2:])  # the readout's position stays
+    feats, kept = full[..., :-2], dropped[..., :-2]
+    zeroed = (kept == 0) & (feats != 0)
+    assert 0.35 < zeroed.float().mean().item() < 0.65
+    torch.testing.assert_close(kept[~zeroed], 2.0 * feats[~zeroed])  # inverted dropout: the rest scaled by 1/(1-p)
+    # the loss uses it: the same seed and batch give another action loss with it than without
+    torch.manual_seed(1)
+    off, _ = policy.loss(batch)
+    torch.manual_seed(1)
+    on, _ = policy.loss(batch, condition_dropout=0.5)
+    assert not torch.allclose(off, on)
+
+
 def _two_peaks(side=6):
     """One map over a ``side x side`` grid: its peak at cell (row 1, col 2) with 0.66 around it, and 0.34 at
     the far corner."""

@@ -220,9 +220,13 @@ class RoboBERTPolicy(nn.Module):
         return self._runtime(queries.device).fuse(tokens, queries, query_mask, proprio)
 
     def fuse_eager(self, tokens: Mapping[str, torch.Tensor], queries: torch.Tensor, query_mask: torch.Tensor,
-                   proprio: torch.Tensor | None = None) -> torch.Tensor:
-        """:meth:`fuse` with the eager modules (what the backends export)."""
+                   proprio: torch.Tensor | None = None, feature_dropout: float = 0.0) -> torch.Tensor:
+        """:meth:`fuse` with the eager modules (what the backends export). ``feature_dropout`` zeroes each of the
+        fusion's features ``(B, To, d [+ keypoints])`` with that probability (inverted dropout, whatever the
+        module's mode); the grounding positions and proprio after them are kept."""
         fused = self.fusion(queries, query_mask, tokens)
+        if feature_dropout:
+            fused = torch.nn.functional.dropout(fused, feature_dropout, training=True)
         if self.config.grounding.condition != "none":
             where = self.grounding.condition(tokens, self.config.grounding.condition, (queries, query_mask))
             fused = torch.cat([fused, where.to(fused.dtype)], dim=-1)
@@ -251,13 +255,15 @@ class RoboBERTPolicy(nn.Module):
         return self.encode_instructions(list(instructions))
 
     # ------------------------------------------------------------------ training
-    def loss(self, batch: Mapping[str, Any], grounding_weight: float = 0.0, action_loss: bool = True
-             ) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, batch: Mapping[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
+             condition_dropout: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
         """Diffusion loss of a training batch (docs/contracts.md, "The training batch"), noise or clean
         chunk as target (``DiffusionConfig.prediction``); padded action steps (``action_is_pad``) are
         left out. With ``grounding_weight`` > 0, a grounding head and ``object_labels`` in the batch, plus
         ``grounding_weight`` times the grounding loss (:mod:`robobert.policy.grounding`) on the same image
-        tokens; ``action_loss=False`` leaves the action head out (a grounding-only step). Returns (scalar,
+        tokens; ``action_loss=False`` leaves the action head out (a grounding-only step); ``condition_dropout``
+        drops the fused features of the head's condition (:meth:`fuse_eager`'s ``feature_dropout``), so that it
+        learns to act from the grounding positions beside them too (``TrainConfig.condition_dropout``). Returns (scalar,
         {"loss": float, "action": float, "grounding": float} (the last two when computed))."""
         cfg = self.config
         images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
@@ -279,7 +285,8 @@ class RoboBERTPolicy(nn.Module):
         total = torch.zeros((), device=self.device)
         logs: dict[str, float] = {}
         if action_loss:
-            cond = self.fuse(tokens, queries, query_mask, proprio)
+            cond = (self.fuse_eager(tokens, queries, query_mask, proprio, feature_dropout=condition_dropout)
+                    if condition_dropout else self.fuse(tokens, queries, query_mask, proprio))
             target = self.normalizer.normalize(actions)
             total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
             logs["action"] = float(total.detach())

@@ -106,6 +106,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "or the named objects' positions chosen by a classifier of the instruction (named)")
     p.add_argument("--grounding-window", type=int, metavar="R",
                    help="read each grounding map within R cells of its peak (0: the whole grid; tiny: 1)")
+    p.add_argument("--condition-dropout", type=float, metavar="P",
+                   help="dropout on the fused features of the action head's condition while training (not on the "
+                        "grounding positions beside them), so the head learns to follow the readout")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--grounding-frames", metavar="DIR",
@@ -146,7 +149,7 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
               "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
               "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight",
-              "grounding_frames_per_batch": "grounding_frames"}
+              "grounding_frames_per_batch": "grounding_frames", "condition_dropout": "condition_dropout"}
 
 
 def _policy_overrides(policy, args: argparse.Namespace):

@@ -88,6 +88,8 @@ class TrainConfig(Config):
                                              # grounding loss beside the batch's own labels (0: none)
     grounding_frames_mirror: float = 0.5     # probability that a grounding frame is shown left <-> right flipped
                                              # (valid for the play table's symmetric cameras; 0: never)
+    condition_dropout: float = 0.0           # dropout on the fused features of the action head's condition (not
+                                             # on the grounding positions beside them) in action steps (0: none)
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -118,6 +120,8 @@ class TrainConfig(Config):
                 f"train.grounding_frames_mirror is a probability in [0, 1], got {self.grounding_frames_mirror}")
         require(self.grounding_frames == 0 or self.grounding_weight > 0,
                 "train.grounding_frames needs train.grounding_weight > 0")
+        require(0.0 <= self.condition_dropout < 1.0,
+                f"train.condition_dropout is a probability in [0, 1), got {self.condition_dropout}")
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows
