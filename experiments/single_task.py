@@ -100,6 +100,94 @@ def moved_layout(scene, moves: list[str]):
     return dataclasses.replace(scene, **changes) if changes else scene
 
 
+class ReadoutTrace:
+    """Where the policy's grounding readout puts the task's object at each plan, against the object's true
+    pixel (``robobert.sim.objects.frame_labels`` of the state the plan sees). Wraps ``policy.fuse``: the last
+    ``2 * n_cam`` entries of the newest frame's condition (before proprio) are the readout's target positions in
+    ``[-1, 1]`` (``GroundingConfig.condition = "target"``). A trial's error per camera is the median over its
+    plans in which the object is in view, and its first plan's (the arm still at its start: nothing occludes the
+    object yet, and the approach follows it); the table gives the median over trials, successes and failures
+    apart."""
+
+    def __init__(self, policy, sim, sizes: dict) -> None:
+        cfg = policy.config
+        if cfg.grounding.condition != "target":
+            raise SystemExit(f"--readout needs a policy whose head is given the target's position "
+                             f"(grounding.condition 'target'), this one has {cfg.grounding.condition!r}")
+        self.cfg, self.sim, self.sizes, self.fuse = cfg, sim, sizes, policy.fuse
+        self.plans: list = []
+        self.rows: dict = {}
+        self.near: dict = {}
+        policy.fuse = self._traced
+
+    def _traced(self, *a, **kw):
+        import numpy as np
+
+        from robobert.sim.objects import frame_labels
+        from robobert.task_model import OBJECTS, task_object
+
+        cond = self.fuse(*a, **kw)
+        cfg, n = self.cfg, 2 * len(self.cfg.cameras)
+        row = cond.reshape(cfg.n_obs_steps, -1)[-1].float().cpu().numpy()
+        where = row[len(row) - cfg.proprio_dim - n: len(row) - cfg.proprio_dim].reshape(-1, 2)
+        labels = frame_labels(self.sim.spec, self.sim.scene_obs(), self.sim.robot_obs(), self.sizes)
+        k, errs = task_object(self.task), []
+        for cam, xy in zip(cfg.cameras, where):
+            h, w = self.sizes[cam]
+            px = np.array([(xy[0] + 1) / 2 * w, (xy[1] + 1) / 2 * h])
+            lab = labels[cam]
+            errs.append(float(np.hypot(*(px - lab[k, :2]))) if lab[k, 2] > 0 else np.nan)
+            if not self.plans and cam == "rgb_static":  # the first plan: which object the readout is nearest
+                dist = np.where(lab[:, 2] > 0, np.hypot(*(lab[:, :2] - px).T), np.inf)
+                self.nearest = OBJECTS[int(np.argmin(dist))]
+        self.plans.append(errs)
+        return cond
+
+    def start(self, task: str) -> None:
+        from robobert.task_model import task_object
+
+        if task_object(task) < 0:
+            raise SystemExit(f"--readout: {task} names no object")
+        self.task, self.plans, self.nearest = task, [], "-"
+
+    def finish(self, task: str, success: bool) -> None:
+        import warnings
+
+        import numpy as np
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a camera that never saw the object: nan
+            plans = np.array(self.plans, dtype=float).reshape(-1, len(self.cfg.cameras))
+            errs = np.concatenate([plans[0], np.nanmedian(plans, axis=0)])
+        self.rows.setdefault(task, {True: [], False: []})[bool(success)].append(errs)
+        self.near.setdefault(task, {True: Counter(), False: Counter()})[bool(success)][self.nearest] += 1
+
+    def table(self) -> str:
+        import warnings
+
+        import numpy as np
+
+        def cell(trials, c):
+            vals = [t[c] for t in trials if np.isfinite(t[c])]
+            return f"{np.median(vals):.1f} ({len(vals)})" if vals else "-"
+
+        cams = self.cfg.cameras
+        heads = [f"{c} {when}" for when in ("first plan", "all plans") for c in cams]
+        lines = ["readout of the task's object, px from its true pixel: at the first plan, and the trial's median "
+                 "over all plans; median over trials (in which it was in view), successes / failures:",
+                 "| task | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for task, by in self.rows.items():
+                lines.append(f"| {task} | " + " | ".join(f"{cell(by[True], c)} / {cell(by[False], c)}"
+                                                         for c in range(len(heads))) + " |")
+        lines.append("the object nearest to the static readout at the first plan, successes / failures:")
+        for task, by in self.near.items():
+            lines.append(f"{task}: " + " / ".join(", ".join(f"{n} {c}" for n, c in by[ok].most_common()) or "-"
+                                                  for ok in (True, False)))
+        return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", help="policy folder (config.json + model.safetensors), or 'expert' for the "
@@ -117,6 +205,12 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--grounding-window", type=int, default=None, metavar="R",
                    help="read the policy's grounding maps within R cells of their peaks (default: as saved)")
+    p.add_argument("--action-steps", type=int, default=None, metavar="TA",
+                   help="execute TA actions of each planned chunk before re-planning (default: the policy's "
+                        "n_action_steps); fewer re-plan more often, closing the loop tighter")
+    p.add_argument("--readout", action="store_true",
+                   help="(a policy whose head follows the readout, grounding.condition 'target') at every plan, "
+                        "compare the readout's position of the task's object with its true pixel, per camera")
     p.add_argument("--points", action="store_true",
                    help="after the table, list where each failed trial first went down (x, y in m)")
     args = p.parse_args()
@@ -168,11 +262,19 @@ def main() -> None:
     policy = ExpertPolicy.for_env(env) if args.checkpoint == "expert" else CheckpointPolicy.from_pretrained(args.checkpoint)
     if args.grounding_window is not None and args.checkpoint != "expert":
         policy.policy.set_readout_window(args.grounding_window)
+    if args.action_steps is not None and args.checkpoint != "expert":
+        import dataclasses
+
+        policy.policy.config = dataclasses.replace(policy.policy.config, n_action_steps=args.action_steps)
     expert = ScriptedExpert(env.env)
+    readout = ReadoutTrace(policy.policy, env.env, {"rgb_static": (args.static_size,) * 2,
+                                                   "rgb_gripper": (args.gripper_size,) * 2}) if args.readout else None
 
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
     if args.grounding_window is not None:
         print(f"grounding readout window: {args.grounding_window}")
+    if args.action_steps is not None:
+        print(f"actions executed per plan: {args.action_steps}")
     print(f"checkpoint: {args.checkpoint}, scene {args.scene}{' with ' + ', '.join(args.move) if args.move else ''}, "
           f"{args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")
@@ -192,7 +294,11 @@ def main() -> None:
             if not run_expert_tasks(env.env, expert, pre, args.max_steps)[0]:
                 raise RuntimeError(f"the scripted expert failed a prerequisite ({', '.join(pre)}) of {task}")
             env.trace = []
+            if readout is not None:
+                readout.start(task)
             result = run_subtask(env, policy, task, args.max_steps)
+            if readout is not None:
+                readout.finish(task, result.success)
             wins += result.success
             if result.success:
                 steps.append(result.steps)
@@ -216,6 +322,8 @@ def main() -> None:
         print(f"| {task} | {wins} | {args.trials} | {mean_steps} | {near} | {closed} | {other} | {went or '-'} | "
               f"{time.perf_counter() - t0:.0f} s |", flush=True)
     print(f"all tasks: {total} / {args.trials * len(tasks)}")
+    if readout is not None:
+        print(readout.table())
     if args.points:
         print("fixtures (x, y): " + ", ".join(f"{n} ({x:.2f}, {y:.2f})" for n, (x, y) in places.items()))
         for task, where in points.items():

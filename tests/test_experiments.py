@@ -80,3 +80,52 @@ def test_steps_curve_length_cap_and_rarely_solved_tasks():
     # a: 1 of 8 (not rare), b: 2 of 12 (not rare at 10%), c: too few attempts to judge
     assert mod.rarely_solved(rows) == {}
     assert mod.rarely_solved(rows, rate=0.2) == {"a": (1, 8), "b": (2, 12)}
+
+
+def test_single_task_readout_trace_measures_the_readout_against_the_true_pixel(tmp_path):
+    import torch
+
+    from robobert.policy.configuration import GroundingConfig
+    from robobert.policy.testing import micro_config
+    from robobert.sim.env import PlayTableEnv
+    from robobert.sim.objects import frame_labels
+    from robobert.task_model import OBJECTS
+
+    mod = _load("single_task")
+    cfg = micro_config(grounding=GroundingConfig(objects=OBJECTS, condition="target"))
+    sizes = {"rgb_static": (96, 96), "rgb_gripper": (84, 84)}
+
+    class Fake:  # a policy whose condition ends with the readout's target (x, y) per camera, in [-1, 1]
+        config = cfg
+        where = np.zeros(4)
+
+        def fuse(self, *a, **kw):
+            row = np.concatenate([np.full(5, 7.0), self.where])
+            return torch.tensor(np.tile(row, cfg.n_obs_steps)[None], dtype=torch.float32)
+
+    policy = Fake()
+    with PlayTableEnv("A", seed=0, render=False) as env:
+        env.reset()
+        trace = mod.ReadoutTrace(policy, env, sizes)
+        lab = frame_labels(env.spec, env.scene_obs(), env.robot_obs(), sizes)
+        switch, button = lab["rgb_static"][OBJECTS.index("switch")], lab["rgb_static"][OBJECTS.index("button")]
+        assert switch[2] > 0 and button[2] > 0
+        # first plan: the static readout 3, 4 px from the switch; then one on the button
+        policy.where = np.array([*((switch[:2] + (3, 4)) / 48 - 1), 0.0, 0.0])
+        trace.start("turn_on_lightbulb")
+        policy.fuse()
+        policy.where = np.array([*(button[:2] / 48 - 1), 0.0, 0.0])
+        policy.fuse()
+        trace.finish("turn_on_lightbulb", False)
+    (first_static, _, median_static, _), = trace.rows["turn_on_lightbulb"][False]
+    assert first_static == pytest.approx(5.0, abs=1e-3)
+    assert median_static == pytest.approx((5.0 + np.hypot(*(button[:2] - switch[:2]))) / 2, rel=1e-4)
+    assert trace.near["turn_on_lightbulb"][False] == {"switch": 1}
+    table = trace.table()
+    assert "| turn_on_lightbulb | - / 5.0 (1) |" in table and "turn_on_lightbulb: - / switch 1" in table
+    with pytest.raises(SystemExit, match="names no object"):
+        trace.start("stack_block")
+    plain = Fake()
+    plain.config = micro_config()
+    with pytest.raises(SystemExit, match="grounding.condition"):
+        mod.ReadoutTrace(plain, None, sizes)

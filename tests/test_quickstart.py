@@ -103,9 +103,12 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     # single-subtask trials: the scripted experts solve them (the harness works), the checkpoint runs them
     trials = EXPERIMENTS / "single_task.py"
     for who, steps, tasks in (("expert", 360, "turn_on_led"), (str(out / "policy"), 6, "turn_on_led,lift_red_block_table")):
+        tighter = [] if who == "expert" else ["--action-steps", "3"]  # re-plans after 3 actions of each chunk
         run = subprocess.run([sys.executable, str(trials), who, "--tasks", tasks, "--trials", "1",
-                              "--max-steps", str(steps), "--threads", "1"], capture_output=True, text=True, timeout=300)
+                              "--max-steps", str(steps), "--threads", "1", *tighter],
+                             capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
+        assert ("actions executed per plan: 3" in run.stdout) == bool(tighter), run.stdout
         row = next(line for line in run.stdout.splitlines() if line.startswith("| turn_on_led |"))
         assert row.split("|")[3].strip() == "1"  # trials
         if who == "expert":
