@@ -53,10 +53,23 @@ def descent_step(trace: list) -> int | None:
     return next((i for i, (tcp, _, _) in enumerate(trace) if tcp[2] < DESCENT_Z), None)
 
 
-def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: tuple[str, ...]) -> str:
+def place_distance(place, xy) -> float:
+    """Distance in the table plane from ``xy`` to a place: a point ``(x, y)`` or a segment ``((x0, y0), (x1, y1))``."""
+    import numpy as np
+
+    place, xy = np.asarray(place, dtype=float), np.asarray(xy, dtype=float)
+    if place.ndim == 1:
+        return float(np.linalg.norm(place - xy))
+    a, b = place
+    t = np.clip(np.dot(xy - a, b - a) / max(float(np.dot(b - a, b - a)), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * (b - a) - xy))
+
+
+def first_descent(trace: list, places: dict, blocks: tuple[str, ...]) -> str:
     """Name of the fixture or block nearest (in x, y) to where the trace first goes below DESCENT_Z,
     "nothing" when none is within DESCENT_RADIUS, "none" when the gripper never goes down.
-    ``places`` are the fixtures' table positions, ``blocks`` name the trace's blocks in order."""
+    ``places`` are the fixtures' table places (points or segments, :func:`place_distance`), ``blocks`` name the
+    trace's blocks in order."""
     import numpy as np
 
     i = descent_step(trace)
@@ -64,19 +77,34 @@ def first_descent(trace: list, places: dict[str, tuple[float, float]], blocks: t
         return "none"
     tcp, _, block_pos = trace[i]
     names = list(places) + list(blocks)
-    xy = np.array([places[n] for n in places] + [b[:2] for b in block_pos], dtype=float)
-    dist = np.linalg.norm(xy - tcp[:2], axis=1)
+    dist = np.array([place_distance(places[n], tcp[:2]) for n in places]
+                    + [place_distance(b[:2], tcp[:2]) for b in block_pos])
     return names[int(np.argmin(dist))] if dist.min() <= DESCENT_RADIUS else "nothing"
 
 
-def scene_places(scene) -> dict[str, tuple[float, float]]:
-    """Table positions of a SceneSpec's fixtures the gripper acts on: the drawer by where the fingers
-    hook between the closed tray and its handle bar, the shelf by its centre."""
-    from robobert.sim.experts import drawer_hook
-    from robobert.sim.scenes import SLIDER_Y
+def scene_places(scene) -> dict:
+    """Table places of a SceneSpec's fixtures the gripper acts on: the button's centre, the drawer by where the
+    fingers hook between the closed tray and its handle bar, the shelf by its centre, and the switch by the
+    segment along x that its knob travels, widened by the closed fingers either side (the hand comes down
+    beside the knob to push it, 9 cm from the switch's centre)."""
+    from robobert.sim.assets import SWITCH_KNOB
+    from robobert.sim.experts import FINGER_HALF, drawer_hook
+    from robobert.sim.scenes import SLIDER_Y, SWITCH_RANGE
 
-    return {"button": scene.button_xy, "switch": scene.switch_xy, "drawer": drawer_hook(scene.drawer_xy),
-            "slider": (scene.slider_x, SLIDER_Y)}
+    (sx, sy), half = scene.switch_xy, SWITCH_RANGE / 2 + SWITCH_KNOB[0] / 2 + FINGER_HALF
+    return {"button": scene.button_xy, "switch": ((sx - half, sy), (sx + half, sy)),
+            "drawer": drawer_hook(scene.drawer_xy), "slider": (scene.slider_x, SLIDER_Y)}
+
+
+def describe_place(place) -> str:
+    """``(0.38, 0.50)`` for a point, ``(0.31..0.49, 0.29)`` for a segment along x."""
+    import numpy as np
+
+    place = np.asarray(place, dtype=float)
+    if place.ndim == 1:
+        return "({:.2f}, {:.2f})".format(*place)
+    (x0, y0), (x1, y1) = place
+    return f"({x0:.2f}..{x1:.2f}, {y0:.2f})" if abs(y0 - y1) < 1e-9 else f"({x0:.2f}, {y0:.2f})-({x1:.2f}, {y1:.2f})"
 
 
 MOVABLE = ("button", "led", "switch", "lightbulb", "drawer")
@@ -325,7 +353,7 @@ def main() -> None:
     if readout is not None:
         print(readout.table())
     if args.points:
-        print("fixtures (x, y): " + ", ".join(f"{n} ({x:.2f}, {y:.2f})" for n, (x, y) in places.items()))
+        print("fixtures (x, y): " + ", ".join(f"{n} {describe_place(p)}" for n, p in places.items()))
         for task, where in points.items():
             print(f"{task}: failures first went down at {', '.join(where)}")
     env.close()

@@ -48,8 +48,23 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
     path[1] = (np.array([0.2, 0.6, low]), 1.0, blocks)  # 20 cm from everything: an empty spot
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "nothing"
+    from robobert.sim.env import PlayTableEnv
+    from robobert.sim.experts import ScriptedExpert
     from robobert.sim.scenes import get_scene
-    assert mod.scene_places(get_scene("D"))["switch"] == get_scene("B").button_xy  # D's switch: B's button place
+    switch = np.array(mod.scene_places(get_scene("D"))["switch"])  # D's switch: about B's button place
+    assert np.allclose(switch.mean(0), get_scene("B").button_xy, atol=0.01) and switch[1, 0] - switch[0, 0] > 0.15
+    places = mod.scene_places(get_scene("D"))
+    assert mod.describe_place(places["button"]) == "(0.38, 0.50)" and mod.describe_place(places["switch"]) == \
+        "(0.32..0.48, 0.29)"
+    with PlayTableEnv("D", seed=0, render=False) as env:  # where the hand comes down to push the knob is the switch
+        for task, bulb in (("turn_on_lightbulb", 0), ("turn_off_lightbulb", 1)):
+            env.reset()
+            env.set_symbolic_state({**env.get_symbolic_state(), "lightbulb": bulb})
+            plan = ScriptedExpert(env, task)._plan
+            down = next(w.pos for w in plan if w.pos[2] < mod.DESCENT_Z)
+            assert mod.place_distance(places["switch"], down[:2]) < 0.02
+            trail = [(np.array([0.0, 0.0, 0.2]), 1.0, blocks), (down, 1.0, blocks)]
+            assert mod.first_descent(trail, places, ("red", "blue", "pink")) == "switch"
     from robobert.sim.env import PlayTableEnv
     from robobert.sim.experts import ScriptedExpert
     with PlayTableEnv("B", seed=0, render=False) as env:  # the drawer is named by where the expert hooks it
