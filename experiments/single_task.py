@@ -19,7 +19,9 @@ that goes to an empty spot (e.g. to where another scene has the button).
 
 ``--move button=0.40,0.29`` (repeatable; button, led, switch, lightbulb, drawer) runs the trials with
 that fixture moved (``PlayTableEnv.set_layout``), to ask whether a policy goes to a fixture it sees
-or to a place it remembers.
+or to a place it remembers. ``--readout`` (a policy whose head is given the readout's target) checks, at every
+plan, whether the readout is on the task's object (``ReadoutTrace``); ``--action-steps TA`` re-plans after TA
+actions instead of the policy's ``n_action_steps``.
 """
 
 from __future__ import annotations
