@@ -293,9 +293,7 @@ def main() -> None:
     if args.grounding_window is not None and args.checkpoint != "expert":
         policy.policy.set_readout_window(args.grounding_window)
     if args.action_steps is not None and args.checkpoint != "expert":
-        import dataclasses
-
-        policy.policy.config = dataclasses.replace(policy.policy.config, n_action_steps=args.action_steps)
+        policy.policy.config = policy.policy.config.replace(n_action_steps=args.action_steps)
     expert = ScriptedExpert(env.env)
     readout = ReadoutTrace(policy.policy, env.env, {"rgb_static": (args.static_size,) * 2,
                                                    "rgb_gripper": (args.gripper_size,) * 2}) if args.readout else None

@@ -51,9 +51,9 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     from robobert.sim.env import PlayTableEnv
     from robobert.sim.experts import ScriptedExpert
     from robobert.sim.scenes import get_scene
-    switch = np.array(mod.scene_places(get_scene("D"))["switch"])  # D's switch: about B's button place
-    assert np.allclose(switch.mean(0), get_scene("B").button_xy, atol=0.01) and switch[1, 0] - switch[0, 0] > 0.15
     places = mod.scene_places(get_scene("D"))
+    switch = np.array(places["switch"])  # D's switch: about B's button place
+    assert np.allclose(switch.mean(0), get_scene("B").button_xy, atol=0.01) and switch[1, 0] - switch[0, 0] > 0.15
     assert mod.describe_place(places["button"]) == "(0.38, 0.50)" and mod.describe_place(places["switch"]) == \
         "(0.32..0.48, 0.29)"
     with PlayTableEnv("D", seed=0, render=False) as env:  # where the hand comes down to push the knob is the switch
@@ -65,8 +65,6 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
             assert mod.place_distance(places["switch"], down[:2]) < 0.02
             trail = [(np.array([0.0, 0.0, 0.2]), 1.0, blocks), (down, 1.0, blocks)]
             assert mod.first_descent(trail, places, ("red", "blue", "pink")) == "switch"
-    from robobert.sim.env import PlayTableEnv
-    from robobert.sim.experts import ScriptedExpert
     with PlayTableEnv("B", seed=0, render=False) as env:  # the drawer is named by where the expert hooks it
         env.reset()
         expert = ScriptedExpert(env, "open_drawer")
