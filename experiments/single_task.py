@@ -133,18 +133,21 @@ def moved_layout(scene, moves: list[str]):
 class ReadoutTrace:
     """Where the policy's grounding readout puts the task's object at each plan, against the object's true
     pixel (``robobert.sim.objects.frame_labels`` of the state the plan sees). Wraps ``policy.fuse``: the last
-    ``2 * n_cam`` entries of the newest frame's condition (before proprio) are the readout's target positions in
-    ``[-1, 1]`` (``GroundingConfig.condition = "target"``). A trial's error per camera is the median over its
-    plans in which the object is in view, and its first plan's (the arm still at its start: nothing occludes the
-    object yet, and the approach follows it); the table gives the median over trials, successes and failures
-    apart."""
+    ``2 * P * n_cam`` entries of the newest frame's condition (before proprio) are the readout's positions in
+    ``[-1, 1]``, camera by camera P of them: the target's (``GroundingConfig.condition = "target"``, P = 1), then
+    the gripper's (``"target+gripper"``, P = 2; its error is reported too). A trial's error per camera is the
+    median over its plans in which the object is in view, and its first plan's (the arm still at its start:
+    nothing occludes the object yet, and the approach follows it); the table gives the median over trials,
+    successes and failures apart."""
 
     def __init__(self, policy, sim, sizes: dict) -> None:
         cfg = policy.config
-        if cfg.grounding.condition != "target":
+        if cfg.grounding.condition not in ("target", "target+gripper"):
             raise SystemExit(f"--readout needs a policy whose head is given the target's position "
-                             f"(grounding.condition 'target'), this one has {cfg.grounding.condition!r}")
+                             f"(grounding.condition 'target' or 'target+gripper'), this one has "
+                             f"{cfg.grounding.condition!r}")
         self.cfg, self.sim, self.sizes, self.fuse = cfg, sim, sizes, policy.fuse
+        self.per_cam = cfg.grounding.positions_per_camera()
         self.plans: list = []
         self.rows: dict = {}
         self.near: dict = {}
@@ -154,22 +157,25 @@ class ReadoutTrace:
         import numpy as np
 
         from robobert.sim.objects import frame_labels
-        from robobert.task_model import OBJECTS, task_object
+        from robobert.task_model import GRIPPER, OBJECTS, task_object
 
         cond = self.fuse(*a, **kw)
-        cfg, n = self.cfg, 2 * len(self.cfg.cameras)
+        cfg, n = self.cfg, 2 * self.per_cam * len(self.cfg.cameras)
         row = cond.reshape(cfg.n_obs_steps, -1)[-1].float().cpu().numpy()
-        where = row[len(row) - cfg.proprio_dim - n: len(row) - cfg.proprio_dim].reshape(-1, 2)
+        where = row[len(row) - cfg.proprio_dim - n: len(row) - cfg.proprio_dim].reshape(len(cfg.cameras), -1, 2)
         labels = frame_labels(self.sim.spec, self.sim.scene_obs(), self.sim.robot_obs(), self.sizes)
-        k, errs = task_object(self.task), []
-        for cam, xy in zip(cfg.cameras, where):
-            h, w = self.sizes[cam]
-            px = np.array([(xy[0] + 1) / 2 * w, (xy[1] + 1) / 2 * h])
-            lab = labels[cam]
-            errs.append(float(np.hypot(*(px - lab[k, :2]))) if lab[k, 2] > 0 else np.nan)
-            if not self.plans and cam == "rgb_static":  # the first plan: which object the readout is nearest
-                dist = np.where(lab[:, 2] > 0, np.hypot(*(lab[:, :2] - px).T), np.inf)
-                self.nearest = OBJECTS[int(np.argmin(dist))]
+        objects = [task_object(self.task)] + ([OBJECTS.index(GRIPPER)] if self.per_cam == 2 else [])
+        errs = []
+        for j, k in enumerate(objects):  # the target's column per camera, then the gripper's
+            for cam, xy in zip(cfg.cameras, where[:, j]):
+                h, w = self.sizes[cam]
+                px = np.array([(xy[0] + 1) / 2 * w, (xy[1] + 1) / 2 * h])
+                lab = labels[cam]
+                errs.append(float(np.hypot(*(px - lab[k, :2]))) if lab[k, 2] > 0 else np.nan)
+                if j == 0 and not self.plans and cam == "rgb_static":  # the first plan: the readout's nearest object
+                    dist = np.where(lab[:, 2] > 0, np.hypot(*(lab[:, :2] - px).T), np.inf)
+                    dist[OBJECTS.index(GRIPPER)] = np.inf
+                    self.nearest = OBJECTS[int(np.argmin(dist))]
         self.plans.append(errs)
         return cond
 
@@ -187,8 +193,8 @@ class ReadoutTrace:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a camera that never saw the object: nan
-            plans = np.array(self.plans, dtype=float).reshape(-1, len(self.cfg.cameras))
-            errs = np.concatenate([plans[0], np.nanmedian(plans, axis=0)])
+            plans = np.array(self.plans, dtype=float).reshape(len(self.plans), -1)
+            errs = np.concatenate([plans[0, :len(self.cfg.cameras)], np.nanmedian(plans, axis=0)])
         self.rows.setdefault(task, {True: [], False: []})[bool(success)].append(errs)
         self.near.setdefault(task, {True: Counter(), False: Counter()})[bool(success)][self.nearest] += 1
 
@@ -203,8 +209,11 @@ class ReadoutTrace:
 
         cams = self.cfg.cameras
         heads = [f"{c} {when}" for when in ("first plan", "all plans") for c in cams]
-        lines = ["readout of the task's object, px from its true pixel: at the first plan, and the trial's median "
-                 "over all plans; median over trials (in which it was in view), successes / failures:",
+        if self.per_cam == 2:
+            heads += [f"gripper {c} all plans" for c in cams]
+        lines = ["readout of the task's object (and the gripper's), px from its true pixel: at the first plan, and "
+                 "the trial's median over all plans; median over trials (in which it was in view), successes / "
+                 "failures:",
                  "| task | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -239,7 +248,8 @@ def main() -> None:
                    help="execute TA actions of each planned chunk before re-planning (default: the policy's "
                         "n_action_steps); fewer re-plan more often, closing the loop tighter")
     p.add_argument("--readout", action="store_true",
-                   help="(a policy whose head follows the readout, grounding.condition 'target') at every plan, "
+                   help="(a policy whose head follows the readout, grounding.condition 'target' or "
+                        "'target+gripper') at every plan, "
                         "compare the readout's position of the task's object with its true pixel, per camera")
     p.add_argument("--points", action="store_true",
                    help="after the table, list where each failed trial first went down (x, y in m)")

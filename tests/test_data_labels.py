@@ -74,7 +74,7 @@ def test_samples_carry_labels_and_the_instructions_object(recording, tmp_path):
     assert mirror_labels(lab, 48).tolist() == [[[38.0, 5.0, 1.0], [0.0, 0.0, -1.0]]]
 
 
-def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(recording, tmp_path):
+def test_a_calvin_folder_gets_the_blocks_and_the_gripper_in_the_static_camera_and_nothing_else(recording, tmp_path):
     import shutil
 
     import pybullet
@@ -87,7 +87,8 @@ def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(r
     assert store.objects == OBJECTS
     static, gripper = store.array(label_key("rgb_static")), store.array(label_key("rgb_gripper"))
     blocks = [OBJECTS.index(b) for b in ("red_block", "blue_block", "pink_block")]
-    others = [i for i in range(len(OBJECTS)) if i not in blocks]
+    hand = OBJECTS.index("gripper")
+    others = [i for i in range(len(OBJECTS)) if i not in (*blocks, hand)]
     assert (static[:, others, 2] == -1).all() and (gripper[..., 2] == -1).all()
     # the constants are PyBullet's matrices of CALVIN's static camera configuration
     view = pybullet.computeViewMatrix((2.871459009488717, -2.166602199425597, 2.555159848480571),
@@ -98,6 +99,8 @@ def test_a_calvin_folder_gets_the_blocks_in_the_static_camera_and_nothing_else(r
     scene = store.array("scene_obs")
     want = project(scene[:, 12:15], CALVIN_STATIC_VIEW, CALVIN_STATIC_PROJECTION, SIZES["rgb_static"])
     assert np.array_equal(static[:, blocks[1]], want)
+    tcp = project(store.array("robot_obs")[:, :3], CALVIN_STATIC_VIEW, CALVIN_STATIC_PROJECTION, SIZES["rgb_static"])
+    assert np.array_equal(static[:, hand], tcp) and tcp[:, 2].all()  # the play table's hand stays in view
 
 
 def test_a_source_without_labels_converts_and_samples_without_them(recording, tmp_path):

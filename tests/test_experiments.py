@@ -142,3 +142,18 @@ def test_single_task_readout_trace_measures_the_readout_against_the_true_pixel(t
     plain.config = micro_config()
     with pytest.raises(SystemExit, match="grounding.condition"):
         mod.ReadoutTrace(plain, None, sizes)
+
+    # "target+gripper": per camera the target's position, then the gripper's, whose error is reported too
+    both = Fake()
+    both.config = micro_config(grounding=GroundingConfig(objects=OBJECTS, condition="target+gripper"))
+    with PlayTableEnv("A", seed=0, render=False) as env:
+        env.reset()
+        trace = mod.ReadoutTrace(both, env, sizes)
+        hand = frame_labels(env.spec, env.scene_obs(), env.robot_obs(), sizes)["rgb_static"][OBJECTS.index("gripper")]
+        both.where = np.array([*((switch[:2] + (3, 4)) / 48 - 1), *((hand[:2] + (6, 8)) / 48 - 1), 0, 0, 0, 0])
+        trace.start("turn_on_lightbulb")
+        both.fuse()
+        trace.finish("turn_on_lightbulb", True)
+    (first_static, _, median_static, _, hand_static, _), = trace.rows["turn_on_lightbulb"][True]
+    assert first_static == pytest.approx(5.0, abs=1e-3) and hand_static == pytest.approx(10.0, abs=1e-3)
+    assert "gripper rgb_static all plans" in trace.table() and trace.near["turn_on_lightbulb"][True] == {"switch": 1}

@@ -235,13 +235,15 @@ def test_the_cli_renders_frames_and_train_draws_them(store, tmp_path, capsys):
     assert all(cfg.stage(s).train.grounding_frames == 16 for s in ("stage1", "stage2", "direct"))
 
 
-def test_a_label_the_arm_hides_is_not_in_view():
+def test_a_label_the_arm_hides_is_not_in_view_but_the_gripper_is_the_arm():
     ids = np.full((10, 10), 4, np.int32)
     ids[2:5, 6:9] = 1  # the arm (body 1) covers these pixels
-    labels = np.array([[7.5, 3.2, 1.0], [1.0, 1.0, 1.0], [7.0, 3.0, 0.0], [0.0, 0.0, -1.0], [9.99, 9.99, 1.0]],
-                      np.float32)
+    labels = np.tile(np.array([[1.0, 1.0, 1.0]], np.float32), (len(OBJECTS), 1))
+    labels[:5] = [[7.5, 3.2, 1.0], [1.0, 1.0, 1.0], [7.0, 3.0, 0.0], [0.0, 0.0, -1.0], [9.99, 9.99, 1.0]]
+    gripper = OBJECTS.index("gripper")
+    labels[gripper] = [7.5, 3.2, 1.0]
     gf.hide_behind_arm(labels, ids, robot=1)
-    assert labels[:, 2].tolist() == [0.0, 1.0, 0.0, -1.0, 1.0]
+    assert labels[:5, 2].tolist() == [0.0, 1.0, 0.0, -1.0, 1.0] and labels[gripper, 2] == 1.0
 
 
 def test_rendered_labels_in_view_never_sit_on_the_arm():
@@ -256,8 +258,8 @@ def test_rendered_labels_in_view_never_sit_on_the_arm():
             _, labels = gf.random_frame(env, get_scene("A"), rng, 0.1, 0.5, sizes)
             masks = env.cameras.with_masks(*env.arm.hand_pose())
             for cam, (_, ids) in masks.items():
-                for x, y, state in labels[cam]:
-                    if state == 1.0:
+                for name, (x, y, state) in zip(OBJECTS, labels[cam]):
+                    if state == 1.0 and name != "gripper":
                         assert ids[min(int(y), ids.shape[0] - 1), min(int(x), ids.shape[1] - 1)] != env.handles.robot
             hidden += int((labels["rgb_static"][:, 2] == 0).sum())
     assert hidden < 12 * 9 / 2  # most objects stay in view of the static camera

@@ -124,11 +124,11 @@ def test_a_batch_without_labels_or_a_zero_weight_is_the_plain_action_loss(bert):
     assert "action" not in logs and only.item() == pytest.approx(2.0 * logs["grounding"], rel=1e-5)
 
 
-@pytest.mark.parametrize("which", ["target", "all"])
+@pytest.mark.parametrize("which", ["target", "target+gripper", "all"])
 def test_the_readout_positions_condition_the_action_head_and_take_no_action_gradient(bert, which):
-    plain = _policy(bert)
+    plain = _policy(bert, objects=(*OBJS, "gripper"))
     cfg = plain.config.replace(grounding=plain.config.grounding.replace(condition=which))
-    per_cam = {"target": 1, "all": len(OBJS) + 1}[which]
+    per_cam = {"target": 1, "target+gripper": 2, "all": len(OBJS) + 2}[which]
     assert cfg.cond_dim == plain.config.cond_dim + cfg.n_obs_steps * len(cfg.cameras) * per_cam * 2
     torch.manual_seed(0)
     policy = RoboBERTPolicy(cfg)
@@ -139,7 +139,7 @@ def test_the_readout_positions_condition_the_action_head_and_take_no_action_grad
     tokens = policy.encode_images(batch["images"], policy.vision_film(queries, qmask))
     cond = policy.fuse(tokens, queries, qmask).reshape(len(batch["instruction"]), cfg.n_obs_steps, -1)
     located = policy.grounding.locate(tokens)["rgb_static"]  # (B, To, K + 1, 2) in [0, 1]
-    want = located[:, :, -1:] if which == "target" else located
+    want = {"target": located[:, :, -1:], "target+gripper": located[:, :, [-1, len(OBJS)]], "all": located}[which]
     torch.testing.assert_close(cond[..., -per_cam * 2:], want.flatten(2) * 2 - 1)
 
     # the action head follows the readout: a readout peaked elsewhere changes the condition
@@ -147,7 +147,8 @@ def test_the_readout_positions_condition_the_action_head_and_take_no_action_grad
         policy.grounding.scores["rgb_static"].bias[-1] += 50.0
         policy.grounding.scores["rgb_static"].weight[-1].zero_()
         moved = policy.fuse(tokens, queries, qmask).reshape_as(cond)
-    assert not torch.allclose(moved[..., -2:], cond[..., -2:])
+    last = slice(-per_cam * 2, -per_cam * 2 + 2) if which == "target+gripper" else slice(-2, None)
+    assert not torch.allclose(moved[..., last], cond[..., last])  # the instruction's object's position moved
     # ... and the action loss leaves the readout to the labels
     policy.zero_grad()
     loss, _ = policy.loss(batch, grounding_weight=0.0)
@@ -245,8 +246,13 @@ def test_a_trained_policys_readout_window_can_be_changed_and_is_saved(bert, tmp_
 def test_a_readout_condition_needs_a_readout():
     with pytest.raises(ConfigError, match="needs a grounding readout"):
         GroundingConfig(condition="target")
-    with pytest.raises(ConfigError, match="none, target or all"):
+    with pytest.raises(ConfigError, match="none, target, target\\+gripper, all"):
         GroundingConfig(objects=("a",), condition="near")
+    with pytest.raises(ConfigError, match="needs 'gripper' among grounding.objects"):
+        GroundingConfig(objects=("a",), condition="target+gripper")
+    assert GroundingConfig(objects=("a", "gripper"), condition="target+gripper").positions_per_camera() == 2
+    with pytest.raises(ValueError, match="gripper"):
+        GroundingHead(8, ("rgb_static",), 2).condition({"rgb_static": torch.zeros(1, 1, 4, 8)}, "target+gripper")
     with pytest.raises(ConfigError, match="needs a grounding readout"):
         GroundingConfig(target="named")
     with pytest.raises(ConfigError, match="map or named"):

@@ -126,6 +126,29 @@ def test_the_button_label_lands_on_the_red_cap_after_a_swap(env):
     assert obs["rgb_obs"]["rgb_static"][int(y), int(x)].max() < 90  # the knob is near black
 
 
+def test_the_gripper_label_sits_on_the_arm_in_the_static_camera(env):
+    """The gripper's row is its TCP (robot_obs[:3]) projected: within 2 px of the arm's own pixels (the id
+    mask), wherever the arm goes; in the wrist camera it stays at one pixel (the camera rides on the hand)."""
+    env.set_layout(get_scene("B"))
+    env.reset()
+    k = OBJECTS.index("gripper")
+    wrist = []
+    for action in ([0.8, 0.3, -0.6, 0, 0, 0, 1], [-0.9, 0.6, -0.2, 0, 0, 0.4, 1], [0.2, -0.9, 0.4, 0, 0, -0.6, -1]):
+        for _ in range(6):
+            env.step(np.array(action, np.float32))
+        obs = env.get_obs()
+        labels = frame_labels(env.spec, obs["scene_obs"], obs["robot_obs"], SIZES)
+        assert np.allclose(project(obs["robot_obs"][:3], static_view(), static_projection(SIZES["rgb_static"]),
+                                   SIZES["rgb_static"]), labels["rgb_static"][k])
+        x, y, seen = labels["rgb_static"][k]
+        assert seen == 1.0
+        ids = env.cameras.with_masks(*env.arm.hand_pose())["rgb_static"][1]
+        near = ids[max(int(y) - 2, 0):int(y) + 3, max(int(x) - 2, 0):int(x) + 3]
+        assert (near == env.handles.robot).any(), (x, y)
+        wrist.append(labels["rgb_gripper"][k])
+    assert np.allclose(wrist, wrist[0], atol=1e-3) and wrist[0][2] == 1.0
+
+
 def test_in_view_flag_and_task_objects():
     size = (96, 96)
     behind = project(np.array([0.0, 2.0, 1.0]), static_view(), static_projection(size), size)

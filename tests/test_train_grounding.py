@@ -98,6 +98,21 @@ def test_a_store_without_labels_trains_as_before(setup, tmp_path):
               progress=False)
 
 
+def test_a_store_recorded_before_the_gripper_label_is_refused_with_what_to_do(setup, tmp_path):
+    cfg = _config(setup, tmp_path / "run", grounding_weight=1.0)
+    old = cfg.replace(policy=cfg.policy.replace(grounding=GroundingConfig(objects=OBJECTS[:-1])))
+    with pytest.raises(ConfigError, match="the policy's grounding head") as err:
+        train(old, progress=False)  # the head without the gripper: a store with it does not match either ...
+    assert "record them again" not in str(err.value)  # ... and the hint is only for a store that lacks it
+    from robobert.train.stage import check_grounding
+
+    class Store:
+        objects = OBJECTS[:-1]
+
+    with pytest.raises(ConfigError, match="record them again"):
+        check_grounding(cfg.stage1.train, RoboBERTPolicy(cfg.policy), Store())
+
+
 def test_a_policy_started_from_init_from_keeps_its_saved_configuration_and_names_what_is_not_applied(
         setup, tmp_path, capsys):
     cfg = _config(setup, tmp_path / "run", grounding_weight=1.0)

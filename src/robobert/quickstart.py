@@ -120,7 +120,7 @@ class QuickstartConfig(Config):
     """Grounding frames drawn beside every training batch (``train.grounding_frames``) when there are any."""
     grounding_condition: GroundingCondition = "none"
     """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
-    "target" (where the instruction's object is) or "all"."""
+    "target" (where the instruction's object is), "target+gripper" (it and where the hand is) or "all"."""
     grounding_target: GroundingTarget = "map"
     """How the readout finds the instruction's object (``GroundingConfig.target``): "map" or "named"."""
     grounding_only_steps: int = 0
@@ -162,7 +162,7 @@ class QuickstartConfig(Config):
         require(self.grounding_frames == 0 or self.grounding_weight > 0,
                 "grounding_frames need a grounding_weight > 0")
         require(self.grounding_condition in GROUNDING_CONDITIONS,
-                f"grounding_condition must be none, target or all, got {self.grounding_condition!r}")
+                f"grounding_condition must be one of {', '.join(GROUNDING_CONDITIONS)}, got {self.grounding_condition!r}")
         require(self.grounding_target in GROUNDING_TARGETS,
                 f"grounding_target must be map or named, got {self.grounding_target!r}")
         require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")

@@ -281,8 +281,10 @@ PLAYTABLE = playtable_model(tuple(t for t in CALVIN_TASK_ORDER if t not in UNSUP
 
 
 # -- the objects instructions name (object labels and the grounding readout, robobert.policy.grounding) -------
-OBJECTS = ("red_block", "blue_block", "pink_block", "button", "switch", "drawer_handle", "slider_handle", "led",
-           "lightbulb")
+SCENE_OBJECTS = ("red_block", "blue_block", "pink_block", "button", "switch", "drawer_handle", "slider_handle",
+                 "led", "lightbulb")
+GRIPPER = "gripper"  # the hand itself: its TCP, between the fingertips (robot_obs[:3]); no instruction names it
+OBJECTS = (*SCENE_OBJECTS, GRIPPER)
 _FIXTURE_TASKS = {"move_slider_left": "slider_handle", "move_slider_right": "slider_handle",
                   "open_drawer": "drawer_handle", "close_drawer": "drawer_handle",
                   "turn_on_led": "button", "turn_off_led": "button",

@@ -10,11 +10,11 @@ Play-table recordings (``robobert collect``) carry them, computed when the split
 each frame's ``scene_obs`` / ``robot_obs``, the unit's fixture layout and the cameras' matrices
 (:mod:`robobert.sim.objects`): ``object_labels_<camera>.npy`` ``(frames, K, 3)`` beside
 ``object_layout.json`` (the layouts and the object names), files CALVIN readers ignore. An official CALVIN
-folder gets what its frames allow (:class:`CalvinStaticLabeller`): the three blocks in the static camera,
-from their positions in ``scene_obs`` and the static camera's fixed matrices (CALVIN's camera
-configuration); the fixtures' places are constants of the official scene files, not of the dataset, and
-the wrist camera's pose needs the official robot's camera link, so those labels are unknown. A store
-without labels trains as before.
+folder gets what its frames allow (:class:`CalvinStaticLabeller`): the three blocks and the gripper in the
+static camera, from their positions in ``scene_obs`` / ``robot_obs`` and the static camera's fixed matrices
+(CALVIN's camera configuration); the fixtures' places are constants of the official scene files, not of
+the dataset, and the wrist camera's pose needs the official robot's camera link, so those labels are
+unknown. A store without labels trains as before.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from robobert.data.sources import DataError
-from robobert.task_model import BLOCKS, OBJECTS
+from robobert.task_model import BLOCKS, GRIPPER, OBJECTS
 
 LABEL_PREFIX = "labels_"
 IN_VIEW, OUT_OF_VIEW, UNKNOWN = 1.0, 0.0, -1.0
@@ -111,11 +111,13 @@ class RecordedLabels:
 
 class CalvinStaticLabeller:
     """What an official CALVIN frame allows: the blocks (``scene_obs`` 6:9, 12:15, 18:21, as CALVIN orders
-    them: red, blue, pink) in the static camera; every other label unknown (-1)."""
+    them: red, blue, pink) and the gripper's TCP (``robot_obs`` 0:3) in the static camera; every other label
+    unknown (-1)."""
 
     def __init__(self) -> None:
         self.objects = OBJECTS
         self._blocks = [OBJECTS.index(b) for b in BLOCKS]
+        self._gripper = OBJECTS.index(GRIPPER)
 
     def labels(self, frame_id: int, scene_obs: np.ndarray, robot_obs: np.ndarray,
                sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
@@ -127,5 +129,7 @@ class CalvinStaticLabeller:
             if cam == "rgb_static":
                 for i, k in enumerate(self._blocks):
                     lab[k] = project(s[6 + 6 * i: 9 + 6 * i], CALVIN_STATIC_VIEW, CALVIN_STATIC_PROJECTION, size)
+                tcp = np.asarray(robot_obs, np.float64)[:3]
+                lab[self._gripper] = project(tcp, CALVIN_STATIC_VIEW, CALVIN_STATIC_PROJECTION, size)
             out[cam] = lab
         return out

@@ -77,11 +77,15 @@ class GroundingHead(nn.Module):
     With ``query_dim`` (``GroundingConfig.target = "named"``) the instruction's object is located from the
     named objects' positions instead: a linear classifier of the connector's mean query scores the K objects
     (:meth:`choose`), and the last position is the named positions weighted by its softmax (the last score
-    map is then unused). Every method that returns that position takes ``language`` (queries, mask)."""
+    map is then unused). Every method that returns that position takes ``language`` (queries, mask).
+    ``gripper``: the index of the gripper among the K objects, where one of them is (``"target+gripper"``)."""
 
     def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int, query_dim: int | None = None,
-                 window: int = 0):
+                 window: int = 0, gripper: int | None = None):
         super().__init__()
+        if gripper is not None and not 0 <= gripper < n_objects:
+            raise ValueError(f"the gripper's index {gripper} is not one of the {n_objects} objects")
+        self.gripper = gripper
         if n_objects < 1:
             raise ValueError(f"GroundingHead needs at least one object, got {n_objects}")
         if window < 0:
@@ -125,14 +129,18 @@ class GroundingHead(nn.Module):
                   ) -> torch.Tensor:
         """What the action head is given of the readout (``GroundingConfig.condition``): ``(B, To, n_cam * P * 2)``,
         camera by camera P positions as (x, y) in ``[-1, 1]`` (the keypoints' convention): ``"target"`` the
-        instruction's object (P = 1), ``"all"`` the K named objects, then it (P = K + 1).
+        instruction's object (P = 1), ``"target+gripper"`` it, then the gripper (P = 2), ``"all"`` the K named
+        objects, then it (P = K + 1).
 
         Detached: the action loss does not move the readout, which stays what the labels taught it, so the
         head learns to follow the place the encoder found rather than to reshape it."""
-        if which not in ("target", "all"):
-            raise ValueError(f"grounding condition must be 'target' or 'all', got {which!r}")
+        if which not in ("target", "target+gripper", "all"):
+            raise ValueError(f"grounding condition must be 'target', 'target+gripper' or 'all', got {which!r}")
+        if which == "target+gripper" and self.gripper is None:
+            raise ValueError("grounding condition 'target+gripper' needs a readout of the gripper (gripper=index)")
+        rows = {"target": [-1], "target+gripper": [-1, self.gripper]}.get(which)
         located = self.locate(tokens, language)
-        parts = [(located[cam][:, :, -1:] if which == "target" else located[cam]).detach() * 2.0 - 1.0
+        parts = [(located[cam] if rows is None else located[cam][:, :, rows]).detach() * 2.0 - 1.0
                  for cam in self.cameras]
         return torch.cat([p.flatten(2) for p in parts], dim=-1)
 

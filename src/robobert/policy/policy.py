@@ -36,6 +36,7 @@ from robobert.policy.text import InstructionEncoder, LanguageConnector
 from robobert.policy.unet import ConditionalUnet1D
 from robobert.policy.vision import (ImagePreprocessor, build_vision_encoder, default_freeze_blocks,
                                     default_normalization)
+from robobert.task_model import GRIPPER
 
 COMPONENTS = ("text_encoder", "connector", "vision", "fusion", "head")
 _NO_DECAY = ("norm", "embed", "latents", "bias")
@@ -63,7 +64,9 @@ class RoboBERTPolicy(nn.Module):
         self.fusion = FusionDecoder(cfg.fusion, self.vision.dim, cfg.cameras, cfg.n_obs_steps)
         self.grounding = (GroundingHead(self.vision.dim, cfg.cameras, len(cfg.grounding.objects),
                                         cfg.fusion.d_model if cfg.grounding.target == "named" else None,
-                                        cfg.grounding.window)
+                                        cfg.grounding.window,
+                                        cfg.grounding.objects.index(GRIPPER) if GRIPPER in cfg.grounding.objects
+                                        else None)
                           if cfg.grounding.objects else None)
         self.head = ConditionalUnet1D(cfg.action_dim, cfg.cond_dim, cfg.unet.down_dims, cfg.unet.kernel_size,
                                       cfg.unet.n_groups, cfg.unet.step_embed_dim)

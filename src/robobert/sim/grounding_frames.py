@@ -37,7 +37,7 @@ from robobert.data.grounding_frames import FRAMES_FORMAT, FRAMES_VERSION, Ground
 from robobert.data.labels import label_key
 from robobert.files import atomic_write_bytes, atomic_write_json, is_owned, mark_owned, writing_folder
 from robobert.sim.scenes import (DRAWER_RANGE, MAX_JITTER, SLIDER_RANGE, SWITCH_RANGE, get_scene, random_layout)
-from robobert.task_model import OBJECTS
+from robobert.task_model import GRIPPER, OBJECTS, SCENE_OBJECTS
 
 CAMERAS = ("rgb_static", "rgb_gripper")
 SHARD_FRAMES = 200
@@ -174,7 +174,7 @@ def random_frame(env: Any, base: Any, rng: np.random.Generator, jitter: float, s
         p.resetJointState(uid, 0, float(rng.uniform(0.0, hi)), 0.0, physicsClientId=c)
     env._update_lights()
     if rng.random() < NEAR_OBJECT:
-        point = object_points(env.spec, env.scene_obs())[int(rng.integers(len(OBJECTS)))]
+        point = object_points(env.spec, env.scene_obs())[int(rng.integers(len(SCENE_OBJECTS)))]
         target = point + np.array([*rng.uniform(-0.05, 0.05, 2), rng.uniform(*ABOVE_OBJECT)])
         target = np.clip(target, HAND_LOW, HAND_HIGH)
     else:
@@ -189,12 +189,12 @@ def random_frame(env: Any, base: Any, rng: np.random.Generator, jitter: float, s
 
 
 def hide_behind_arm(labels: np.ndarray, ids: np.ndarray, robot: int) -> np.ndarray:
-    """Mark in place the in-view labels ``(K, 3)`` whose pixel shows the arm (body ``robot`` in the id mask
-    ``ids`` ``(H, W)``) as not in view (state 0): a random pose often hides an object, and a target on the
-    arm would teach the readout the arm."""
+    """Mark in place the in-view labels ``(K, 3)`` (rows of ``OBJECTS``) whose pixel shows the arm (body
+    ``robot`` in the id mask ``ids`` ``(H, W)``) as not in view (state 0): a random pose often hides an object,
+    and a target on the arm would teach the readout the arm. The gripper's own row is the arm, and stays."""
     h, w = ids.shape
-    for row in labels:
-        if row[2] == 1.0:
+    for k, row in enumerate(labels):
+        if row[2] == 1.0 and OBJECTS[k] != GRIPPER:
             x, y = min(int(row[0]), w - 1), min(int(row[1]), h - 1)
             if ids[y, x] == robot:
                 row[2] = 0.0

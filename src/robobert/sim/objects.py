@@ -1,10 +1,11 @@
 """Object labels: where each named object of the play table is, in the world and in every camera image.
 
 The named objects (``OBJECTS``) are the three blocks (their centres), the button (top of its cap), the
-switch (its knob), the drawer's handle bar, the sliding door's knob, the LED and the lightbulb. Their
-world points follow from a frame's ``scene_obs`` (block poses, joint values of the door, drawer, button
-and switch) and the episode's fixture layout (a :class:`~robobert.sim.scenes.SceneSpec`, which
-``--fixture-jitter`` / ``--fixture-swap`` change per unit). Projected with the cameras' matrices
+switch (its knob), the drawer's handle bar, the sliding door's knob, the LED and the lightbulb
+(``SCENE_OBJECTS``), and last the gripper itself (its TCP, between the fingertips). The scene objects' world
+points follow from a frame's ``scene_obs`` (block poses, joint values of the door, drawer, button and
+switch) and the episode's fixture layout (a :class:`~robobert.sim.scenes.SceneSpec`, which
+``--fixture-jitter`` / ``--fixture-swap`` change per unit); the gripper's from ``robot_obs``' TCP position. Projected with the cameras' matrices
 (:mod:`robobert.sim.cameras`; the wrist camera's pose follows from ``robot_obs``' TCP pose) they give,
 per camera, ``(K, 3)`` float32 rows ``(x, y, in_view)`` at the image's own resolution.
 
@@ -26,7 +27,7 @@ LABEL_CAMERAS = ("rgb_static", "rgb_gripper")
 
 
 def object_points(spec: SceneSpec, scene_obs: np.ndarray) -> np.ndarray:
-    """World points ``(..., K, 3)`` of ``OBJECTS`` for ``scene_obs`` ``(..., 24)`` in the layout ``spec``."""
+    """World points ``(..., K, 3)`` of ``SCENE_OBJECTS`` for ``scene_obs`` ``(..., 24)`` in the layout ``spec``."""
     s = np.asarray(scene_obs, np.float64)
     slider, drawer, button, switch = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
 
@@ -53,11 +54,12 @@ def object_points(spec: SceneSpec, scene_obs: np.ndarray) -> np.ndarray:
 
 def recording_labels(spec: SceneSpec, scene_obs: np.ndarray, robot_obs: np.ndarray,
                      sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
-    """Labels of N frames in one layout: ``{camera: (N, K, 3) float32 (x, y, in_view)}`` for the cameras of
+    """Labels of N frames in one layout: ``{camera: (N, K, 3) float32 (x, y, in_view)}`` (``OBJECTS``: the
+    scene's objects, then the gripper's TCP) for the cameras of
     ``sizes`` (``{"rgb_static": (H, W), "rgb_gripper": (h, w)}``), from ``scene_obs`` (N, 24) and
     ``robot_obs`` (N, 15) (the wrist camera's pose from its TCP pose)."""
-    pts = object_points(spec, np.atleast_2d(scene_obs))
     ro = np.atleast_2d(np.asarray(robot_obs, np.float64))
+    pts = np.concatenate([object_points(spec, np.atleast_2d(scene_obs)), ro[:, None, :3]], axis=1)  # + gripper
     out = {}
     for cam, size in sizes.items():
         if cam == "rgb_static":

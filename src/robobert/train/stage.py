@@ -24,6 +24,7 @@ from robobert.data import Augmenter, build_datasets
 from robobert.policy import RoboBERTPolicy
 from robobert.policy.demonstrations import record_of_store
 from robobert.policy.normalize import check_raw_action_range
+from robobert.task_model import GRIPPER
 from robobert.train.batches import TrainStep
 from robobert.train.checkpoint import latest_checkpoint, load_checkpoint
 from robobert.train.config import RunConfig, StageConfig, TrainConfig, data_for_policy
@@ -104,7 +105,10 @@ def check_grounding(tc: Any, policy: Any, dataset: Any) -> None:
                           f"(grounding.objects) and a store with object labels; "
                           f"{'the policy has no head' if not head else 'the store has no labels'}")
     if tc.grounding_weight > 0 and head and objects and objects != head:
-        raise ConfigError(f"the store labels objects {list(objects)}, the policy's grounding head {list(head)}")
+        hint = ("; recordings made before the gripper's label lack it: record them again (robobert collect) or "
+                "train without the grounding loss (--grounding-weight 0)"
+                if set(objects) < set(head) and set(head) - set(objects) == {GRIPPER} else "")
+        raise ConfigError(f"the store labels objects {list(objects)}, the policy's grounding head {list(head)}{hint}")
 
 
 def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any | None:
