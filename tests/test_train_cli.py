@@ -59,8 +59,11 @@ def test_cli_names_bad_input(setup, tmp_path, capsys):
 
 
 def _cli(args, **kw):
+    """``robobert train ARGS`` in a subprocess at one torch thread (as the in-process runs here): a thread
+    count chosen from the cores free at the time would differ between a run and its resumption on a busy
+    machine, and so would the float sums that the bit-exact comparisons check."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
-    return subprocess.Popen([sys.executable, "-m", "robobert.cli", "train", *args], env=env,
+    return subprocess.Popen([sys.executable, "-m", "robobert.cli", "train", *args, "--threads", "1"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
@@ -82,7 +85,7 @@ def _wait_for_checkpoint(latest, proc, min_step, timeout=120.0):
 def test_killed_and_interrupted_run_resumes_to_exactly_the_uninterrupted_parameters(setup, tmp_path):
     steps = 30
     reference = micro_run_config(setup, tmp_path / "reference", recipe="stage1", steps=steps, checkpoint_every=3)
-    train(reference, progress=False)
+    train(reference, progress=False, threads=1)
 
     cfg = reference.replace(out=str(tmp_path / "run"))
     cfg.save(tmp_path / "config.json")
