@@ -162,7 +162,8 @@ class QuickstartConfig(Config):
         require(self.grounding_frames == 0 or self.grounding_weight > 0,
                 "grounding_frames need a grounding_weight > 0")
         require(self.grounding_condition in GROUNDING_CONDITIONS,
-                f"grounding_condition must be one of {', '.join(GROUNDING_CONDITIONS)}, got {self.grounding_condition!r}")
+                f"grounding_condition must be one of {', '.join(GROUNDING_CONDITIONS)}, "
+                f"got {self.grounding_condition!r}")
         require(self.grounding_target in GROUNDING_TARGETS,
                 f"grounding_target must be map or named, got {self.grounding_target!r}")
         require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")

@@ -83,13 +83,13 @@ class GroundingHead(nn.Module):
     def __init__(self, vision_dim: int, cameras: tuple[str, ...], n_objects: int, query_dim: int | None = None,
                  window: int = 0, gripper: int | None = None):
         super().__init__()
-        if gripper is not None and not 0 <= gripper < n_objects:
-            raise ValueError(f"the gripper's index {gripper} is not one of the {n_objects} objects")
-        self.gripper = gripper
         if n_objects < 1:
             raise ValueError(f"GroundingHead needs at least one object, got {n_objects}")
         if window < 0:
             raise ValueError(f"the readout's window must be >= 0, got {window}")
+        if gripper is not None and not 0 <= gripper < n_objects:
+            raise ValueError(f"the gripper's index {gripper} is not one of the {n_objects} objects")
+        self.gripper = gripper
         self.window = int(window)
         self.cameras = tuple(cameras)
         self.n_objects = n_objects

@@ -5,9 +5,10 @@ switch (its knob), the drawer's handle bar, the sliding door's knob, the LED and
 (``SCENE_OBJECTS``), and last the gripper itself (its TCP, between the fingertips). The scene objects' world
 points follow from a frame's ``scene_obs`` (block poses, joint values of the door, drawer, button and
 switch) and the episode's fixture layout (a :class:`~robobert.sim.scenes.SceneSpec`, which
-``--fixture-jitter`` / ``--fixture-swap`` change per unit); the gripper's from ``robot_obs``' TCP position. Projected with the cameras' matrices
-(:mod:`robobert.sim.cameras`; the wrist camera's pose follows from ``robot_obs``' TCP pose) they give,
-per camera, ``(K, 3)`` float32 rows ``(x, y, in_view)`` at the image's own resolution.
+``--fixture-jitter`` / ``--fixture-swap`` change per unit); the gripper's from ``robot_obs``' TCP position.
+Projected with the cameras' matrices (:mod:`robobert.sim.cameras`; the wrist camera's pose follows from
+``robot_obs``' TCP pose) they give, per camera, ``(K, 3)`` float32 rows ``(x, y, in_view)`` at the image's
+own resolution.
 
 ``in_view`` is 1 when the point lies inside the image in front of the camera; occlusion (by the arm or
 another object) is not tested. The names and the object each task's instruction names
