@@ -36,10 +36,21 @@ def test_plan_scales_with_budget():
 
 def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
-    run); at the reference speed its estimate stays under the 45 minutes the default is allowed."""
+    run), in moved and traded layouts with the readout's target and gripper positions given to the action head.
+    In the scenes' own layouts its estimate at the reference speed stays under 45 minutes; the moved layouts'
+    slower recording adds its measured time on top (it is not taken from training)."""
+    from robobert.quickstart import JITTERED_DEMO_FACTOR
+
     cfg = plan(40)
     assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1908, 954, 100)
-    assert 40 * 60 <= sum(estimate_seconds(cfg).values()) < 45 * 60
+    assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart) == (0.5, 0.15, True)
+    assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
+    own = plan(40, fixture_jitter=0.0, fixture_lights_apart=False)
+    assert (own.steps_stage1, own.steps_stage2) == (cfg.steps_stage1, cfg.steps_stage2)
+    assert 40 * 60 <= sum(estimate_seconds(own).values()) < 45 * 60
+    moved, still = estimate_seconds(cfg)["collect"], estimate_seconds(own)["collect"]
+    assert moved == pytest.approx(still * JITTERED_DEMO_FACTOR)
+    assert 45 * 60 < sum(estimate_seconds(cfg).values()) < 50 * 60
 
 
 @pytest.mark.slow
@@ -212,10 +223,16 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
     pre = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "e"), "--speed", "1",
                                                  "--grounding-only-steps", "40"]))
     assert pre.grounding_only_steps == 40 and given.grounding_only_steps == 0
-    assert given.grounding_target == "map"
+    assert (given.grounding_target, given.fixture_lights_apart) == ("named", True)
     apart = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "f"), "--speed", "1",
-                                                   "--fixture-jitter", "0.1", "--lights-apart"]))
-    assert apart.fixture_lights_apart and not given.fixture_lights_apart
+                                                   "--fixture-jitter", "0.1", "--no-lights-apart"]))
+    assert (apart.fixture_jitter, apart.fixture_lights_apart) == (0.1, False)
+    still = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "g"), "--speed", "1",
+                                                   "--fixture-jitter", "0"]))
+    assert (still.fixture_jitter, still.fixture_lights_apart) == (0.0, False)  # nothing moves the lights then
+    with pytest.raises(ConfigError, match="fixture_lights_apart"):  # unless asked for explicitly
+        qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "h"), "--speed", "1",
+                                               "--fixture-jitter", "0", "--lights-apart"]))
 
 
 def test_lights_apart_reaches_the_demonstrations_and_the_frames(tmp_path, monkeypatch):
@@ -246,7 +263,7 @@ def test_lights_apart_reaches_the_demonstrations_and_the_frames(tmp_path, monkey
         assert seen["collect"].fixture_lights_apart == (jitter > 0)
         assert ("frames" in seen) == (frames > 0) and (not frames or seen["frames"].lights_apart)
     with pytest.raises(ConfigError, match="fixture_lights_apart"):
-        QuickstartConfig(fixture_lights_apart=True)
+        QuickstartConfig(fixture_jitter=0.0, fixture_lights_apart=True)
 
 
 def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_threads(bert):

@@ -46,6 +46,9 @@ PHASES_FILE = "phases.json"
 # 92236c0, README), divided by the speed it measured (1.436).
 REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
 SECONDS_PER_TASK_DEMO = 0.82    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
+JITTERED_DEMO_FACTOR = 1.80     # the same in moved and traded fixture layouts (--fixture-jitter 0.15 --fixture-swap 0.5
+                                # --lights-apart): more failed attempts, 16 of 495 units given up after 8 (the default
+                                # plan collected in 715 s against 397 s in the scenes' own layouts, one host, one day)
 SECONDS_PER_CONVERTED_FRAME = 0.0020  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
@@ -63,18 +66,21 @@ SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask,
                                 # longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
 # records 5 demonstrations per task and scene and evaluates 100 chains; training gets what keeps the whole
-# run near 44 minutes at the reference speed (on a slower machine it gets less: :func:`plan`).
+# run near 44 minutes at the reference speed in the scenes' own layouts (on a slower machine it gets less:
+# :func:`plan`). Moved fixtures (the default) take JITTERED_DEMO_FACTOR longer to record, and that time is
+# not taken from training: the default runs about 49 minutes there.
 MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
 SHARE_COLLECT = 0.172
 SHARE_TRAIN = 0.73
 SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
-# Traded demonstrations and grounding frames fix the light tasks' grounding on a five-task store of 20
-# demonstrations per task and scene, but the default quickstart with them (--fixture-swap 0.5
-# --grounding-frames 10000, 1200 + 600 steps) scored 0.19 in D and 0.35 in A, against 0.21 and 0.60
-# without (1636 + 818 steps): off by default (docs/results/2026-12-17-default-quickstart.md).
-DEFAULT_FIXTURE_SWAP = 0.0      # probability that a demonstration trades the button and the switch
+# Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
+# plan's steps: 0.43 in D against 0.26 with the positions alone and 0.21 for the plain objective
+# (docs/results/2026-12-23-quickstart-both-ends.md). Grounding frames and a pre-stage cost the action head
+# steps that this budget does not have (0.18 in D with every lever: 2026-12-22-quickstart-grounding-recipe.md).
+DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
+DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
@@ -102,12 +108,12 @@ class QuickstartConfig(Config):
     augment: bool = True
     mirror: float = 0.0
     """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
-    fixture_jitter: float = 0.0
+    fixture_jitter: float = DEFAULT_FIXTURE_JITTER
     """Metres each demonstration moves the drawer, button and switch by (``robobert.sim.scenes.random_layout``;
     not in CALVIN); 0: the scenes' own layouts."""
     fixture_swap: float = DEFAULT_FIXTURE_SWAP
     """Probability that a demonstration's button and switch trade places (not in CALVIN); 0: never."""
-    fixture_lights_apart: bool = False
+    fixture_lights_apart: bool = True
     """The LED and the lightbulb move on their own rather than with their button and switch, in the jittered
     demonstrations and in the grounding frames (``random_layout(lights_apart=True)``; not in CALVIN)."""
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
@@ -118,10 +124,10 @@ class QuickstartConfig(Config):
     (``robobert.sim.grounding_frames``, not in the paper or CALVIN) for the grounding loss; 0: none."""
     grounding_frames_per_batch: int = 16
     """Grounding frames drawn beside every training batch (``train.grounding_frames``) when there are any."""
-    grounding_condition: GroundingCondition = "none"
+    grounding_condition: GroundingCondition = "target+gripper"
     """What the action head is given of the grounding readout (``GroundingConfig.condition``): "none",
     "target" (where the instruction's object is), "target+gripper" (it and where the hand is) or "all"."""
-    grounding_target: GroundingTarget = "map"
+    grounding_target: GroundingTarget = "named"
     """How the readout finds the instruction's object (``GroundingConfig.target``): "map" or "named"."""
     grounding_only_steps: int = 0
     """Steps before stage 1 that train the grounding loss alone (a pre-stage: stage 1 runs ``steps_stage1``
@@ -260,6 +266,7 @@ def estimate_seconds(cfg: QuickstartConfig) -> dict[str, float]:
     demos = n_tasks * len(cfg.train_scenes) * cfg.episodes_per_task
     reference = {
         "collect": (demos * SECONDS_PER_TASK_DEMO * (1 + cfg.follow_up_tasks)
+                    * (JITTERED_DEMO_FACTOR if cfg.fixture_jitter > 0 else 1.0)
                     + cfg.grounding_frames * SECONDS_PER_GROUNDING_FRAME) / cfg.workers,
         "convert": max(5.0, demos * (1 + cfg.follow_up_tasks) * FRAMES_PER_TASK_DEMO * SECONDS_PER_CONVERTED_FRAME),
         "train": _train_reference_seconds(cfg),
@@ -501,13 +508,15 @@ def register(subparsers) -> None:
                         "the paper; the play table's layouts B and D are mirrors of A and C)")
     p.add_argument("--fixture-jitter", type=float, default=None, metavar="METRES",
                    help="record each demonstration with the drawer, button and switch moved by up to this much "
-                        "in x and y (not in CALVIN; default 0)")
+                        f"in x and y (not in CALVIN; default {DEFAULT_FIXTURE_JITTER}; 0: the scenes' own places)")
     p.add_argument("--fixture-swap", type=float, default=None, metavar="PROB",
                    help="record each demonstration with the button and the switch trading places with probability "
                         f"PROB (not in CALVIN; default {DEFAULT_FIXTURE_SWAP}; 0: the scenes' own layouts)")
-    p.add_argument("--lights-apart", dest="fixture_lights_apart", action="store_true", default=None,
+    p.add_argument("--lights-apart", dest="fixture_lights_apart", action=argparse.BooleanOptionalAction,
+                   default=None,
                    help="move the LED and the lightbulb on their own rather than with their button and switch, in "
-                        "the jittered demonstrations and the grounding frames (not in CALVIN)")
+                        "the jittered demonstrations and the grounding frames (not in CALVIN; on by default, off "
+                        "with --no-lights-apart or --fixture-jitter 0 without grounding frames)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",
@@ -521,10 +530,11 @@ def register(subparsers) -> None:
                    help="grounding frames beside every training batch (default 16)")
     p.add_argument("--grounding-condition", choices=GROUNDING_CONDITIONS, default=None,
                    help="give the action head the grounding readout's positions: of the instruction's object "
-                        "(target) or of every named object too (all); default none")
+                        "(target), it and the gripper's (target+gripper, the default), every named object's (all), "
+                        "or none")
     p.add_argument("--grounding-target", choices=GROUNDING_TARGETS, default=None,
-                   help="how the readout finds the instruction's object: its own map (map, the default) or the "
-                        "named objects' positions chosen by a classifier of the instruction (named)")
+                   help="how the readout finds the instruction's object: its own map (map) or the named objects' "
+                        "positions chosen by a classifier of the instruction (named, the default)")
     p.add_argument("--grounding-only-steps", type=int, default=None, metavar="N",
                    help="train the grounding loss alone for N steps before stage 1 (a pre-stage; needs a grounding "
                         "weight > 0; its time comes out of training's share; default 0)")
@@ -542,6 +552,9 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
                  and k not in ("budget_minutes", "workers", "out")}
     if getattr(args, "no_augment", False):
         overrides["augment"] = False
+    if (overrides.get("fixture_jitter") == 0 and not overrides.get("grounding_frames", DEFAULT_GROUNDING_FRAMES)
+            and "fixture_lights_apart" not in overrides):
+        overrides["fixture_lights_apart"] = False  # nothing moves the lights then: the default does not apply
     if overrides.get("speed") is None and not {"steps_stage1", "steps_stage2"} <= set(overrides):
         overrides["speed"] = planned_speed(Path(args.out), getattr(args, "threads", None))
     return plan(args.budget, workers=args.workers, out=args.out, **overrides)
