@@ -153,7 +153,7 @@ def test_quickstart_and_collect_options_reach_the_recording(tmp_path):
     cfg = config_from_args(args)
     assert (cfg.fixture_jitter, cfg.fixture_swap) == (0.05, 0.25)
     default = config_from_args(parser.parse_args(["quickstart", "--speed", "1"]))
-    assert (default.fixture_jitter, default.fixture_swap) == (0.0, 0.0)
+    assert (default.fixture_jitter, default.fixture_swap) == (0.15, 0.5)  # the quickstart moves them by default
     _collect(cfg, tmp_path / "qs" / "data", progress=False)
     saved = json.loads((tmp_path / "qs" / "data" / "collect_config_training.json").read_text())
     assert (saved["fixture_jitter"], saved["fixture_swap"]) == (0.05, 0.25)
