@@ -76,7 +76,7 @@ SHARE_TRAIN = 0.73
 SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 # Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
-# plan's steps: 0.43 in D against 0.26 with the positions alone and 0.21 for the plain objective
+# plan's steps: 0.43 in D against 0.26 with the positions alone and 0.24 for the plain objective
 # (docs/results/2026-12-23-quickstart-both-ends.md). Grounding frames and a pre-stage cost the action head
 # steps that this budget does not have (0.18 in D with every lever: 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
