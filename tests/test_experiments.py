@@ -157,3 +157,14 @@ def test_single_task_readout_trace_measures_the_readout_against_the_true_pixel(t
     (first_static, _, median_static, _, hand_static, _), = trace.rows["turn_on_lightbulb"][True]
     assert first_static == pytest.approx(5.0, abs=1e-3) and hand_static == pytest.approx(10.0, abs=1e-3)
     assert "gripper rgb_static all plans" in trace.table() and trace.near["turn_on_lightbulb"][True] == {"switch": 1}
+
+
+def test_fixture_reach_tells_a_reachable_drawer_from_one_too_near_the_robot():
+    mod = _load("fixture_reach")
+    rows = mod.reach_grid("B", "drawer", [(-0.43, 0.41), (-0.43, 0.30), (0.40, 0.29)])
+    solved = {(x, y, task): ok for x, y, task, ok in rows}
+    assert solved[(-0.43, 0.41, "open_drawer")] and solved[(-0.43, 0.41, "close_drawer")]  # B's own place
+    assert solved[(-0.43, 0.30, "close_drawer")] is False  # the open handle lies outside the workspace
+    assert solved[(0.40, 0.29, "open_drawer")] is None  # on the button: skipped
+    with pytest.raises(ValueError, match="unknown fixture"):
+        mod.reach_grid("B", "lamp", [(0.0, 0.4)])

@@ -38,7 +38,7 @@ def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
     run), in moved and traded layouts with the readout's target and gripper positions given to the action head.
     In the scenes' own layouts its estimate at the reference speed stays under 45 minutes; the moved layouts'
-    slower recording adds its measured time on top (it is not taken from training)."""
+    slower recording adds its measured time on top (it is not taken from training): about 45 minutes."""
     from robobert.quickstart import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
@@ -50,7 +50,7 @@ def test_default_plan_is_the_measured_one():
     assert 40 * 60 <= sum(estimate_seconds(own).values()) < 45 * 60
     moved, still = estimate_seconds(cfg)["collect"], estimate_seconds(own)["collect"]
     assert moved == pytest.approx(still * JITTERED_DEMO_FACTOR)
-    assert 45 * 60 < sum(estimate_seconds(cfg).values()) < 50 * 60
+    assert 43.5 * 60 < sum(estimate_seconds(cfg).values()) < 46 * 60
 
 
 @pytest.mark.slow

@@ -8,8 +8,9 @@ import pytest
 
 from robobert.sim.env import PlayTableEnv
 from robobert.sim.experts import ScriptedExpert, run_expert
-from robobert.sim.recorder import CollectConfig, collect
-from robobert.sim.scenes import JITTER_CLEARANCE, get_scene, random_layout, same_look
+from robobert.sim.recorder import CollectConfig, collect, prepare_state, run_expert_tasks
+from robobert.sim.scenes import (DRAWER_NEAREST_Y, FIXTURE_FARTHEST_Y, JITTER_CLEARANCE, MAX_JITTER, SWITCH_FARTHEST_X,
+                                  get_scene, random_layout, same_look, within_reach)
 
 
 def _offset(a, b):
@@ -79,6 +80,39 @@ def test_lights_apart_moves_each_light_on_its_own(scene):
     assert np.allclose(_offset(grouped.led_xy, base.led_xy), _offset(grouped.button_xy, base.button_xy))
     swapped = random_layout(base, np.random.default_rng(3), radius, swap=1.0, lights_apart=True)
     assert math.dist(swapped.button_xy, base.switch_xy) <= radius * math.sqrt(2)
+
+
+@pytest.mark.parametrize("scene", ["A", "B", "C", "D"])
+def test_layouts_keep_the_fixtures_within_the_experts_reach(scene):
+    base = get_scene(scene)
+    assert within_reach(vars(base))  # every scene's own layout is
+    layouts = [random_layout(base, np.random.default_rng(seed), MAX_JITTER, 0.5, lights_apart=True)
+               for seed in range(200)]
+    for moved in layouts:
+        assert within_reach(vars(moved))
+        assert moved.drawer_xy[1] >= DRAWER_NEAREST_Y and abs(moved.switch_xy[0]) <= SWITCH_FARTHEST_X
+        assert max(moved.button_xy[1], moved.switch_xy[1]) <= FIXTURE_FARTHEST_Y
+    # the limits cut into the draws (without them, a third of the drawers would stand nearer the robot)
+    drawer_y = [m.drawer_xy[1] for m in layouts]
+    assert min(drawer_y) < DRAWER_NEAREST_Y + 0.02 and max(drawer_y) > base.drawer_xy[1] + 0.1
+    assert not within_reach({**vars(base), "drawer_xy": (base.drawer_xy[0], DRAWER_NEAREST_Y - 0.01)})
+    assert not within_reach({**vars(base), "button_xy": (base.button_xy[0], FIXTURE_FARTHEST_Y + 0.01)})
+
+
+@pytest.mark.parametrize("task,field,xy", [
+    ("close_drawer", "drawer_xy", (-0.43, DRAWER_NEAREST_Y)),  # the open handle at the workspace's near edge
+    ("turn_on_led", "button_xy", (0.23, FIXTURE_FARTHEST_Y)),  # pressed beside the shelf
+    ("turn_off_lightbulb", "switch_xy", (SWITCH_FARTHEST_X, 0.39)),  # pushed back from the workspace's side
+])
+def test_the_expert_works_the_fixtures_at_the_reach_limits(task, field, xy):
+    import dataclasses
+
+    with PlayTableEnv("B", seed=0, static_size=(32, 32), gripper_size=(32, 32)) as env:
+        env.set_layout(dataclasses.replace(get_scene("B"), **{field: xy}))
+        rng = np.random.default_rng(0)
+        pre = prepare_state(env, task, rng)
+        ok, _ = run_expert_tasks(env, ScriptedExpert(env, noise=0.0, seed=0), pre + [task], 360)
+        assert ok, (task, xy)
 
 
 def test_bad_layout_options_are_refused():

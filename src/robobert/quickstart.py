@@ -46,9 +46,10 @@ PHASES_FILE = "phases.json"
 # 92236c0, README), divided by the speed it measured (1.436).
 REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
 SECONDS_PER_TASK_DEMO = 0.82    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
-JITTERED_DEMO_FACTOR = 1.80     # the same in moved and traded fixture layouts (--fixture-jitter 0.15 --fixture-swap 0.5
-                                # --lights-apart): more failed attempts, 16 of 495 units given up after 8 (the default
-                                # plan collected in 715 s against 397 s in the scenes' own layouts, one host, one day)
+JITTERED_DEMO_FACTOR = 1.24     # the same in moved and traded fixture layouts (--fixture-jitter 0.15 --fixture-swap 0.5
+                                # --lights-apart), the fixtures kept within the expert's reach (scenes.within_reach): the
+                                # default plan recorded in 493 s against 397 s in the scenes' own layouts, none given up
+                                # (715 s, 16 of 495 units given up, before the reach limits)
 SECONDS_PER_CONVERTED_FRAME = 0.0020  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
@@ -68,7 +69,7 @@ SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask,
 # records 5 demonstrations per task and scene and evaluates 100 chains; training gets what keeps the whole
 # run near 44 minutes at the reference speed in the scenes' own layouts (on a slower machine it gets less:
 # :func:`plan`). Moved fixtures (the default) take JITTERED_DEMO_FACTOR longer to record, and that time is
-# not taken from training: the default runs about 49 minutes there.
+# not taken from training: the default runs about 45 minutes there.
 MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
 SHARE_COLLECT = 0.172

@@ -139,6 +139,16 @@ LIGHTS_APART_GROUPS = {f.removesuffix("_xy"): (f,) for fields in JITTER_GROUPS.v
 JITTER_CLEARANCE = 0.10  # metres kept between fixtures of different groups (or their original distance if less)
 JITTER_TRIES = 1000
 MAX_JITTER = 0.15  # metres: keeps the side fixtures (|x| >= 0.38) clear of the blocks' slots (|x| <= 0.16)
+# Where the scripted expert can still work a moved fixture (measured on a grid of positions in A and B,
+# docs/results/2026-12-23-reachable-layouts.md); ``random_layout`` draws again outside. Nearer the robot than
+# DRAWER_NEAREST_Y the open drawer's handle leaves the arm's workspace (y >= 0.05): close_drawer cannot hook
+# it and open_drawer cannot pull it far enough (all failed at 0.34, all succeeded at 0.37). Beyond
+# FIXTURE_FARTHEST_Y the arm meets the shelf when it presses the button or pushes the switch (0.55 succeeded,
+# 0.60 failed). Beyond SWITCH_FARTHEST_X the switch's push starts outside the workspace (|x| <= 0.60):
+# 0.50 succeeded, 0.55 failed.
+DRAWER_NEAREST_Y = 0.37  # smallest y of the closed drawer tray's centre
+FIXTURE_FARTHEST_Y = 0.55  # largest y of the button and of the switch
+SWITCH_FARTHEST_X = 0.50  # largest |x| of the switch
 
 
 def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0, swap: float = 0.0,
@@ -149,7 +159,8 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
     only show their state and collide with nothing, stay). Then the drawer, the button (with its LED)
     and the switch (with its lightbulb) each shift by their own offset, drawn uniformly from
     [-jitter, jitter]^2 metres; offsets that bring two groups closer than ``JITTER_CLEARANCE`` (or than
-    they stood, if nearer) are drawn again. The sliding door's shelf and the blocks' table slots stay.
+    they stood, if nearer) are drawn again, and so are those that bring a fixture out of the scripted
+    expert's reach (:func:`within_reach`). The sliding door's shelf and the blocks' table slots stay.
 
     ``lights_apart``: the LED and the lightbulb get offsets of their own instead of their fixture's
     (``LIGHTS_APART_GROUPS``), so that where a light stands says nothing of where its button or switch is
@@ -174,9 +185,18 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
         for fields in groups.values():
             dx, dy = rng.uniform(-jitter, jitter, size=2)
             moved.update({f: (base[f][0] + float(dx), base[f][1] + float(dy)) for f in fields})
-        if all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
+        if within_reach({**base, **moved}) and all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
             return dataclasses.replace(spec, **moved)
-    raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart")
+    raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart and within reach")
+
+
+def within_reach(fields: dict[str, tuple[float, float]]) -> bool:
+    """Whether the scripted expert can work fixtures standing where ``fields`` puts them (``{"drawer_xy":
+    (x, y), "button_xy": ..., "switch_xy": ...}``; others are ignored): DRAWER_NEAREST_Y,
+    FIXTURE_FARTHEST_Y and SWITCH_FARTHEST_X. Every scene's own layout is."""
+    drawer, button, switch = fields["drawer_xy"], fields["button_xy"], fields["switch_xy"]
+    return (drawer[1] >= DRAWER_NEAREST_Y and button[1] <= FIXTURE_FARTHEST_Y and switch[1] <= FIXTURE_FARTHEST_Y
+            and abs(switch[0]) <= SWITCH_FARTHEST_X)
 
 
 def layout_fields(spec: SceneSpec) -> dict[str, list[float]]:
