@@ -78,7 +78,8 @@ SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 # Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
 # plan's steps: 0.43 in D against 0.26 with the positions alone and 0.24 for the plain objective
-# (docs/results/2026-12-23-quickstart-both-ends.md). Grounding frames and a pre-stage cost the action head
+# (docs/results/2026-12-23-quickstart-both-ends.md); 0.31 once the moved fixtures were kept within the
+# expert's reach, one training each (docs/results/2026-12-23-reachable-layouts.md). Grounding frames and a pre-stage cost the action head
 # steps that this budget does not have (0.18 in D with every lever: 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
