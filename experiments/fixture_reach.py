@@ -35,7 +35,7 @@ def reach_grid(scene: str, fixture: str, points: list[tuple[float, float]], seed
     within 10 cm)."""
     from robobert.sim.env import PlayTableEnv
     from robobert.sim.experts import ScriptedExpert
-    from robobert.sim.recorder import prepare_state, run_expert_tasks
+    from robobert.sim.recorder import run_demo
     from robobert.sim.scenes import get_scene
 
     if fixture not in FIXTURE_TASKS:
@@ -53,8 +53,7 @@ def reach_grid(scene: str, fixture: str, points: list[tuple[float, float]], seed
             env.set_layout(dataclasses.replace(base, **{field: (x, y)}))
             for task in FIXTURE_TASKS[fixture]:
                 expert = ScriptedExpert(env, noise=0.0, seed=int(rng.integers(2**31)))
-                pre = prepare_state(env, task, rng)
-                ok, _ = run_expert_tasks(env, expert, pre + [task], max_steps)
+                ok, _ = run_demo(env, expert, task, rng, max_steps)
                 rows.append((x, y, task, bool(ok)))
     return rows
 

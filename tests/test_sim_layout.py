@@ -1,6 +1,7 @@
 """Random fixture layouts: ``scenes.random_layout``, ``PlayTableEnv.set_layout`` and ``robobert collect
 --fixture-jitter / --fixture-swap``."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 
 from robobert.sim.env import PlayTableEnv
 from robobert.sim.experts import ScriptedExpert, run_expert
-from robobert.sim.recorder import CollectConfig, collect, prepare_state, run_expert_tasks
+from robobert.sim.recorder import CollectConfig, collect, run_demo
 from robobert.sim.scenes import (DRAWER_NEAREST_Y, FIXTURE_FARTHEST_Y, JITTER_CLEARANCE, MAX_JITTER, SWITCH_FARTHEST_X,
                                   get_scene, random_layout, same_look, within_reach)
 
@@ -105,13 +106,9 @@ def test_layouts_keep_the_fixtures_within_the_experts_reach(scene):
     ("turn_off_lightbulb", "switch_xy", (SWITCH_FARTHEST_X, 0.39)),  # pushed back from the workspace's side
 ])
 def test_the_expert_works_the_fixtures_at_the_reach_limits(task, field, xy):
-    import dataclasses
-
     with PlayTableEnv("B", seed=0, static_size=(32, 32), gripper_size=(32, 32)) as env:
         env.set_layout(dataclasses.replace(get_scene("B"), **{field: xy}))
-        rng = np.random.default_rng(0)
-        pre = prepare_state(env, task, rng)
-        ok, _ = run_expert_tasks(env, ScriptedExpert(env, noise=0.0, seed=0), pre + [task], 360)
+        ok, _ = run_demo(env, ScriptedExpert(env, noise=0.0, seed=0), task, np.random.default_rng(0), 360)
         assert ok, (task, xy)
 
 

@@ -46,10 +46,10 @@ PHASES_FILE = "phases.json"
 # 92236c0, README), divided by the speed it measured (1.436).
 REFERENCE_STEP_SECONDS = 0.44  # robobert.train.speed.measure_step_seconds() on the reference machine
 SECONDS_PER_TASK_DEMO = 0.82    # one scripted subtask recorded (about 70 steps, cameras 96 + 84), per worker
-JITTERED_DEMO_FACTOR = 1.24     # the same in moved and traded fixture layouts (--fixture-jitter 0.15 --fixture-swap 0.5
-                                # --lights-apart), the fixtures kept within the expert's reach (scenes.within_reach): the
-                                # default plan recorded in 493 s against 397 s in the scenes' own layouts, none given up
-                                # (715 s, 16 of 495 units given up, before the reach limits)
+JITTERED_DEMO_FACTOR = 1.24     # the same in moved and traded fixture layouts (--fixture-jitter 0.15 --fixture-swap
+                                # 0.5 --lights-apart), the fixtures kept within the expert's reach (scenes.within_reach):
+                                # the default plan recorded in 493 s against 397 s in the scenes' own layouts, none
+                                # given up (715 s, 16 of 495 units given up, before the reach limits)
 SECONDS_PER_CONVERTED_FRAME = 0.0020  # one frame into the store (cameras 96 + 84)
 FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
@@ -79,8 +79,9 @@ DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action lo
 # Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
 # plan's steps: 0.43 in D against 0.26 with the positions alone and 0.24 for the plain objective
 # (docs/results/2026-12-23-quickstart-both-ends.md); 0.31 once the moved fixtures were kept within the
-# expert's reach, one training each (docs/results/2026-12-23-reachable-layouts.md). Grounding frames and a pre-stage cost the action head
-# steps that this budget does not have (0.18 in D with every lever: 2026-12-22-quickstart-grounding-recipe.md).
+# expert's reach, one training each (docs/results/2026-12-23-reachable-layouts.md). Grounding frames and a
+# pre-stage cost the action head steps that this budget does not have (0.18 in D with every lever:
+# 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)

@@ -185,9 +185,10 @@ def random_layout(spec: SceneSpec, rng: np.random.Generator, jitter: float = 0.0
         for fields in groups.values():
             dx, dy = rng.uniform(-jitter, jitter, size=2)
             moved.update({f: (base[f][0] + float(dx), base[f][1] + float(dy)) for f in fields})
-        if within_reach({**base, **moved}) and all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
+        if within_reach(moved) and all(math.dist(moved[a], moved[b]) >= need for a, b, need in pairs):
             return dataclasses.replace(spec, **moved)
-    raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart and within reach")
+    raise RuntimeError(f"scene {spec.name}: no fixture layout within {jitter} m kept the fixtures apart "
+                       "and within reach")
 
 
 def within_reach(fields: dict[str, tuple[float, float]]) -> bool:
