@@ -89,12 +89,15 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
                                  tmp_path / "mirror_run", tmp_path / "mirror_policy", progress=False)
     saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
     assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
-    # so is the readout as the action head's input, and a grounding-only pre-stage before stage 1
+    # so is the readout as the action head's input, a grounding-only pre-stage before stage 1 and the
+    # observation frames per sample
+    other_obs = 1 if cfg.obs_steps != 1 else 2
     train_policy(cfg.replace(grounding_condition="target", grounding_target="named", steps_stage1=2, steps_stage2=2,
-                             grounding_only_steps=2),
+                             grounding_only_steps=2, obs_steps=other_obs),
                  out / "store", tmp_path / "cond_run", tmp_path / "cond_policy", progress=False)
     policy_cfg = json.loads((tmp_path / "cond_policy" / "config.json").read_text())
     assert policy_cfg["grounding"]["condition"] == "target" and policy_cfg["grounding"]["target"] == "named"
+    assert policy_cfg["n_obs_steps"] == other_obs
     cond_run = json.loads((tmp_path / "cond_run" / "run_config.json").read_text())
     assert (cond_run["stage1"]["train"]["steps"], cond_run["stage1"]["train"]["grounding_only_steps"]) == (4, 2)
     assert (cond_run["stage2"]["train"]["steps"], cond_run["stage2"]["train"]["grounding_only_steps"]) == (2, 0)

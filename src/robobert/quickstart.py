@@ -54,6 +54,11 @@ SECONDS_PER_CONVERTED_FRAME = 0.0020  # one frame into the store (cameras 96 + 8
 FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mean)
 SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
                                 # on, checkpoints and validation included: 2454 steps in 2155 s at speed 1.436
+                                # (two observation frames per sample)
+OBS_FRAME_SHARE = 0.343         # the share of that step that each observation frame costs (its images through
+                                # the vision encoder, FiLM and fusion), the rest being the action head, the
+                                # optimizer and the data: benchmarks/train_profile.py --static-size 96 at To = 1 and 2
+                                # (343 and 522 ms on an idle host)
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
 SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobert grounding-frames), per worker
@@ -84,6 +89,7 @@ DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action lo
 # 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
+DEFAULT_OBS_STEPS = 2          # observation frames per training sample and per prediction (To)
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
@@ -108,6 +114,8 @@ class QuickstartConfig(Config):
     steps_stage1: int = 2000
     steps_stage2: int = 1000
     batch_size: int = 32
+    obs_steps: int = DEFAULT_OBS_STEPS
+    """Observation frames per sample (the policy's ``n_obs_steps``, To; the paper takes "the last 1-2 frames")."""
     augment: bool = True
     mirror: float = 0.0
     """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
@@ -157,6 +165,8 @@ class QuickstartConfig(Config):
         require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
+        require(1 <= self.obs_steps <= 8, f"obs_steps must be between 1 and 8 (the tiny preset executes 9 of 16 "
+                                          f"actions), got {self.obs_steps}")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
@@ -193,16 +203,19 @@ class QuickstartConfig(Config):
                 "gripper_size": (self.gripper_size, self.gripper_size)}
 
 
-def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0) -> float:
+def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, obs_steps: int = 2) -> float:
     """One optimizer step at batch 32 under the measured rates, with the grounding loss when its weight > 0 and
-    ``frames_per_batch`` grounding frames beside it (their cost taken as proportional to their number)."""
+    ``frames_per_batch`` grounding frames beside it (their cost taken as proportional to their number), for
+    samples of ``obs_steps`` observation frames (each costs ``OBS_FRAME_SHARE`` of the two-frame step)."""
+    base = SECONDS_PER_TRAIN_STEP * (1.0 + (obs_steps - 2) * OBS_FRAME_SHARE)
     if grounding_weight <= 0:
-        return SECONDS_PER_TRAIN_STEP
-    return SECONDS_PER_TRAIN_STEP * (GROUNDING_STEP_FACTOR + (GROUNDING_FRAMES_STEP_FACTOR - 1.0) * frames_per_batch / 16)
+        return base
+    return base * (GROUNDING_STEP_FACTOR + (GROUNDING_FRAMES_STEP_FACTOR - 1.0) * frames_per_batch / 16)
 
 
 def _step_seconds(cfg: QuickstartConfig) -> float:
-    return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0)
+    return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0,
+                                  cfg.obs_steps)
 
 
 def _train_reference_seconds(cfg: QuickstartConfig) -> float:
@@ -409,7 +422,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             augment = AugmentConfig() if cfg.augment else AugmentConfig.none()
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
-        policy = make_preset("tiny")
+        policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
         policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition,
                                                                    target=cfg.grounding_target))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
@@ -498,7 +511,7 @@ def register(subparsers) -> None:
                    help="time budget in minutes on 2 CPU cores; scales demos, steps and chains (default 40)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     for name, typ in (("episodes-per-task", int), ("steps-stage1", int), ("steps-stage2", int), ("chains", int),
-                      ("max-steps", int), ("batch-size", int), ("video-chains", int),
+                      ("max-steps", int), ("batch-size", int), ("obs-steps", int), ("video-chains", int),
                       ("seed", int), ("static-size", int), ("gripper-size", int)):
         p.add_argument(f"--{name}", type=typ, default=None, help="override the budget's plan")
     p.add_argument("--follow-up-tasks", "--chain", dest="follow_up_tasks", type=int, default=None, metavar="K",
