@@ -36,21 +36,26 @@ def test_plan_scales_with_budget():
 
 def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
-    run), in moved and traded layouts with the readout's target and gripper positions given to the action head.
-    In the scenes' own layouts its estimate at the reference speed stays under 45 minutes; the moved layouts'
-    slower recording adds its measured time on top (it is not taken from training): about 45 minutes."""
+    run), in moved and traded layouts with the readout's target and gripper positions given to the action head,
+    one observation frame per sample. In the scenes' own layouts its estimate at the reference speed is about
+    41 minutes; the moved layouts' slower recording adds its measured time on top (it is not taken from
+    training): about 42 minutes (the measured run: 40)."""
     from robobert.quickstart import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 1908, 954, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2381, 1191, 100)
+    assert cfg.obs_steps == 1
     assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart) == (0.5, 0.15, True)
     assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
     own = plan(40, fixture_jitter=0.0, fixture_lights_apart=False)
     assert (own.steps_stage1, own.steps_stage2) == (cfg.steps_stage1, cfg.steps_stage2)
-    assert 40 * 60 <= sum(estimate_seconds(own).values()) < 45 * 60
+    assert 40 * 60 <= sum(estimate_seconds(own).values()) < 41.5 * 60
     moved, still = estimate_seconds(cfg)["collect"], estimate_seconds(own)["collect"]
     assert moved == pytest.approx(still * JITTERED_DEMO_FACTOR)
-    assert 43.5 * 60 < sum(estimate_seconds(cfg).values()) < 46 * 60
+    assert 41.5 * 60 < sum(estimate_seconds(cfg).values()) < 43 * 60
+    # on the host of the measured run (speed 1.121) the plan gives the steps that ran there: 1967 + 984
+    here = plan(40, speed=1.121)
+    assert abs(here.steps_stage1 + here.steps_stage2 - (1967 + 984)) / (1967 + 984) < 0.005
 
 
 @pytest.mark.slow

@@ -55,10 +55,11 @@ FRAMES_PER_TASK_DEMO = 69       # frames one recorded subtask adds (measured mea
 SECONDS_PER_TRAIN_STEP = 0.60   # one optimizer step of the tiny preset at batch 32 (96 + 84), augmentations
                                 # on, checkpoints and validation included: 2454 steps in 2155 s at speed 1.436
                                 # (two observation frames per sample)
-OBS_FRAME_SHARE = 0.343         # the share of that step that each observation frame costs (its images through
+OBS_FRAME_SHARE = 0.27          # the share of that step that each observation frame costs (its images through
                                 # the vision encoder, FiLM and fusion), the rest being the action head, the
-                                # optimizer and the data: benchmarks/train_profile.py --static-size 96 at To = 1 and 2
-                                # (343 and 522 ms on an idle host)
+                                # optimizer, the data and the checkpoints: the default quickstart's training, on the
+                                # same demonstrations, took 1726 s for 3659 steps at To = 1 and 1558 s for 2404 at
+                                # To = 2 (benchmarks/train_profile.py --static-size 96, the step alone: 0.34)
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
 SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobert grounding-frames), per worker
@@ -72,13 +73,13 @@ SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask,
                                 # longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
 # records 5 demonstrations per task and scene and evaluates 100 chains; training gets what keeps the whole
-# run near 44 minutes at the reference speed in the scenes' own layouts (on a slower machine it gets less:
-# :func:`plan`). Moved fixtures (the default) take JITTERED_DEMO_FACTOR longer to record, and that time is
-# not taken from training: the default runs about 45 minutes there.
+# run's estimate near 41 minutes at the reference speed in the scenes' own layouts (on a slower machine it
+# gets less: :func:`plan`). Moved fixtures (the default) take JITTERED_DEMO_FACTOR longer to record, and that
+# time is not taken from training: the default's estimate is about 42 minutes there, and it measured 40.
 MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
 SHARE_COLLECT = 0.172
-SHARE_TRAIN = 0.73
+SHARE_TRAIN = 0.665
 SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 # Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
@@ -89,7 +90,10 @@ DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action lo
 # 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
-DEFAULT_OBS_STEPS = 2          # observation frames per training sample and per prediction (To)
+DEFAULT_OBS_STEPS = 1          # observation frames per sample and per prediction (To): a step takes 0.73 of a
+                                # two-frame one; at the plan's 2951 steps 0.88 in A (two frames: 0.42 and 0.68 over
+                                # two seeds) and 0.26 in D (0.31 and 0.38), in 40 minutes
+                                # (docs/results/2026-12-23-one-observation-frame.md)
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
