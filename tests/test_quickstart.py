@@ -294,6 +294,31 @@ def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_thread
         measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32)}, repeats=1, threads=1)
 
 
+def test_observation_frames_cost_their_measured_share_of_the_training_step():
+    """One observation frame per sample costs OBS_FRAME_SHARE less of the two-frame step: the plan gives it that
+    many more steps in the same training time, and a bad frame count is refused by name."""
+    from robobert.quickstart import OBS_FRAME_SHARE
+
+    one, two = plan(40, obs_steps=1), plan(40, obs_steps=2)
+    steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
+    assert steps(one) / steps(two) == pytest.approx(1 / (1 - OBS_FRAME_SHARE), rel=0.003)
+    assert estimate_seconds(one)["train"] == pytest.approx(estimate_seconds(two)["train"], abs=2.0)
+    with pytest.raises(ConfigError, match="obs_steps"):
+        plan(40, obs_steps=0)
+
+
+def test_a_quickstart_saved_before_obs_steps_resumes_only_with_its_two_frames(tmp_path):
+    """A folder whose saved config has no ``obs_steps`` trained on two frames: it loads as 2, so resuming it
+    with the new default is refused by name rather than switching the frames under a half-done run."""
+    old = _tiny(tmp_path).to_dict()
+    del old["obs_steps"]
+    (tmp_path / "quickstart_config.json").write_text(json.dumps(old))
+    assert QuickstartConfig.load(tmp_path / "quickstart_config.json").obs_steps == 2
+    with pytest.raises(ConfigError, match="obs_steps"):
+        run_quickstart(_tiny(tmp_path), progress=False)
+    assert not (tmp_path / "phases.json").exists(), "nothing ran"
+
+
 def test_the_grounding_objective_costs_its_measured_share_of_the_training_budget():
     plain, grounded = plan(40, grounding_weight=0.0), plan(40, grounding_frames=0)
     assert grounded.grounding_weight == 0.2 and plain.grounding_weight == 0.0, "the objective is on by default"

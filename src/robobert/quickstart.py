@@ -107,6 +107,13 @@ class QuickstartConfig(Config):
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], _where: str | None = None) -> "QuickstartConfig":
+        """As :meth:`Config.from_dict`; a config saved before ``obs_steps`` existed trained on two frames."""
+        if isinstance(data, dict) and "obs_steps" not in data:
+            data = {**data, "obs_steps": 2}
+        return super().from_dict(data, _where)
+
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
     train_scenes: list[str] = dataclasses.field(default_factory=lambda: ["A", "B", "C"])
