@@ -119,6 +119,9 @@ class Config:
     #: the field's name now, or None where the value now comes from elsewhere (dropped on reading).
     #: :meth:`from_dict` maps them, so an old saved config still loads (and its run still resumes).
     LEGACY_FIELDS: ClassVar[dict[str, str | None]] = {}
+    #: Fields added after files were saved, whose default differs from what those older files ran with:
+    #: ``{field: value}``, the value :meth:`from_dict` gives a field the saved data does not hold.
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {}
 
     def __post_init__(self) -> None:
         self.validate()
@@ -134,7 +137,7 @@ class Config:
         where = _where or cls.__name__
         if not isinstance(data, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-        data = _upgrade(data, cls.LEGACY_FIELDS)
+        data = {**cls.LEGACY_DEFAULTS, **_upgrade(data, cls.LEGACY_FIELDS)}
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = set(data) - names

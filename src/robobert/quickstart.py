@@ -106,13 +106,7 @@ class QuickstartConfig(Config):
     """
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], _where: str | None = None) -> "QuickstartConfig":
-        """As :meth:`Config.from_dict`; a config saved before ``obs_steps`` existed trained on two frames."""
-        if isinstance(data, dict) and "obs_steps" not in data:
-            data = {**data, "obs_steps": 2}
-        return super().from_dict(data, _where)
+    LEGACY_DEFAULTS = {"obs_steps": 2}  # saved before obs_steps existed: those runs trained on two frames
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
