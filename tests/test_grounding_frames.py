@@ -280,20 +280,3 @@ def test_mirrored_frames_carry_mirrored_labels(frames):
     raw = GroundingFrameSampler(frames, 200, named, cams, seed=2)(0)
     same = (half["images"]["rgb_static"] == raw["images"]["rgb_static"]).flatten(1).all(1)
     assert 60 < int(same.sum()) < 140  # about half are shown in the mirror
-
-
-def test_paint_changes_the_table_and_the_fixture_bodies_but_not_what_names_an_object():
-    from robobert.sim.env import PlayTableEnv
-    from robobert.sim.objects import frame_labels
-
-    with PlayTableEnv("B", static_size=SIZE, gripper_size=(32, 32)) as env:
-        before = env.render()["rgb_static"]
-        lab = frame_labels(env.spec, env.scene_obs(), env.robot_obs(), {"rgb_static": SIZE})["rgb_static"]
-        gf.paint(env, np.random.default_rng(0))
-        painted = env.render()["rgb_static"]
-        cap = OBJECTS.index("button")
-        x, y = int(lab[cap, 0]), int(lab[cap, 1])
-        assert np.array_equal(painted[y, x], before[y, x]) and _reddish(painted[y, x])  # the cap keeps its red
-        assert np.abs(painted.astype(int) - before.astype(int)).mean() > 5  # the table and the bodies changed
-        gf.paint(env, None)
-        assert np.array_equal(env.render()["rgb_static"], before)  # the scene's own colours back

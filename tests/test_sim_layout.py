@@ -178,16 +178,16 @@ def test_quickstart_and_collect_options_reach_the_recording(tmp_path):
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     args = parser.parse_args(["quickstart", "--out", str(tmp_path / "qs"), "--fixture-jitter", "0.05",
-                              "--fixture-swap", "0.25", "--tasks",
+                              "--fixture-swap", "0.25", "--random-looks", "0.3", "--tasks",
                               "turn_on_led", "--episodes-per-task", "1", "--follow-up-tasks", "0", "--static-size", "32",
                               "--gripper-size", "16", "--workers", "1", "--speed", "1", "--grounding-frames", "0"])
     cfg = config_from_args(args)
-    assert (cfg.fixture_jitter, cfg.fixture_swap) == (0.05, 0.25)
+    assert (cfg.fixture_jitter, cfg.fixture_swap, cfg.random_looks) == (0.05, 0.25, 0.3)
     default = config_from_args(parser.parse_args(["quickstart", "--speed", "1"]))
     assert (default.fixture_jitter, default.fixture_swap) == (0.15, 0.5)  # the quickstart moves them by default
     _collect(cfg, tmp_path / "qs" / "data", progress=False)
     saved = json.loads((tmp_path / "qs" / "data" / "collect_config_training.json").read_text())
-    assert (saved["fixture_jitter"], saved["fixture_swap"]) == (0.05, 0.25)
+    assert (saved["fixture_jitter"], saved["fixture_swap"], saved["random_looks"]) == (0.05, 0.25, 0.3)
 
 
 def test_collect_cli_refuses_a_jitter_too_large(tmp_path):

@@ -90,6 +90,7 @@ DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action lo
 # 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
+DEFAULT_RANDOM_LOOKS = 0.0      # share of the demonstrations recorded in a random table and fixture look
 DEFAULT_OBS_STEPS = 1          # observation frames per sample and per prediction (To): a step takes 0.73 of a
                                 # two-frame one; at the plan's 2951 steps 0.88 in A (two frames: 0.42 and 0.68 over
                                 # two seeds) and 0.26 in D (0.31 and 0.38), in 40 minutes
@@ -132,6 +133,9 @@ class QuickstartConfig(Config):
     fixture_lights_apart: bool = True
     """The LED and the lightbulb move on their own rather than with their button and switch, in the jittered
     demonstrations and in the grounding frames (``random_layout(lights_apart=True)``; not in CALVIN)."""
+    random_looks: float = DEFAULT_RANDOM_LOOKS
+    """Probability that a demonstration is recorded with a random table texture or tint and fixture colour
+    (``robobert.sim.looks.paint``; not in CALVIN); 0: each scene's own look."""
     grounding_weight: float = DEFAULT_GROUNDING_WEIGHT
     """Weight of the object-grounding loss beside the action loss in both stages (``robobert.policy.grounding``,
     not in the paper); 0: off."""
@@ -176,6 +180,7 @@ class QuickstartConfig(Config):
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
+        require(0.0 <= self.random_looks <= 1.0, f"random_looks is a probability in [0, 1], got {self.random_looks}")
         require(not self.fixture_lights_apart or self.fixture_jitter > 0 or self.grounding_frames > 0,
                 "fixture_lights_apart moves the lights of jittered demonstrations or of grounding frames: it needs "
                 "fixture_jitter > 0 or grounding_frames > 0")
@@ -370,7 +375,7 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
                          tasks=parse_tasks(cfg.tasks), episodes_per_task=cfg.episodes_per_task,
                          follow_up_tasks=cfg.follow_up_tasks,
                          workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
-                         fixture_swap=cfg.fixture_swap,
+                         fixture_swap=cfg.fixture_swap, random_looks=cfg.random_looks,
                          fixture_lights_apart=cfg.fixture_lights_apart and cfg.fixture_jitter > 0, **cfg.camera_sizes)
     split = collect(ccfg, progress=progress)
     done = {"frames": len(list(split.glob("episode_*.npz")))}
@@ -538,6 +543,9 @@ def register(subparsers) -> None:
                    help="move the LED and the lightbulb on their own rather than with their button and switch, in "
                         "the jittered demonstrations and the grounding frames (not in CALVIN; on by default, off "
                         "with --no-lights-apart or --fixture-jitter 0 without grounding frames)")
+    p.add_argument("--random-looks", type=float, default=None, metavar="PROB",
+                   help="record a demonstration with a random table texture or tint and fixture colour with probability "
+                        f"PROB; what names an object keeps its colour (not in CALVIN; default {DEFAULT_RANDOM_LOOKS})")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of training and of each evaluation worker (default: from the free cores)")
     p.add_argument("--grounding-weight", type=float, default=None, metavar="W",

@@ -53,6 +53,9 @@ def register(subparsers) -> None:
     p.add_argument("--lights-apart", action="store_true",
                    help="with --fixture-jitter, move the LED and the lightbulb on their own rather than with "
                         "their button and switch (not in CALVIN)")
+    p.add_argument("--random-looks", type=float, default=0.0, metavar="PROB",
+                   help="give a demonstration's table and fixture bodies a random look (texture, tint, colour) with "
+                        "probability PROB; what names an object keeps its colour (not in CALVIN; default 0)")
     p.add_argument("--overwrite", action="store_true",
                    help="delete an OUT/<split> folder this recorder did not write (e.g. a downloaded CALVIN split)")
     p.set_defaults(func=_collect)
@@ -111,7 +114,7 @@ def _run_collect(args, CollectConfig, collect, parse_scenes, parse_tasks) -> int
                         seed=args.seed, noise=args.noise, static_size=args.static_size,
                         gripper_size=args.gripper_size, depth=args.depth, lang_emb=args.lang_emb,
                         fixture_jitter=args.fixture_jitter, fixture_swap=args.fixture_swap,
-                        fixture_lights_apart=args.lights_apart)
+                        fixture_lights_apart=args.lights_apart, random_looks=args.random_looks)
     root = collect(cfg, overwrite=args.overwrite)
     print(f"wrote {root}")
     return 0

@@ -21,6 +21,11 @@ split folder ``OUT/<split>/`` is written in CALVIN's layout (:mod:`robobert.sim.
 - ``object_labels_<camera>.npy`` and ``object_layout.json`` (not part of CALVIN; CALVIN readers ignore them):
   every frame's object labels, from its state, its unit's fixture layout and the cameras' matrices
   (:mod:`robobert.sim.objects`, :mod:`robobert.data.labels`).
+
+``fixture_jitter`` / ``fixture_swap`` / ``fixture_lights_apart`` move a unit's fixtures
+(:func:`robobert.sim.scenes.random_layout`) and ``random_looks`` paints a share of the units in a random look
+(:func:`robobert.sim.looks.paint`), each from a random stream of its own, so that the states and the expert's
+noise of a unit are those of a recording without them. None of them is part of CALVIN.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from robobert.files import describe_entries
 from robobert.sim.calvin_format import WRITTEN_MANIFEST, save_unit, write_split
 from robobert.sim.env import PlayTableEnv
 from robobert.sim.experts import ScriptedExpert, TaskNotFeasible, run_expert
+from robobert.sim.looks import paint
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
 from robobert.sim.symbolic import random_state
 from robobert.sim.tasks import TASKS, check_task, train_sentences
@@ -72,6 +78,7 @@ class CollectConfig(Config):
     fixture_jitter: float = 0.0  # metres; > 0: each unit moves drawer, button and switch (scenes.random_layout)
     fixture_swap: float = 0.0  # probability that a unit's button and switch trade places (scenes.random_layout)
     fixture_lights_apart: bool = False  # the LED and the lightbulb jitter on their own (scenes.random_layout)
+    random_looks: float = 0.0  # probability that a unit's table and fixture bodies get a random look (looks.paint)
 
     def validate(self) -> None:
         require(self.split in ("training", "validation"), f"split must be training or validation, got {self.split!r}")
@@ -92,6 +99,7 @@ class CollectConfig(Config):
         require(0 <= self.fixture_swap <= 1, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
         require(not self.fixture_lights_apart or self.fixture_jitter > 0,
                 "fixture_lights_apart moves the lights by fixture_jitter: it needs fixture_jitter > 0")
+        require(0 <= self.random_looks <= 1, f"random_looks is a probability in [0, 1], got {self.random_looks}")
         require(self.lang_emb in ("zeros", "minilm"), f"lang_emb must be zeros or minilm, got {self.lang_emb!r}")
 
 
@@ -182,6 +190,9 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
                            cfg.fixture_jitter, cfg.fixture_swap, cfg.fixture_lights_apart)
     if env.spec != layout:
         env.set_layout(layout)
+    if cfg.random_looks > 0:  # a stream of its own too; an env of a run without looks is never painted
+        looks = np.random.default_rng([unit.seed(cfg.seed), 2])
+        paint(env, looks if looks.random() < cfg.random_looks else None)
     for _attempt in range(cfg.attempts):
         expert = ScriptedExpert(env, noise=cfg.noise, seed=int(rng.integers(2**31)))
         frames: dict[str, list[np.ndarray]] = {}
@@ -251,7 +262,7 @@ def _work(args: tuple[dict, Unit]) -> tuple[str, bool, int]:
 # Fields that change what a unit records: a resumed collection must keep them.
 RECORDING_FIELDS = ("seed", "noise", "max_steps", "attempts", "static_size", "gripper_size", "depth",
                     "follow_up_tasks", "fixture_jitter", "fixture_swap",
-                    "fixture_lights_apart")
+                    "fixture_lights_apart", "random_looks")
 
 
 def _check_resume(cfg: CollectConfig, path: Path) -> None:

@@ -1,0 +1,73 @@
+"""Random looks of the play table: ``robobert.sim.looks.paint`` and ``robobert collect --random-looks``."""
+
+import numpy as np
+import pytest
+
+from robobert.config import ConfigError
+from robobert.sim.env import PlayTableEnv
+from robobert.sim.looks import paint
+from robobert.sim.objects import frame_labels
+from robobert.sim.recorder import CollectConfig, collect
+from robobert.task_model import OBJECTS
+
+SIZE = (48, 48)
+
+
+def _reddish(rgb):
+    r, g, b = (int(v) for v in rgb)
+    return r > 120 and r > 2 * g and r > 2 * b
+
+
+def test_paint_changes_the_table_and_the_fixture_bodies_but_not_what_names_an_object():
+    with PlayTableEnv("B", static_size=SIZE, gripper_size=(32, 32)) as env:
+        before = env.render()["rgb_static"]
+        lab = frame_labels(env.spec, env.scene_obs(), env.robot_obs(), {"rgb_static": SIZE})["rgb_static"]
+        paint(env, np.random.default_rng(0))
+        painted = env.render()["rgb_static"]
+        cap = OBJECTS.index("button")
+        x, y = int(lab[cap, 0]), int(lab[cap, 1])
+        assert np.array_equal(painted[y, x], before[y, x]) and _reddish(painted[y, x])  # the cap keeps its red
+        assert np.abs(painted.astype(int) - before.astype(int)).mean() > 5  # the table and the bodies changed
+        paint(env, None)
+        assert np.array_equal(env.render()["rgb_static"], before)  # the scene's own colours back
+
+
+def _episodes(root):
+    """-> one dict of stacked arrays per recorded unit (its frames in order)."""
+    out = []
+    for first, last in np.load(root / "ep_start_end_ids.npy"):
+        frames = [np.load(root / f"episode_{i:07d}.npz") for i in range(first, last + 1)]
+        out.append({k: np.stack([f[k] for f in frames]) for k in ("rgb_static", "rgb_gripper", "rel_actions",
+                                                                  "robot_obs", "scene_obs")})
+    return out
+
+
+def test_collect_with_random_looks_paints_some_units_and_keeps_what_they_do(tmp_path):
+    common = dict(scenes=["B"], tasks=["turn_on_led"], episodes_per_task=4, static_size=SIZE, gripper_size=(16, 16),
+                  max_steps=200)
+    runs = {p: _episodes(collect(CollectConfig(out=str(tmp_path / str(p)), random_looks=p, **common), progress=False))
+            for p in (0.0, 0.5, 1.0)}
+    labels = {p: np.load(tmp_path / str(p) / "training" / "object_labels_rgb_static.npy") for p in runs}
+    assert all(np.allclose(labels[p], labels[0.0], atol=1e-3) for p in runs)  # a look moves no object
+    kinds = []
+    for plain, half, painted in zip(runs[0.0], runs[0.5], runs[1.0]):
+        # the same states and the same expert in another look (PyBullet's contacts are not bit for bit the same once
+        # the visual shapes change: a few frames differ by about 1e-5)
+        for k in ("rel_actions", "robot_obs", "scene_obs"):
+            assert np.allclose(plain[k], half[k], atol=1e-3) and np.allclose(plain[k], painted[k], atol=1e-3), k
+        diff = np.abs(painted["rgb_static"].astype(int) - plain["rgb_static"].astype(int)).mean()
+        assert diff > 5  # every unit of the run at 1.0 is painted
+        same = {name: np.array_equal(half["rgb_static"], run["rgb_static"]) for name, run in
+                (("plain", plain), ("painted", painted))}
+        assert sum(same.values()) == 1  # a unit at 0.5 is either in its scene's own look or in its painted one
+        kinds.append("plain" if same["plain"] else "painted")
+    # both kinds, in the order they were recorded in one process: a painted unit does not leave its look behind
+    assert set(kinds) == {"plain", "painted"}, kinds
+    with pytest.raises(ValueError, match="random_looks"):  # a resumed collection keeps its looks
+        collect(CollectConfig(out=str(tmp_path / "0.5"), random_looks=0.25, **common), progress=False)
+
+
+def test_bad_random_looks_are_refused():
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="random_looks"):
+            CollectConfig(random_looks=bad)
