@@ -305,6 +305,9 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
     assert estimate_seconds(one)["train"] == pytest.approx(estimate_seconds(two)["train"], abs=2.0)
     with pytest.raises(ConfigError, match="obs_steps"):
         plan(40, obs_steps=0)
+    plan(40, obs_steps=8)  # the most the tiny preset's horizon (16) holds beside its 9 executed actions
+    with pytest.raises(ConfigError, match="between 1 and 8"):
+        plan(40, obs_steps=9)
 
 
 def test_a_quickstart_saved_before_obs_steps_resumes_only_with_its_two_frames(tmp_path):

@@ -174,8 +174,12 @@ class QuickstartConfig(Config):
         require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
-        require(1 <= self.obs_steps <= 8, f"obs_steps must be between 1 and 8 (the tiny preset executes 9 of 16 "
-                                          f"actions), got {self.obs_steps}")
+        from robobert.policy.configuration import make_preset
+
+        tiny = make_preset("tiny")  # its own rule, n_obs_steps - 1 + n_action_steps <= horizon, checked before recording
+        most = tiny.horizon - tiny.n_action_steps + 1
+        require(1 <= self.obs_steps <= most, f"obs_steps must be between 1 and {most} (the tiny preset executes "
+                                             f"{tiny.n_action_steps} of {tiny.horizon} actions), got {self.obs_steps}")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
