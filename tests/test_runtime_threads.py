@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -117,17 +118,26 @@ def test_niced_background_work_is_not_counted_where_niceness_holds():
     """A rival started with ``nice 19`` shows in /proc/stat's nice column: counted as free cores when niced
     work yields to this process, as busy when it does not (autogroup scheduling, or this process niced)."""
     rival = subprocess.Popen([sys.executable, "-c", SPIN, "3"], preexec_fn=lambda: os.nice(19))
+
+    def rival_ticks() -> int:  # utime + stime of the rival, in clock ticks (/proc/PID/stat fields 14 and 15)
+        fields = Path(f"/proc/{rival.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+
     try:
         time.sleep(0.5)
         free0, busy0 = threads._cpu_jiffies(niced_yields=True), threads._cpu_jiffies(niced_yields=False)
+        ran0 = rival_ticks()
         time.sleep(1.0)
         free1, busy1 = threads._cpu_jiffies(niced_yields=True), threads._cpu_jiffies(niced_yields=False)
+        ran = rival_ticks() - ran0
     finally:
         rival.kill()
         rival.wait()
     niced = (busy1[0] - busy0[0]) - (free1[0] - free0[0])
     ticks = os.sysconf("SC_CLK_TCK")
-    assert niced >= 0.3 * ticks, (niced, ticks)  # the rival's time, at least 0.3 core-seconds of the window
+    if ran < 0.3 * ticks:  # a niced process only runs where the cores have time left
+        pytest.skip(f"the machine is busy: the niced rival ran {ran} of {ticks} ticks in the window")
+    assert niced >= 0.8 * ran, (niced, ran)  # the rival's own time is in the nice column
 
 
 def test_niced_work_yields_only_where_the_kernel_honours_niceness(monkeypatch, tmp_path):
