@@ -3,6 +3,7 @@ and the scripted experts' success rate per task over N seeds per scene.
 
     python benchmarks/sim_speed.py                      # 20 seeds per task and scene, 2 worker processes
     python benchmarks/sim_speed.py --seeds 5 --scenes A --workers 1
+    python benchmarks/sim_speed.py --scenes A --no-success  # the speeds only (own look and random looks)
 
 Prints the machine, then the figures (medians of several timed runs) and a success table.
 """
@@ -38,14 +39,19 @@ def _steps_per_second(scene: str, render: bool, steps: int, runs: int) -> float:
     return statistics.median(rates)
 
 
-def _recording_rate(scene: str, tasks: list[str]) -> tuple[float, int]:
-    """Frames/s of the recorder (expert + both cameras + frame bookkeeping, no disk) over a few demos."""
+def _recording_rate(scene: str, tasks: list[str], random_looks: float = 0.0) -> tuple[float, int]:
+    """Frames/s of the recorder (expert + both cameras + frame bookkeeping, no disk) over a few demos;
+    ``random_looks`` 1: every demo painted in a random look (``robobert collect --random-looks``)."""
     from robobert.sim import PlayTableEnv
     from robobert.sim.recorder import CollectConfig, Unit, record_unit
 
-    cfg = CollectConfig(out="unused", scenes=[scene], tasks=tasks, episodes_per_task=1)
+    cfg = CollectConfig(out="unused", scenes=[scene], tasks=tasks, episodes_per_task=1, random_looks=random_looks)
     frames, elapsed = 0, 0.0
     with PlayTableEnv(scene, seed=0) as env:
+        if random_looks:  # a worker loads its random textures once, at its first painted demo: not timed here
+            from robobert.sim.looks import paint
+
+            paint(env, None)
         for i, task in enumerate(tasks):
             t0 = time.perf_counter()
             result = record_unit(env, Unit(scene, task, i), cfg)
@@ -80,6 +86,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--no-success", action="store_true", help="only the speed figures, not the success table")
     args = parser.parse_args()
     from robobert.sim.tasks import TASKS
 
@@ -97,8 +104,18 @@ def main() -> None:
         phys = _steps_per_second(scene, False, args.steps * 4, args.runs)
         print(f"  scene {scene}: {cams:7.1f} steps/s with rgb_static 200x200 + rgb_gripper 84x84 "
               f"({1000 / cams:5.1f} ms/step); {phys:7.1f} steps/s without cameras ({1000 / phys:4.1f} ms/step)")
-    rate, frames = _recording_rate(scenes[0], ["open_drawer", "lift_red_block_table", "turn_on_led"])
-    print(f"  recorder (expert + cameras, in memory), scene {scenes[0]}: {rate:.1f} frames/s over {frames} frames")
+    demo_tasks = ["open_drawer", "lift_red_block_table", "turn_on_led"]
+    own, painted = [], []
+    for _ in range(max(1, args.runs // 2)):  # interleaved, so that other load falls on both alike
+        own.append(_recording_rate(scenes[0], demo_tasks))
+        painted.append(_recording_rate(scenes[0], demo_tasks, random_looks=1.0))
+    rate, frames = statistics.median(r for r, _ in own), own[0][1]
+    rate_p = statistics.median(r for r, _ in painted)
+    print(f"  recorder (expert + cameras, in memory), scene {scenes[0]}: {rate:.1f} frames/s over {frames} frames; "
+          f"every demo in a random look (--random-looks 1): {rate_p:.1f} frames/s ({rate_p / rate:.2f} x); "
+          f"median of {len(own)} runs each")
+    if args.no_success:
+        return
     print()
     jobs = [(s, t, args.seeds, args.noise) for s in scenes for t in TASKS]
     t0 = time.perf_counter()

@@ -45,7 +45,7 @@ def test_default_plan_is_the_measured_one():
     cfg = plan(40)
     assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2381, 1191, 100)
     assert cfg.obs_steps == 1
-    assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart) == (0.5, 0.15, True)
+    assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart, cfg.random_looks) == (0.5, 0.15, True, 0.5)
     assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
     own = plan(40, fixture_jitter=0.0, fixture_lights_apart=False)
     assert (own.steps_stage1, own.steps_stage2) == (cfg.steps_stage1, cfg.steps_stage2)
@@ -310,14 +310,17 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
         plan(40, obs_steps=9)
 
 
-def test_a_quickstart_saved_before_obs_steps_resumes_only_with_its_two_frames(tmp_path):
-    """A folder whose saved config has no ``obs_steps`` trained on two frames: it loads as 2, so resuming it
-    with the new default is refused by name rather than switching the frames under a half-done run."""
+@pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0)])
+def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
+    """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
+    observation frames; demonstrations in the scenes' own looks): it loads so, and resuming it with the new
+    default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
-    del old["obs_steps"]
+    assert old[field] != then  # the new default differs from what the old folders ran with
+    del old[field]
     (tmp_path / "quickstart_config.json").write_text(json.dumps(old))
-    assert QuickstartConfig.load(tmp_path / "quickstart_config.json").obs_steps == 2
-    with pytest.raises(ConfigError, match="obs_steps"):
+    assert getattr(QuickstartConfig.load(tmp_path / "quickstart_config.json"), field) == then
+    with pytest.raises(ConfigError, match=field):
         run_quickstart(_tiny(tmp_path), progress=False)
     assert not (tmp_path / "phases.json").exists(), "nothing ran"
 

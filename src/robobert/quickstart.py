@@ -90,7 +90,9 @@ DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action lo
 # 2026-12-22-quickstart-grounding-recipe.md).
 DEFAULT_FIXTURE_SWAP = 0.5      # probability that a demonstration trades the button and the switch
 DEFAULT_FIXTURE_JITTER = 0.15   # metres the drawer, button and switch move by in each demonstration
-DEFAULT_RANDOM_LOOKS = 0.0      # share of the demonstrations recorded in a random table and fixture look
+DEFAULT_RANDOM_LOOKS = 0.5      # share of the demonstrations recorded in a random table and fixture look: 0.56 in D
+                                # against 0.26 and 0.24 in the scenes' own looks, at the same steps
+                                # (docs/results/2026-12-24-random-looks.md)
 DEFAULT_OBS_STEPS = 1          # observation frames per sample and per prediction (To): a step takes 0.73 of a
                                 # two-frame one; at the plan's 2951 steps 0.88 in A (two frames: 0.42 and 0.68 over
                                 # two seeds) and 0.26 in D (0.31 and 0.38), in 40 minutes
@@ -107,7 +109,8 @@ class QuickstartConfig(Config):
     """
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
-    LEGACY_DEFAULTS = {"obs_steps": 2}  # saved before obs_steps existed: those runs trained on two frames
+    # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks
+    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
