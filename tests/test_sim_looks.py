@@ -5,7 +5,7 @@ import pytest
 
 from robobert.config import ConfigError
 from robobert.sim.env import PlayTableEnv
-from robobert.sim.looks import paint
+from robobert.sim.looks import is_painted, paint
 from robobert.sim.objects import frame_labels
 from robobert.sim.recorder import CollectConfig, collect
 from robobert.task_model import OBJECTS
@@ -20,15 +20,18 @@ def _reddish(rgb):
 
 def test_paint_changes_the_table_and_the_fixture_bodies_but_not_what_names_an_object():
     with PlayTableEnv("B", static_size=SIZE, gripper_size=(32, 32)) as env:
+        assert not is_painted(env)
         before = env.render()["rgb_static"]
         lab = frame_labels(env.spec, env.scene_obs(), env.robot_obs(), {"rgb_static": SIZE})["rgb_static"]
         paint(env, np.random.default_rng(0))
+        assert is_painted(env)
         painted = env.render()["rgb_static"]
         cap = OBJECTS.index("button")
         x, y = int(lab[cap, 0]), int(lab[cap, 1])
         assert np.array_equal(painted[y, x], before[y, x]) and _reddish(painted[y, x])  # the cap keeps its red
         assert np.abs(painted.astype(int) - before.astype(int)).mean() > 5  # the table and the bodies changed
         paint(env, None)
+        assert not is_painted(env)
         assert np.array_equal(env.render()["rgb_static"], before)  # the scene's own colours back
 
 
@@ -63,6 +66,9 @@ def test_collect_with_random_looks_paints_some_units_and_keeps_what_they_do(tmp_
         kinds.append("plain" if same["plain"] else "painted")
     # both kinds, in the order they were recorded in one process: a painted unit does not leave its look behind
     assert set(kinds) == {"plain", "painted"}, kinds
+    # a collection without looks after one with them, in the same process (the same cached worker env)
+    again = _episodes(collect(CollectConfig(out=str(tmp_path / "again"), **common), progress=False))
+    assert all(np.array_equal(a["rgb_static"], b["rgb_static"]) for a, b in zip(again, runs[0.0]))
     with pytest.raises(ValueError, match="random_looks"):  # a resumed collection keeps its looks
         collect(CollectConfig(out=str(tmp_path / "0.5"), random_looks=0.25, **common), progress=False)
 

@@ -44,6 +44,7 @@ def random_texture(rng: np.random.Generator, size: int = 128) -> np.ndarray:
     return np.clip(base * (1.0 + contrast * wave)[..., None], 0, 255).astype(np.uint8)
 
 
+_PAINTED: "weakref.WeakSet[Any]" = weakref.WeakSet()  # envs in a random look now
 # env -> (its scene's own texture id, random texture ids); by the env object, since a closed env's client id is reused
 _TEXTURES: "weakref.WeakKeyDictionary[Any, tuple[int, list[int]]]" = weakref.WeakKeyDictionary()
 
@@ -84,3 +85,12 @@ def paint(env: Any, rng: np.random.Generator | None) -> None:
     p.changeVisualShape(h.table, -1, textureUniqueId=texture, rgbaColor=tint, physicsClientId=c)
     for uid in (h.shelf, h.drawer, h.button, h.switch, h.lightbulb):
         p.changeVisualShape(uid, -1, rgbaColor=body, physicsClientId=c)
+    if rng is None:
+        _PAINTED.discard(env)
+    else:
+        _PAINTED.add(env)
+
+
+def is_painted(env: Any) -> bool:
+    """Whether ``env`` shows a random look (:func:`paint` with a generator), not its scene's own."""
+    return env in _PAINTED
