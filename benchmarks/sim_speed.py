@@ -51,6 +51,7 @@ def _recording_rate(scene: str, tasks: list[str], random_looks: float = 0.0) -> 
         if random_looks:  # a worker loads its random textures once, at its first painted demo: not timed here
             from robobert.sim.looks import paint
 
+            paint(env, np.random.default_rng(0))
             paint(env, None)
         for i, task in enumerate(tasks):
             t0 = time.perf_counter()

@@ -72,7 +72,9 @@ def paint(env: Any, rng: np.random.Generator | None) -> None:
     with a random tint) and its fixtures' bodies (the shelf, the drawer's housing, the button's and the
     switch's bases, the lightbulb's post) one random colour; ``rng`` None: the scene's own look. The parts
     that name an object (the button's cap, the switch's knob, the handles, the lights, the blocks) keep
-    their colours."""
+    their colours. An env that shows its own look already is left as it is."""
+    if rng is None and env not in _PAINTED:
+        return
     p, c, h = env.p, env.client, env.handles
     own, pool = _textures(env, np.random.default_rng([ord(env.spec.name[0]), 7]))  # the same pool in every process
     texture, tint = own, (1.0, 1.0, 1.0, 1.0)

@@ -45,7 +45,7 @@ from robobert.files import describe_entries
 from robobert.sim.calvin_format import WRITTEN_MANIFEST, save_unit, write_split
 from robobert.sim.env import PlayTableEnv
 from robobert.sim.experts import ScriptedExpert, TaskNotFeasible, run_expert
-from robobert.sim.looks import is_painted, paint
+from robobert.sim.looks import paint
 from robobert.sim.scenes import BLOCKS, MAX_JITTER, get_scene, layout_fields, random_layout
 from robobert.sim.symbolic import random_state
 from robobert.sim.tasks import TASKS, check_task, train_sentences
@@ -190,11 +190,9 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
                            cfg.fixture_jitter, cfg.fixture_swap, cfg.fixture_lights_apart)
     if env.spec != layout:
         env.set_layout(layout)
-    if cfg.random_looks > 0:  # a stream of its own too
-        looks = np.random.default_rng([unit.seed(cfg.seed), 2])
-        paint(env, looks if looks.random() < cfg.random_looks else None)
-    elif is_painted(env):  # a worker's env reused from a collection with looks: its scene's own look back
-        paint(env, None)
+    # a stream of its own too; an env painted by an earlier unit (or collection) gets its scene's look back
+    looks = np.random.default_rng([unit.seed(cfg.seed), 2])
+    paint(env, looks if cfg.random_looks > 0 and looks.random() < cfg.random_looks else None)
     for _attempt in range(cfg.attempts):
         expert = ScriptedExpert(env, noise=cfg.noise, seed=int(rng.integers(2**31)))
         frames: dict[str, list[np.ndarray]] = {}
