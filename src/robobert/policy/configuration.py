@@ -71,7 +71,8 @@ class VisionConfig(Config):
     mean: tuple[float, float, float] | None = None  # None: CLIP's statistics (clip) / 0.5 (conv)
     std: tuple[float, float, float] | None = None
     freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last block
-    conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each
+    conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each (the first: conv_stem_stride)
+    conv_stem_stride: int = 2  # the first block's strided conv: 2 (5x5, stride 2) or 4 (4x4 patches, stride 4)
     conv_dim: int = 128  # token width of the conv backbone
     language_film: bool = False  # conv only: FiLM every block on the instruction (not in the paper; on in tiny)
     cpu_inference_bf16: bool = False  # inference on CPU runs the encoder with bfloat16 weight copies
@@ -83,6 +84,8 @@ class VisionConfig(Config):
         require(self.freeze_blocks is None or self.freeze_blocks >= 0, "vision.freeze_blocks must be >= 0")
         require(len(self.conv_channels) >= 1, "vision.conv_channels needs at least one block")
         require(self.conv_dim >= 8, "vision.conv_dim must be >= 8")
+        require(self.conv_stem_stride in (2, 4),
+                f"vision.conv_stem_stride must be 2 (a 5x5 conv) or 4 (4x4 patches), got {self.conv_stem_stride}")
         require(not self.language_film or self.backbone == "conv",
                 "vision.language_film needs backbone='conv' (the CLIP ViT is not conditioned on language)")
         for name in ("mean", "std"):

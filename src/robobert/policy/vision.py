@@ -130,7 +130,8 @@ def sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
 
 
 class ConvPatchEncoder(nn.Module):
-    """From-scratch CNN: ``(N, 3, H, W) -> (N, ceil(H/2^k) * ceil(W/2^k), conv_dim)``, k = #blocks.
+    """From-scratch CNN: ``(N, 3, H, W) -> (N, h * w, conv_dim)``; every block halves the grid (rounding up),
+    a stride-4 first block (``conv_stem_stride=4``, 4x4 patches) quarters it (rounding down).
 
     ``film_dim``: width of the language vector that FiLM-conditions the blocks (``language_film``);
     its linear maps start at zero, so an untrained FiLM leaves the features unchanged."""
@@ -142,9 +143,13 @@ class ConvPatchEncoder(nn.Module):
         blocks = []
         c_in = 3
         for i, c_out in enumerate(cfg.conv_channels):
-            k = 5 if i == 0 else 3
+            if i == 0 and cfg.conv_stem_stride == 4:  # non-overlapping 4x4 patches: no full-resolution layer
+                strided = nn.Conv2d(c_in, c_out, 4, stride=4)
+            else:
+                k = 5 if i == 0 else 3
+                strided = nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2)
             blocks.append(nn.Sequential(
-                nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2),
+                strided,
                 nn.GroupNorm(min(8, c_out), c_out),
                 nn.GELU(),
                 nn.Conv2d(c_out, c_out, 3, padding=1),
