@@ -9,6 +9,7 @@ encoding, mixup, diffusion loss, AdamW, EMA) on a synthetic store with CALVIN's 
     python benchmarks/train_throughput.py --preset paper       # paper preset (bf16 autocast on CUDA)
     python benchmarks/train_throughput.py --compare ec0da5c    # this tree against an earlier revision
     python benchmarks/train_throughput.py --compare ec0da5c --competitor   # ... beside a busy process too
+    python benchmarks/train_throughput.py --compare f10e7e9 --static-size 96 --obs-steps 1   # the quickstart's sizes
 
 ``--compare REV`` checks REV out into a temporary git worktree and runs every training in a fresh
 process, alternating REV and this tree (``--repeats`` rounds), on one synthetic store; each process
@@ -54,10 +55,12 @@ def make_store(folder: Path, episodes: int, frames: int, static_size: int = 200,
     return folder / "store"
 
 
-def policy_config(preset: str, folder: Path):
+def policy_config(preset: str, folder: Path, obs_steps: int | None = None):
     from robobert.policy import make_preset
 
     cfg = make_preset(preset)
+    if obs_steps is not None:
+        cfg = cfg.replace(n_obs_steps=obs_steps)
     if preset == "paper":
         from robobert.policy.testing import make_tiny_bert
 
@@ -91,7 +94,7 @@ def run_once(store: Path, policy_cfg, out: Path, args, precision: str, seed: int
 def measure(preset: str, precision: str, store: Path, work: Path, args) -> None:
     import torch
 
-    cfg = policy_config(preset, work)
+    cfg = policy_config(preset, work, args.obs_steps)
     rates, waits = [], []
     for r in range(args.repeats):
         rate, wait, _ = run_once(store, cfg, work / f"run_{preset}_{r}", args, precision)
@@ -122,7 +125,8 @@ def _worker(args) -> int:
     import torch
 
     t0 = time.perf_counter()
-    rate, wait, metrics = run_once(Path(args.store), policy_config("tiny", Path(args.work)), Path(args.work) / "run",
+    policy_cfg = policy_config("tiny", Path(args.work), args.obs_steps)
+    rate, wait, metrics = run_once(Path(args.store), policy_cfg, Path(args.work) / "run",
                                    args, "fp32", seed=args.seed, val_fraction=args.val_fraction)
     threads = torch.get_num_threads()
     print("RESULT " + json.dumps({"samples_per_s": rate, "data_wait": wait, "threads": threads,
@@ -145,6 +149,8 @@ def _run_tree(src: Path, args, store: Path, work: Path, seed: int, competitor: b
            "--seed", str(seed), "--steps", str(args.steps), "--batch-size", str(args.batch_size),
            "--num-workers", str(args.num_workers), "--val-fraction", str(args.val_fraction),
            "--val-batches", str(args.val_batches)]
+    if args.obs_steps is not None:
+        cmd += ["--obs-steps", str(args.obs_steps)]
     try:
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3600)
     finally:
@@ -198,7 +204,8 @@ def compare(args) -> int:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
             subprocess.run(["git", "-C", str(ROOT), "worktree", "prune"], capture_output=True)
     old, new = list(trees)
-    print(f"\ntiny preset, stage 1, batch {args.batch_size}, {args.steps} steps ({args.steps * args.batch_size} "
+    to = "" if args.obs_steps is None else f", To {args.obs_steps}"
+    print(f"\ntiny preset{to}, stage 1, batch {args.batch_size}, {args.steps} steps ({args.steps * args.batch_size} "
           f"samples) per run, cameras {args.static_size}/{args.gripper_size} px stored, num_workers "
           f"{args.num_workers}, {args.repeats} rounds (seeds 0..{args.repeats - 1}), alternating:")
     print("| revision | load | samples/s, median (min, max) | held-out action MSE, median (min, max) |")
@@ -227,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: one per free core)")
     p.add_argument("--cpu", action="store_true", help="ignore a GPU")
+    p.add_argument("--obs-steps", type=int, default=None,
+                   help="observation frames per sample (To; default: the preset's; the quickstart trains at 1)")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--frames", type=int, default=160)
     p.add_argument("--static-size", type=int, default=200, help="stored static camera size (CALVIN: 200)")

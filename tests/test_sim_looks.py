@@ -1,5 +1,7 @@
 """Random looks of the play table: ``robobert.sim.looks.paint`` and ``robobert collect --random-looks``."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -64,6 +66,9 @@ def test_collect_with_random_looks_paints_some_units_and_keeps_what_they_do(tmp_
                 (("plain", plain), ("painted", painted))}
         assert sum(same.values()) == 1  # a unit at 0.5 is either in its scene's own look or in its painted one
         kinds.append("plain" if same["plain"] else "painted")
+    recorded = {p: [u["painted"] for u in json.loads((tmp_path / str(p) / "training" / "object_layout.json")
+                                                     .read_text())["units"]] for p in runs}
+    assert recorded == {0.0: [False] * 4, 0.5: [k == "painted" for k in kinds], 1.0: [True] * 4}  # what was painted
     # both kinds, in the order they were recorded in one process: a painted unit does not leave its look behind
     assert set(kinds) == {"plain", "painted"}, kinds
     # a collection without looks after one with them, in the same process (the same cached worker env)

@@ -7,8 +7,8 @@ frame range of each unit), ``scene_info.npy`` (``calvin_scene_X`` -> [first, las
 ``lang_annotations/auto_lang_ann.npy`` (``info.indx``, ``language.ann`` / ``task`` / ``emb`` (N, 1, 384)) and
 ``statistics.yaml`` (mean/std of robot_obs and scene_obs, bounds of the relative actions), and, outside
 CALVIN's format, the object labels of every frame (:mod:`robobert.data.labels`): ``object_labels_<camera>.npy``
-and ``object_layout.json`` (each unit's frame range, scene and fixture layout, ``null`` for units recorded
-before layouts were kept, and the object names).
+and ``object_layout.json`` (each unit's frame range, scene, fixture layout and whether it was recorded in a
+random look, ``painted``; ``null`` for units recorded before these were kept; and the object names).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def save_unit(path: Path, result: dict | None) -> None:
         np.savez(buf, failed=np.array(1))
     else:
         meta = json.dumps({"annotations": result["annotations"], "sentences": result["sentences"],
-                           "layout": result.get("layout")})
+                           "layout": result.get("layout"), "painted": result.get("painted")})
         np.savez_compressed(buf, meta=np.array(meta), **result["arrays"])
     atomic_write_bytes(path, buf.getvalue())
 
@@ -104,7 +104,8 @@ def write_split(root: Path, units: list[tuple[Path, str]], lang_emb: str = "zero
         if written.get(name) != [frame, n]:
             todo.append((str(unit_file), str(root), frame))
         ranges.append((frame, frame + n - 1))
-        fixtures.append({"frames": [frame, frame + n - 1], "scene": scene, "layout": meta.get("layout")})
+        fixtures.append({"frames": [frame, frame + n - 1], "scene": scene, "layout": meta.get("layout"),
+                         "painted": meta.get("painted")})
         kept.append(Path(unit_file))
         key = f"calvin_scene_{scene}"
         scene_ranges[key] = (scene_ranges.get(key, (frame, frame))[0], frame + n - 1)

@@ -24,8 +24,9 @@ split folder ``OUT/<split>/`` is written in CALVIN's layout (:mod:`robobert.sim.
 
 ``fixture_jitter`` / ``fixture_swap`` / ``fixture_lights_apart`` move a unit's fixtures
 (:func:`robobert.sim.scenes.random_layout`) and ``random_looks`` paints a share of the units in a random look
-(:func:`robobert.sim.looks.paint`), each from a random stream of its own, so that the states and the expert's
-noise of a unit are those of a recording without them. None of them is part of CALVIN.
+(:func:`robobert.sim.looks.paint`; ``object_layout.json`` says which), each from a random stream of its own, so
+that the states and the expert's noise of a unit are those of a recording without them. None of them is part
+of CALVIN.
 """
 
 from __future__ import annotations
@@ -192,7 +193,8 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
         env.set_layout(layout)
     # a stream of its own too; an env painted by an earlier unit (or collection) gets its scene's look back
     looks = np.random.default_rng([unit.seed(cfg.seed), 2])
-    paint(env, looks if cfg.random_looks > 0 and looks.random() < cfg.random_looks else None)
+    painted = bool(cfg.random_looks > 0 and looks.random() < cfg.random_looks)
+    paint(env, looks if painted else None)
     for _attempt in range(cfg.attempts):
         expert = ScriptedExpert(env, noise=cfg.noise, seed=int(rng.integers(2**31)))
         frames: dict[str, list[np.ndarray]] = {}
@@ -232,7 +234,8 @@ def record_unit(env: Any, unit: Unit, cfg: CollectConfig) -> dict | None:
             anns.append((begin, len(frames["rel_actions"]) - 1, task))
         arrays = {k: np.stack(v) for k, v in frames.items()}
         sentences = [train_sentences(t)[rng.integers(len(train_sentences(t)))] for _, _, t in anns]
-        return {"arrays": arrays, "annotations": anns, "sentences": sentences, "layout": layout_fields(layout)}
+        return {"arrays": arrays, "annotations": anns, "sentences": sentences, "layout": layout_fields(layout),
+                "painted": painted}
     return None
 
 
