@@ -10,6 +10,7 @@ encoding, mixup, diffusion loss, AdamW, EMA) on a synthetic store with CALVIN's 
     python benchmarks/train_throughput.py --compare ec0da5c    # this tree against an earlier revision
     python benchmarks/train_throughput.py --compare ec0da5c --competitor   # ... beside a busy process too
     python benchmarks/train_throughput.py --compare f10e7e9 --static-size 96 --obs-steps 1   # the quickstart's sizes
+    python benchmarks/train_throughput.py --static-size 96 --obs-steps 1 --diffusion-samples 2   # two noise draws
 
 ``--compare REV`` checks REV out into a temporary git worktree and runs every training in a fresh
 process, alternating REV and this tree (``--repeats`` rounds), on one synthetic store; each process
@@ -82,7 +83,8 @@ def run_once(store: Path, policy_cfg, out: Path, args, precision: str, seed: int
     tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, warmup_steps=1, checkpoint_every=10**6,
                      val_batches=args.val_batches if val_fraction else 0, val_every=0,
                      log_every=max(1, args.steps), tensorboard=False, precision=precision,
-                     num_workers=args.num_workers, seed=seed)
+                     num_workers=args.num_workers, seed=seed,
+                     **({"diffusion_samples": args.diffusion_samples} if args.diffusion_samples != 1 else {}))
     cfg = align_data_with_policy(RunConfig(out=str(out), recipe="stage1", policy=policy_cfg,
                                            data=DataConfig(path=str(store), val_fraction=val_fraction),
                                            stage1=StageConfig(freeze="stage1", language="standard", train=tc)))
@@ -151,6 +153,8 @@ def _run_tree(src: Path, args, store: Path, work: Path, seed: int, competitor: b
            "--val-batches", str(args.val_batches)]
     if args.obs_steps is not None:
         cmd += ["--obs-steps", str(args.obs_steps)]
+    if args.diffusion_samples != 1:
+        cmd += ["--diffusion-samples", str(args.diffusion_samples)]
     try:
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3600)
     finally:
@@ -236,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cpu", action="store_true", help="ignore a GPU")
     p.add_argument("--obs-steps", type=int, default=None,
                    help="observation frames per sample (To; default: the preset's; the quickstart trains at 1)")
+    p.add_argument("--diffusion-samples", type=int, default=1,
+                   help="train.diffusion_samples: noisy copies of each action chunk per step (revisions before "
+                        "it take only 1)")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--frames", type=int, default=160)
     p.add_argument("--static-size", type=int, default=200, help="stored static camera size (CALVIN: 200)")

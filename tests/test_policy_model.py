@@ -325,6 +325,53 @@ def test_diffusion_loss_regresses_the_configured_target(prediction):
         assert torch.allclose(out, actions, atol=1e-4)
 
 
+def test_diffusion_samples_noise_each_chunk_several_times_against_its_own_condition():
+    from robobert.policy.configuration import DiffusionConfig
+    from robobert.policy.diffusion import ActionDiffusion
+
+    diff = ActionDiffusion(DiffusionConfig(scheduler="ddim", train_timesteps=50, inference_steps=5, prediction="sample"))
+    actions = torch.rand(4, 8, 3) * 2 - 1
+    valid = torch.ones(4, 8, dtype=torch.bool)
+    valid[1, 5:] = False
+    seen = {}
+
+    def spy(noisy, steps):
+        seen["noisy"], seen["steps"] = noisy, steps
+        return actions.repeat_interleave(3, dim=0)  # the clean chunk of each copy: a zero loss
+
+    torch.manual_seed(0)
+    assert diff.loss(spy, actions, valid, samples=3).item() < 1e-10
+    noisy, steps = seen["noisy"], seen["steps"]
+    assert noisy.shape == (12, 8, 3) and steps.shape == (12,)
+    # the three copies of one chunk carry their own noise (a wrong order would give other chunks' clean ones)
+    ab = diff.train_scheduler.alphas_cumprod[steps].view(-1, 1, 1)
+    noise = (noisy - ab.sqrt() * actions.repeat_interleave(3, dim=0)) / (1 - ab).sqrt()
+    assert noise.abs().max() < 20 and not torch.allclose(noise[0], noise[1]) and not torch.allclose(noise[1], noise[2])
+    # one sample is the plain loss, draw for draw
+    torch.manual_seed(1)
+    plain = diff.loss(lambda x, t: x, actions, valid)
+    torch.manual_seed(1)
+    assert diff.loss(lambda x, t: x, actions, valid, samples=1).item() == plain.item()
+    with pytest.raises(ValueError, match="samples per chunk"):
+        diff.loss(spy, actions, samples=0)
+
+
+def test_policy_loss_with_diffusion_samples_trains_the_encoders_through_one_pass(bert):
+    cfg = micro_config(text_encoder_path=bert)
+    policy = RoboBERTPolicy(cfg)
+    policy.set_action_stats(_stats(7))
+    batch = {"images": _images(cfg.cameras, 3, 2, {"rgb_static": 32, "rgb_gripper": 32}),
+             "actions": torch.rand(3, cfg.horizon, 7) * 2 - 1, "instruction": ["open the drawer"] * 3}
+    calls = []
+    head = policy.head.forward
+    policy.head.forward = lambda x, t, cond: calls.append((x.shape[0], cond.shape[0])) or head(x, t, cond)
+    loss, _ = policy.loss(batch, diffusion_samples=4)
+    loss.backward()
+    assert calls == [(12, 12)]  # 3 samples x 4 draws, each draw beside its own sample's condition
+    vision_grads = [p.grad for p in policy.vision.parameters() if p.requires_grad]
+    assert vision_grads and all(g is not None for g in vision_grads)
+
+
 def test_tiny_preset_predicts_the_clean_chunk():
     from robobert.policy import make_preset
 

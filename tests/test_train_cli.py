@@ -173,3 +173,31 @@ def test_the_grounding_options_reach_the_policy_config(tmp_path):
     plain = build_run_config(parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "b"),
                                                 "--preset", "tiny"])).policy.grounding
     assert (plain.condition, plain.target) == ("none", "map")
+
+
+def test_diffusion_samples_reach_every_training_step_and_are_validated(setup, tmp_path, monkeypatch):
+    import argparse
+
+    from robobert.config import ConfigError
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["train", "--data", str(setup.store), "--out", str(tmp_path / "run"), "--preset", "tiny",
+                              "--diffusion-samples", "3"])
+    cfg = build_run_config(args)
+    assert cfg.stage1.train.diffusion_samples == 3 and cfg.stage2.train.diffusion_samples == 3
+    seen = []
+    original = RoboBERTPolicy.loss
+
+    def spy(self, batch, *a, **kw):
+        if self.training:
+            seen.append(kw.get("diffusion_samples", 1))
+        return original(self, batch, *a, **kw)
+
+    monkeypatch.setattr(RoboBERTPolicy, "loss", spy)
+    run = micro_run_config(setup, tmp_path / "micro", recipe="stage1", steps=2, checkpoint_every=2, diffusion_samples=2)
+    assert train(run, progress=False).completed
+    assert seen and set(seen) == {2}
+    with pytest.raises(ConfigError, match="diffusion_samples"):
+        micro_run_config(setup, tmp_path / "bad", recipe="stage1", steps=2, diffusion_samples=0)

@@ -36,9 +36,17 @@ class ActionDiffusion:
         self.train_scheduler = _make("ddpm", cfg)
         self.sample_scheduler = _make(cfg.scheduler, cfg)
 
-    def loss(self, denoise: Denoiser, actions: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def loss(self, denoise: Denoiser, actions: torch.Tensor, valid: torch.Tensor | None = None,
+             samples: int = 1) -> torch.Tensor:
         """Mean squared error of the prediction (noise or clean chunk) over valid steps.
-        actions (B, T, A), valid (B, T) bool or None."""
+        actions (B, T, A), valid (B, T) bool or None. ``samples`` > 1 noises each chunk that many times
+        (each copy with its own noise and diffusion step): ``denoise`` then gets ``(B * samples, T, A)``,
+        the copies of a chunk next to each other (``repeat_interleave`` order)."""
+        if samples < 1:
+            raise ValueError(f"diffusion samples per chunk must be >= 1, got {samples}")
+        if samples > 1:
+            actions = actions.repeat_interleave(samples, dim=0)
+            valid = None if valid is None else valid.repeat_interleave(samples, dim=0)
         b = actions.shape[0]
         noise = torch.randn_like(actions)
         steps = torch.randint(0, self.cfg.train_timesteps, (b,), device=actions.device)

@@ -259,14 +259,16 @@ class RoboBERTPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training
     def loss(self, batch: Mapping[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
-             condition_dropout: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+             condition_dropout: float = 0.0, diffusion_samples: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
         """Diffusion loss of a training batch (docs/contracts.md, "The training batch"), noise or clean
         chunk as target (``DiffusionConfig.prediction``); padded action steps (``action_is_pad``) are
         left out. With ``grounding_weight`` > 0, a grounding head and ``object_labels`` in the batch, plus
         ``grounding_weight`` times the grounding loss (:mod:`robobert.policy.grounding`) on the same image
         tokens; ``action_loss=False`` leaves the action head out (a grounding-only step); ``condition_dropout``
         drops the fused features of the head's condition (:meth:`fuse_eager`'s ``feature_dropout``), so that it
-        learns to act from the grounding positions beside them too (``TrainConfig.condition_dropout``). Returns (scalar,
+        learns to act from the grounding positions beside them too (``TrainConfig.condition_dropout``);
+        ``diffusion_samples`` noises each action chunk that many times against one pass of the encoders and the
+        fusion (``TrainConfig.diffusion_samples``). Returns (scalar,
         {"loss": float, "action": float, "grounding": float} (the last two when computed))."""
         cfg = self.config
         images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
@@ -291,7 +293,9 @@ class RoboBERTPolicy(nn.Module):
             cond = (self.fuse_eager(tokens, queries, query_mask, proprio, feature_dropout=condition_dropout)
                     if condition_dropout else self.fuse(tokens, queries, query_mask, proprio))
             target = self.normalizer.normalize(actions)
-            total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid)
+            if diffusion_samples > 1:  # the copies of a chunk sit together (ActionDiffusion.loss)
+                cond = cond.repeat_interleave(diffusion_samples, dim=0)
+            total = self.diffusion.loss(lambda x, t: self.head(x, t, cond), target, valid, samples=diffusion_samples)
             logs["action"] = float(total.detach())
         if grounded:
             g = self._grounding_loss(tokens, batch, images, (queries, query_mask))

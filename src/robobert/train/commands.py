@@ -109,6 +109,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--condition-dropout", type=float, metavar="P",
                    help="dropout on the fused features of the action head's condition while training (not on the "
                         "grounding positions beside them), so the head learns to follow the readout")
+    p.add_argument("--diffusion-samples", type=int, metavar="K",
+                   help="noise each sample's action chunk K times per step (own noise and diffusion step each) "
+                        "after one pass of the encoders: more action-head updates per image (default 1)")
     p.add_argument("--grounding-only-steps", type=int, metavar="N",
                    help="the first stage's first N steps train the grounding loss alone (a pre-stage)")
     p.add_argument("--grounding-frames", metavar="DIR",
@@ -149,7 +152,8 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
               "weight_decay": "weight_decay", "warmup": "warmup_steps", "precision": "precision",
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
               "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight",
-              "grounding_frames_per_batch": "grounding_frames", "condition_dropout": "condition_dropout"}
+              "grounding_frames_per_batch": "grounding_frames", "condition_dropout": "condition_dropout",
+              "diffusion_samples": "diffusion_samples"}
 
 
 def _policy_overrides(policy, args: argparse.Namespace):

@@ -90,6 +90,8 @@ class TrainConfig(Config):
                                              # (valid for the play table's symmetric cameras; 0: never)
     condition_dropout: float = 0.0           # dropout on the fused features of the action head's condition (not
                                              # on the grounding positions beside them) in action steps (0: none)
+    diffusion_samples: int = 1               # noisy copies of each sample's action chunk (own noise and diffusion
+                                             # step each) the head denoises per step, after one pass of the encoders
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -122,6 +124,7 @@ class TrainConfig(Config):
                 "train.grounding_frames needs train.grounding_weight > 0")
         require(0.0 <= self.condition_dropout < 1.0,
                 f"train.condition_dropout is a probability in [0, 1), got {self.condition_dropout}")
+        require(self.diffusion_samples >= 1, f"train.diffusion_samples must be >= 1, got {self.diffusion_samples}")
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows

@@ -240,7 +240,8 @@ class StageLoop:
                 with self.autocast():
                     loss, logs = s.step_module(batch, grounding_weight=tc.grounding_weight,
                                                action_loss=self.step >= tc.grounding_only_steps, frames=frames,
-                                               condition_dropout=tc.condition_dropout)
+                                               condition_dropout=tc.condition_dropout,
+                                               diffusion_samples=tc.diffusion_samples)
                 value = self._finite_loss(loss, stop_flag)
                 s.accelerator.backward(loss / tc.grad_accum)
             losses.append(value)
