@@ -359,6 +359,44 @@ def test_a_grounding_only_pre_stage_costs_its_measured_share_of_the_training_bud
         QuickstartConfig(grounding_only_steps=-1)
 
 
+@pytest.mark.parametrize("augment, mixup", [(True, True), (True, False), (False, True)])
+def test_the_mixup_switch_reaches_the_run_config_and_leaves_the_other_augmentations(tmp_path, monkeypatch,
+                                                                                   augment, mixup):
+    """``QuickstartConfig.mixup`` turns robotic mixup alone off; the image augmentations keep their paper
+    settings, and ``augment=False`` still turns everything off."""
+    import robobert.train as train_mod
+    from robobert.data import AugmentConfig
+
+    seen = {}
+
+    def fake_train(run_cfg, **kwargs):
+        seen["cfg"] = run_cfg
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    (tmp_path / "store").mkdir()
+    with pytest.raises(RuntimeError, match="stop here"):
+        train_policy(QuickstartConfig(augment=augment, mixup=mixup), tmp_path / "store", tmp_path / "run",
+                     tmp_path / "policy")
+    got = seen["cfg"].data.augment
+    want = AugmentConfig(mixup=mixup) if augment else AugmentConfig.none()
+    assert got == want and got.mixup == (augment and mixup)
+    if augment:  # everything else as the paper's defaults
+        assert got.replace(mixup=True) == AugmentConfig() and AugmentConfig().salt_pepper
+
+
+def test_the_cli_turns_mixup_off_and_on(tmp_path):
+    import argparse
+
+    import robobert.quickstart as qs
+
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    for flags, want in (([], qs.DEFAULT_MIXUP), (["--no-mixup"], False), (["--mixup"], True)):
+        args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
+        assert qs.config_from_args(args).mixup is want
+
+
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):
     (tmp_path / "store").mkdir()  # a store from elsewhere, with no grounding frames beside it
     with pytest.raises(ConfigError, match="--grounding-frames 0"):

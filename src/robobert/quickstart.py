@@ -98,6 +98,7 @@ DEFAULT_OBS_STEPS = 1          # observation frames per sample and per predictio
                                 # two seeds) and 0.26 in D (0.31 and 0.38), in 40 minutes
                                 # (docs/results/2026-12-23-one-observation-frame.md)
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
+DEFAULT_MIXUP = True
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -110,7 +111,7 @@ class QuickstartConfig(Config):
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks
-    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0}
+    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -126,6 +127,8 @@ class QuickstartConfig(Config):
     obs_steps: int = DEFAULT_OBS_STEPS
     """Observation frames per sample (the policy's ``n_obs_steps``, To; the paper takes "the last 1-2 frames")."""
     augment: bool = True
+    mixup: bool = DEFAULT_MIXUP
+    """Robotic mixup among the augmentations (``AugmentConfig.mixup``; the paper's); only with ``augment``."""
     mirror: float = 0.0
     """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
     fixture_jitter: float = DEFAULT_FIXTURE_JITTER
@@ -436,7 +439,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         result = train(load_run_config(run), resume=True, progress=progress, threads=threads)
     else:
         if augment is None:
-            augment = AugmentConfig() if cfg.augment else AugmentConfig.none()
+            augment = AugmentConfig(mixup=cfg.mixup) if cfg.augment else AugmentConfig.none()
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
@@ -536,6 +539,9 @@ def register(subparsers) -> None:
                         "override the budget's plan)")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
+    p.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=None,
+                   help="robotic mixup among the augmentations (the paper's; --no-mixup: the other three alone; "
+                        f"default {'on' if DEFAULT_MIXUP else 'off'})")
     p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
                    help="also train on left-right mirrored samples with probability PROB (default 0.5; not in "
                         "the paper; the play table's layouts B and D are mirrors of A and C)")
