@@ -44,7 +44,7 @@ def test_default_plan_is_the_measured_one():
 
     cfg = plan(40)
     assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2381, 1191, 100)
-    assert cfg.obs_steps == 1
+    assert cfg.obs_steps == 1 and (cfg.augment, cfg.mixup) == (True, False)
     assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart, cfg.random_looks) == (0.5, 0.15, True, 0.5)
     assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
     own = plan(40, fixture_jitter=0.0, fixture_lights_apart=False)
@@ -310,10 +310,10 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
         plan(40, obs_steps=9)
 
 
-@pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0)])
+@pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
-    observation frames; demonstrations in the scenes' own looks): it loads so, and resuming it with the new
+    observation frames; demonstrations in the scenes' own looks; robotic mixup): it loads so, and resuming it with the new
     default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with

@@ -98,7 +98,9 @@ DEFAULT_OBS_STEPS = 1          # observation frames per sample and per predictio
                                 # two seeds) and 0.26 in D (0.31 and 0.38), in 40 minutes
                                 # (docs/results/2026-12-23-one-observation-frame.md)
 DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and looks (10,000: about 85 s on 2 workers)
-DEFAULT_MIXUP = True
+DEFAULT_MIXUP = False           # robotic mixup (the paper's) blends two samples per batch: without it 0.63, 0.59 and 0.58
+                                # in D and 0.75, 0.75 and 1.00 in A over three trainings, with it 0.56 and 0.53, 0.57
+                                # and 0.55 (docs/results/2026-12-24-mixup-and-noise-draws.md)
 LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
 
 
@@ -128,7 +130,8 @@ class QuickstartConfig(Config):
     """Observation frames per sample (the policy's ``n_obs_steps``, To; the paper takes "the last 1-2 frames")."""
     augment: bool = True
     mixup: bool = DEFAULT_MIXUP
-    """Robotic mixup among the augmentations (``AugmentConfig.mixup``; the paper's); only with ``augment``."""
+    """Robotic mixup among the augmentations (``AugmentConfig.mixup``; the paper's, off here: the quickstart's
+    underfit ``tiny`` does better without it); only with ``augment``."""
     mirror: float = 0.0
     """Probability of the mirror augmentation (``robobert.data.mirror``; not in the paper); 0: off."""
     fixture_jitter: float = DEFAULT_FIXTURE_JITTER
