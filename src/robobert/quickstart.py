@@ -112,7 +112,8 @@ class QuickstartConfig(Config):
     """
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
-    # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks
+    # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
+    # with robotic mixup
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True}
 
     out: str = "runs/quickstart"
@@ -543,7 +544,8 @@ def register(subparsers) -> None:
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
     p.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=None,
-                   help="robotic mixup among the augmentations (the paper's; --no-mixup: the other three alone; "
+                   help="robotic mixup among the augmentations (the paper's; --no-mixup: salt-and-pepper and colour "
+                        "jitter alone; "
                         f"default {'on' if DEFAULT_MIXUP else 'off'})")
     p.add_argument("--mirror", type=float, nargs="?", const=0.5, default=None, metavar="PROB",
                    help="also train on left-right mirrored samples with probability PROB (default 0.5; not in "
