@@ -292,6 +292,38 @@ def test_the_step_measurement_times_real_optimizer_steps_and_restores_the_thread
     assert any(not torch.equal(before[k], v) for k, v in policy.state_dict().items())  # it stepped the optimizer
     with pytest.raises(ValueError, match="rgb_gripper"):
         measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32)}, repeats=1, threads=1)
+    with pytest.raises(ValueError, match="warmup"):
+        measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32)}, warmup=0)
+
+
+def test_the_step_measurement_runs_its_untimed_warm_up_steps_before_the_timed_ones(bert, monkeypatch):
+    """A fresh process's first steps are slow: ``warmup`` steps run untimed, then ``repeats`` timed ones."""
+    import types
+
+    import torch
+
+    from robobert.policy import RoboBERTPolicy
+    from robobert.policy.testing import micro_config
+    from robobert.train import speed
+
+    policy = RoboBERTPolicy(micro_config(text_encoder_path=bert))
+    policy.set_action_stats({"min": -torch.ones(7).numpy(), "max": torch.ones(7).numpy()})
+    clock = [0.0]
+    steps = []
+    real_loss = policy.loss
+
+    def loss(batch):  # step i (from 0) takes i + 1 clock seconds
+        steps.append(1)
+        clock[0] += len(steps)
+        return real_loss(batch)
+
+    monkeypatch.setattr(policy, "loss", loss)
+    monkeypatch.setattr(speed, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    seconds = speed.measure_step_seconds(policy=policy, batch_size=2, image_sizes={"rgb_static": (32, 32),
+                                                                                 "rgb_gripper": (16, 16)},
+                                         repeats=3, warmup=2, threads=1)
+    assert len(steps) == 5
+    assert seconds == 4.0  # the steps 2, 3 and 4 (3, 4 and 5 s) timed; with no warm-up it would read 2.0
 
 
 def test_observation_frames_cost_their_measured_share_of_the_training_step():
@@ -359,13 +391,9 @@ def test_a_grounding_only_pre_stage_costs_its_measured_share_of_the_training_bud
         QuickstartConfig(grounding_only_steps=-1)
 
 
-@pytest.mark.parametrize("augment, mixup", [(True, True), (True, False), (False, True)])
-def test_the_mixup_switch_reaches_the_run_config_and_leaves_the_other_augmentations(tmp_path, monkeypatch,
-                                                                                   augment, mixup):
-    """``QuickstartConfig.mixup`` turns robotic mixup alone off; the image augmentations keep their paper
-    settings, and ``augment=False`` still turns everything off."""
+def _run_config_of(cfg: QuickstartConfig, tmp_path: Path, monkeypatch):
+    """The run config the quickstart's training phase hands ``robobert.train.train`` for ``cfg`` (not run)."""
     import robobert.train as train_mod
-    from robobert.data import AugmentConfig
 
     seen = {}
 
@@ -376,9 +404,18 @@ def test_the_mixup_switch_reaches_the_run_config_and_leaves_the_other_augmentati
     monkeypatch.setattr(train_mod, "train", fake_train)
     (tmp_path / "store").mkdir()
     with pytest.raises(RuntimeError, match="stop here"):
-        train_policy(QuickstartConfig(augment=augment, mixup=mixup), tmp_path / "store", tmp_path / "run",
-                     tmp_path / "policy")
-    got = seen["cfg"].data.augment
+        train_policy(cfg, tmp_path / "store", tmp_path / "run", tmp_path / "policy")
+    return seen["cfg"]
+
+
+@pytest.mark.parametrize("augment, mixup", [(True, True), (True, False), (False, True)])
+def test_the_mixup_switch_reaches_the_run_config_and_leaves_the_other_augmentations(tmp_path, monkeypatch,
+                                                                                   augment, mixup):
+    """``QuickstartConfig.mixup`` turns robotic mixup alone off; the image augmentations keep their paper
+    settings, and ``augment=False`` still turns everything off."""
+    from robobert.data import AugmentConfig
+
+    got = _run_config_of(QuickstartConfig(augment=augment, mixup=mixup), tmp_path, monkeypatch).data.augment
     want = AugmentConfig(mixup=mixup) if augment else AugmentConfig.none()
     assert got == want and got.mixup == (augment and mixup)
     if augment:  # everything else as the paper's defaults
@@ -395,6 +432,24 @@ def test_the_cli_turns_mixup_off_and_on(tmp_path):
     for flags, want in (([], qs.DEFAULT_MIXUP), (["--no-mixup"], False), (["--mixup"], True)):
         args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
         assert qs.config_from_args(args).mixup is want
+
+
+def test_the_learning_rate_reaches_both_stages_and_the_cli(tmp_path, monkeypatch):
+    """``QuickstartConfig.lr`` is the peak learning rate of stage 1, stage 2 (and the direct recipe's one stage);
+    ``--lr`` sets it, and a rate outside (0, 1) is refused by name."""
+    import argparse
+
+    import robobert.quickstart as qs
+
+    run_cfg = _run_config_of(QuickstartConfig(lr=7e-4), tmp_path, monkeypatch)
+    assert run_cfg.stage1.train.lr == run_cfg.stage2.train.lr == run_cfg.direct.train.lr == 7e-4
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    for flags, want in (([], qs.LEARNING_RATE), (["--lr", "2e-4"], 2e-4)):
+        args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
+        assert qs.config_from_args(args).lr == want
+    with pytest.raises(ConfigError, match="lr"):
+        QuickstartConfig(lr=0.0)
 
 
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):

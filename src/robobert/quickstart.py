@@ -127,6 +127,8 @@ class QuickstartConfig(Config):
     steps_stage1: int = 2000
     steps_stage2: int = 1000
     batch_size: int = 32
+    lr: float = LEARNING_RATE
+    """Peak learning rate of both stages (AdamW, after ``min(100, steps // 10)`` warm-up steps, cosine to 0)."""
     obs_steps: int = DEFAULT_OBS_STEPS
     """Observation frames per sample (the policy's ``n_obs_steps``, To; the paper takes "the last 1-2 frames")."""
     augment: bool = True
@@ -184,6 +186,7 @@ class QuickstartConfig(Config):
         require(self.follow_up_tasks >= 0, "follow_up_tasks must be >= 0")
         require(self.steps_stage1 >= 1 and self.steps_stage2 >= 1, "training steps must be >= 1")
         require(self.batch_size >= 1, "batch_size must be >= 1")
+        require(0.0 < self.lr < 1.0, f"lr must be in (0, 1), got {self.lr}")
         from robobert.policy.configuration import make_preset
 
         tiny = make_preset("tiny")  # its own rule, n_obs_steps - 1 + n_action_steps <= horizon, checked before recording
@@ -462,7 +465,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             """The stage's training: ``grounding_only`` pre-stage steps first, then ``steps`` of both losses,
             under one learning-rate schedule."""
             return stage.train.replace(steps=grounding_only + steps, batch_size=cfg.batch_size, seed=seed,
-                                       lr=LEARNING_RATE, warmup_steps=min(100, steps // 10),
+                                       lr=cfg.lr, warmup_steps=min(100, steps // 10),
                                        checkpoint_every=max(50, (grounding_only + steps) // 10),
                                        grounding_weight=cfg.grounding_weight, grounding_only_steps=grounding_only,
                                        grounding_frames=cfg.grounding_frames_per_batch if frames is not None else 0)
@@ -541,6 +544,8 @@ def register(subparsers) -> None:
     p.add_argument("--follow-up-tasks", "--chain", dest="follow_up_tasks", type=int, default=None, metavar="K",
                    help="extra recorded tasks chained after each demonstration's task (--chain: the same; "
                         "override the budget's plan)")
+    p.add_argument("--lr", type=float, default=None, metavar="LR",
+                   help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
     p.add_argument("--no-augment", action="store_true", help="train without the paper's augmentations")
     p.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=None,
