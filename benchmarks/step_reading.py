@@ -30,33 +30,9 @@ READINGS = ((1, 3), (3, 5))  # (warmup, repeats): before and after 2026-12-24
 
 def _child(steps: int, threads: int | None) -> None:
     """One fresh process: the per-step wall times of ``steps`` optimizer steps, as JSON on stdout."""
-    import time
+    from robobert.train.speed import step_times
 
-    import numpy as np
-    import torch
-
-    from robobert.policy import RoboBERTPolicy, make_preset
-    from robobert.runtime.threads import apply, choose_threads
-    from robobert.train.config import STAGE_FREEZING
-    from robobert.train.speed import synthetic_batch
-
-    apply(choose_threads(threads))
-    policy = RoboBERTPolicy(make_preset("tiny"))
-    policy.freeze(STAGE_FREEZING["stage1"])
-    cfg = policy.config
-    policy.set_action_stats({"min": -np.ones(cfg.action_dim), "max": np.ones(cfg.action_dim)})
-    batch = synthetic_batch(policy, 32, {"rgb_static": (96, 96), "rgb_gripper": (84, 84)})
-    policy.train()
-    opt = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-4)
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        loss, _ = policy.loss(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        times.append(time.perf_counter() - t0)
-    print(json.dumps(times))
+    print(json.dumps(step_times(steps, threads=threads)))
 
 
 def reading(times: list[float], warmup: int, repeats: int) -> float:

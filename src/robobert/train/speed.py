@@ -35,23 +35,17 @@ def synthetic_batch(policy: RoboBERTPolicy, batch_size: int, image_sizes: Mappin
     return {"images": images, "actions": actions, "instruction": [words[i % len(words)] for i in range(batch_size)]}
 
 
-def measure_step_seconds(preset: str = "tiny", batch_size: int = 32,
-                         image_sizes: Mapping[str, tuple[int, int]] | None = None, repeats: int = 5,
-                         threads: int | None = None, policy: RoboBERTPolicy | None = None,
-                         warmup: int = 3) -> float:
-    """Median wall seconds of one optimizer step (loss, backward, AdamW) of ``preset`` (or of ``policy``) on a
-    synthetic batch, after ``warmup`` untimed steps; stage-1 freezing, fp32, on the CPU, with ``threads`` torch
-    threads (None: as the trainer chooses them, :func:`robobert.runtime.threads.choose_threads`).
-
-    A fresh process's first steps are slower than the training's (allocator and oneDNN caches): in 10 fresh
-    processes (``benchmarks/step_reading.py``) the first step took 1.84 times the steady step and the second
-    1.13 times (medians); one untimed step and the median of three read up to 1.37 times the steady step,
-    three untimed and the median of five up to 1.18 times, with the same median (0.997 of the old reading).
+def step_times(steps: int, preset: str = "tiny", batch_size: int = 32,
+               image_sizes: Mapping[str, tuple[int, int]] | None = None, threads: int | None = None,
+               policy: RoboBERTPolicy | None = None) -> list[float]:
+    """Wall seconds of each of ``steps`` optimizer steps (loss, backward, AdamW) of ``preset`` (or of ``policy``)
+    on a synthetic batch, in order; stage-1 freezing, fp32, on the CPU, with ``threads`` torch threads (None: as
+    the trainer chooses them, :func:`robobert.runtime.threads.choose_threads`), restored afterwards.
 
     ``image_sizes`` ``{cam: (H, W)}``: the frames as the store holds them (default: 96 x 96 static, 84 x 84
     gripper, what the quickstart records)."""
-    if batch_size < 1 or repeats < 1 or warmup < 1:
-        raise ValueError(f"batch_size, repeats and warmup must be >= 1, got {batch_size}, {repeats} and {warmup}")
+    if batch_size < 1 or steps < 1:
+        raise ValueError(f"batch_size and steps must be >= 1, got {batch_size} and {steps}")
     previous = torch.get_num_threads()
     apply(choose_threads(threads))
     try:
@@ -68,14 +62,31 @@ def measure_step_seconds(preset: str = "tiny", batch_size: int = 32,
         policy.train()
         opt = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-4)
         times = []
-        for i in range(warmup + repeats):
+        for _ in range(steps):
             t0 = time.perf_counter()
             loss, _ = policy.loss(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            if i >= warmup:  # the first steps allocate and build caches
-                times.append(time.perf_counter() - t0)
-        return statistics.median(times)
+            times.append(time.perf_counter() - t0)
+        return times
     finally:
         torch.set_num_threads(previous)
+
+
+def measure_step_seconds(preset: str = "tiny", batch_size: int = 32,
+                         image_sizes: Mapping[str, tuple[int, int]] | None = None, repeats: int = 5,
+                         threads: int | None = None, policy: RoboBERTPolicy | None = None,
+                         warmup: int = 3) -> float:
+    """Median wall seconds of one optimizer step of :func:`step_times`, over ``repeats`` steps after ``warmup``
+    untimed ones.
+
+    A fresh process's first steps are slower than the training's (allocator and oneDNN caches): in 10 fresh
+    processes (``benchmarks/step_reading.py``) the first step took 1.84 times the steady step and the second
+    1.13 times (medians); one untimed step and the median of three read up to 1.37 times the steady step,
+    three untimed and the median of five up to 1.18 times, with the same median (0.997 of the old reading)."""
+    if batch_size < 1 or repeats < 1 or warmup < 1:
+        raise ValueError(f"batch_size, repeats and warmup must be >= 1, got {batch_size}, {repeats} and {warmup}")
+    times = step_times(warmup + repeats, preset=preset, batch_size=batch_size, image_sizes=image_sizes,
+                       threads=threads, policy=policy)
+    return statistics.median(times[warmup:])  # the first steps allocate and build caches
