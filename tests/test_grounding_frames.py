@@ -24,6 +24,8 @@ from robobert.task_model import OBJECTS
 from robobert.train import train
 from robobert.train.testing import micro_run_config, micro_setup
 
+from pixels import reddish
+
 torch.set_num_threads(1)
 SIZE = (48, 48)
 
@@ -45,11 +47,6 @@ def frames(tmp_path_factory):
         mp.undo()
 
 
-def _reddish(rgb):
-    r, g, b = (int(v) for v in rgb)
-    return r > 120 and r > 2 * g and r > 2 * b
-
-
 def test_labels_follow_the_moved_fixtures(frames):
     """With the button and the switch traded in every frame, the button's label still sits on its red cap
     (occlusion by the arm is not tested, so most frames, not all) and the switch's never does."""
@@ -61,8 +58,8 @@ def test_labels_follow_the_moved_fixtures(frames):
         if not (lab[button, 2] == 1.0 and lab[switch, 2] == 1.0):  # the arm hides one of them
             continue
         patch = lambda k: img[int(lab[k, 1]) - 1: int(lab[k, 1]) + 2, int(lab[k, 0]) - 1: int(lab[k, 0]) + 2]
-        on_cap += any(_reddish(px) for px in patch(button).reshape(-1, 3))
-        on_switch += any(_reddish(px) for px in patch(switch).reshape(-1, 3))
+        on_cap += any(reddish(px) for px in patch(button).reshape(-1, 3))
+        on_switch += any(reddish(px) for px in patch(switch).reshape(-1, 3))
         seen += 1
     assert seen >= 0.75 * len(frames), seen  # the static camera sees both fixtures in most frames
     assert on_cap >= 0.75 * seen, (on_cap, seen)

@@ -12,12 +12,9 @@ from robobert.sim.objects import frame_labels
 from robobert.sim.recorder import CollectConfig, collect
 from robobert.task_model import OBJECTS
 
+from pixels import reddish
+
 SIZE = (48, 48)
-
-
-def _reddish(rgb):
-    r, g, b = (int(v) for v in rgb)
-    return r > 120 and r > 2 * g and r > 2 * b
 
 
 def test_paint_changes_the_table_and_the_fixture_bodies_but_not_what_names_an_object():
@@ -30,7 +27,7 @@ def test_paint_changes_the_table_and_the_fixture_bodies_but_not_what_names_an_ob
         painted = env.render()["rgb_static"]
         cap = OBJECTS.index("button")
         x, y = int(lab[cap, 0]), int(lab[cap, 1])
-        assert np.array_equal(painted[y, x], before[y, x]) and _reddish(painted[y, x])  # the cap keeps its red
+        assert np.array_equal(painted[y, x], before[y, x]) and reddish(painted[y, x])  # the cap keeps its red
         assert np.abs(painted.astype(int) - before.astype(int)).mean() > 5  # the table and the bodies changed
         paint(env, None)
         assert not is_painted(env)
