@@ -101,7 +101,9 @@ DEFAULT_GROUNDING_FRAMES = 0    # labelled still frames in random layouts and lo
 DEFAULT_MIXUP = False           # robotic mixup (the paper's) blends two samples per batch: without it 0.63, 0.59 and 0.58
                                 # in D and 0.75, 0.75 and 1.00 in A over three trainings, with it 0.56 and 0.53, 0.57
                                 # and 0.55 (docs/results/2026-12-24-mixup-and-noise-draws.md)
-LEARNING_RATE = 3e-4            # the tiny preset learns several times faster than at the default 1e-4
+LEARNING_RATE = 6e-4            # peak of both stages: at the plan's 2951 steps 0.73, 0.66 and 0.64 in D over three
+                                # trainings, against 0.59 and 0.58 at 3e-4 (1e-3: 0.72 and 0.51, 2e-3: 0.39)
+                                # (docs/results/2026-12-24-learning-rate.md)
 
 
 @dataclasses.dataclass
@@ -113,8 +115,8 @@ class QuickstartConfig(Config):
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
-    # with robotic mixup
-    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True}
+    # with robotic mixup, at a peak learning rate of 3e-4
+    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
