@@ -24,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import machine_line  # noqa: E402
+from robobert.train.speed import step_reading  # noqa: E402
 
 READINGS = ((1, 3), (3, 5))  # (warmup, repeats): before and after 2026-12-24
 
@@ -33,11 +34,6 @@ def _child(steps: int, threads: int | None) -> None:
     from robobert.train.speed import step_times
 
     print(json.dumps(step_times(steps, threads=threads)))
-
-
-def reading(times: list[float], warmup: int, repeats: int) -> float:
-    """What ``measure_step_seconds(warmup=warmup, repeats=repeats)`` reads from this step sequence."""
-    return statistics.median(times[warmup:warmup + repeats])
 
 
 def main() -> None:
@@ -74,13 +70,13 @@ def main() -> None:
     print("\n| reading | median s | over steady, median | over steady, max | spread (max / min) |")
     print("|---|---:|---:|---:|---:|")
     for warmup, repeats in READINGS:
-        values = [reading(t, warmup, repeats) for t in runs]
+        values = [step_reading(t, warmup, repeats) for t in runs]
         ratios = [v / s for v, s in zip(values, steady)]
         print(f"| warmup {warmup}, median of {repeats} | {statistics.median(values):.3f} | "
               f"{statistics.median(ratios):.2f} | {max(ratios):.2f} | {max(values) / min(values):.2f} |")
     print(f"| steady | {statistics.median(steady):.3f} | 1.00 | 1.00 | {max(steady) / min(steady):.2f} |")
     (old_w, old_r), (new_w, new_r) = READINGS
-    pairs = [reading(t, new_w, new_r) / reading(t, old_w, old_r) for t in runs]
+    pairs = [step_reading(t, new_w, new_r) / step_reading(t, old_w, old_r) for t in runs]
     print(f"\nnew reading over old, same process: median {statistics.median(pairs):.3f} "
           f"(min {min(pairs):.3f}, max {max(pairs):.3f})")
 

@@ -324,6 +324,10 @@ def test_the_step_measurement_runs_its_untimed_warm_up_steps_before_the_timed_on
                                          repeats=3, warmup=2, threads=1)
     assert len(steps) == 5
     assert seconds == 4.0  # the steps 2, 3 and 4 (3, 4 and 5 s) timed; with no warm-up it would read 2.0
+    # the rule the step-reading benchmark replays on recorded step times is this same one
+    assert speed.step_reading([9.0, 9.0, 3.0, 4.0, 5.0, 1.0], warmup=2, repeats=3) == 4.0
+    with pytest.raises(ValueError, match="cannot give a reading"):
+        speed.step_reading([1.0, 2.0], warmup=2, repeats=1)
 
 
 def test_observation_frames_cost_their_measured_share_of_the_training_step():

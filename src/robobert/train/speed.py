@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -89,4 +89,12 @@ def measure_step_seconds(preset: str = "tiny", batch_size: int = 32,
         raise ValueError(f"batch_size, repeats and warmup must be >= 1, got {batch_size}, {repeats} and {warmup}")
     times = step_times(warmup + repeats, preset=preset, batch_size=batch_size, image_sizes=image_sizes,
                        threads=threads, policy=policy)
-    return statistics.median(times[warmup:])  # the first steps allocate and build caches
+    return step_reading(times, warmup, repeats)
+
+
+def step_reading(times: Sequence[float], warmup: int, repeats: int) -> float:
+    """The reading of :func:`measure_step_seconds` from a sequence of step times: the median of the ``repeats``
+    steps after the first ``warmup`` (those allocate and build caches)."""
+    if len(times) < warmup + repeats:
+        raise ValueError(f"{len(times)} step times cannot give a reading of {repeats} after {warmup} untimed")
+    return statistics.median(times[warmup:warmup + repeats])
