@@ -5,6 +5,7 @@ mixup, data wait, optimizer and EMA (median over several steps, wall and CPU mil
     python benchmarks/train_profile.py --static-size 96   # the quickstart's recording size
     python benchmarks/train_profile.py --threads 1
     python benchmarks/train_profile.py --stored-size      # augment at the stored size (before image_sizes)
+    python benchmarks/train_profile.py --static-size 96 --obs-steps 1 --down-dims 32,64,128   # a variant's step
 
 The step is cut into segments at component boundaries: each segment's tensor inputs are detached
 leaves, so its forward and its backward can be timed alone (the backward runs segment by segment in
@@ -171,6 +172,10 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
     from robobert.train.stage import make_augmenter
 
     cfg = make_preset(args.preset)
+    if args.obs_steps is not None:
+        cfg = cfg.replace(n_obs_steps=args.obs_steps)
+    if args.down_dims is not None:
+        cfg = cfg.replace(unet=cfg.unet.replace(down_dims=args.down_dims))
     sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}
     data = DataConfig(path=str(store), val_fraction=0.0, use_proprio=cfg.proprio_dim > 0, image_sizes=sizes)
     ds, _ = build_datasets(data, cfg)
@@ -261,13 +266,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gripper-size", type=int, default=84, help="stored gripper camera size (CALVIN: 84)")
     p.add_argument("--stored-size", action="store_true",
                    help="batches at the stored size, resized by the policy in the step (as before image_sizes)")
+    p.add_argument("--obs-steps", type=int, default=None, help="observation frames per sample (the quickstart: 1)")
+    p.add_argument("--down-dims", type=lambda v: tuple(int(c) for c in v.split(",")), default=None,
+                   metavar="C1,C2,C3", help="the action head's UNet widths (tiny: 64,128,256)")
     args = p.parse_args(argv)
     configure(args.threads)
     print(f"machine: {machine_line()}", flush=True)
     with tempfile.TemporaryDirectory(prefix="robobert-profile-") as tmp:
         store = make_store(Path(tmp), args.episodes, args.frames, args.static_size, args.gripper_size)
         rows = profile(store, args)
-    print(f"{args.preset} preset, batch {args.batch_size}, cameras {args.static_size}/{args.gripper_size} px stored, "
+    shape = "".join(f", {k} {v}" for k, v in (("obs_steps", args.obs_steps), ("down_dims", args.down_dims)) if v)
+    print(f"{args.preset} preset{shape}, batch {args.batch_size}, cameras {args.static_size}/{args.gripper_size} px stored, "
           f"{'augmented at the stored size' if args.stored_size else 'resized to the policy input as samples are made'}, "
           f"stage-1 freezing, fp32, num_workers {args.num_workers}, median of {args.repeats} steps:")
     print(table(rows))
