@@ -167,12 +167,20 @@ def test_the_grounding_options_reach_the_policy_config(tmp_path):
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     args = parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "tiny",
-                              "--grounding-condition", "target", "--grounding-target", "named"])
+                              "--grounding-condition", "target", "--grounding-target", "named",
+                              "--pretrained-grounding", "playtable"])
     grounding = build_run_config(args).policy.grounding
-    assert (grounding.condition, grounding.target) == ("target", "named")
+    assert (grounding.condition, grounding.target, grounding.pretrained) == ("target", "named", "playtable")
     plain = build_run_config(parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "b"),
                                                 "--preset", "tiny"])).policy.grounding
-    assert (plain.condition, plain.target) == ("none", "map")
+    assert (plain.condition, plain.target, plain.pretrained) == ("none", "map", None)
+    # a pre-stage longer than a stage the recipe does not run: it opens the first stage only
+    pre = build_run_config(parser.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "c"),
+                                              "--preset", "tiny", "--recipe", "stage1", "--steps-stage1", "900",
+                                              "--steps-stage2", "10", "--grounding-only-steps", "900",
+                                              "--grounding-weight", "0.2"]))
+    assert (pre.stage1.train.grounding_only_steps, pre.stage2.train.grounding_only_steps,
+            pre.direct.train.grounding_only_steps) == (900, 0, 0)
 
 
 def test_diffusion_samples_reach_every_training_step_and_are_validated(setup, tmp_path, monkeypatch):

@@ -104,6 +104,8 @@ DEFAULT_MIXUP = False           # robotic mixup (the paper's) blends two samples
 LEARNING_RATE = 6e-4            # peak of both stages: at the plan's 2951 steps 0.73, 0.66 and 0.64 in D over three
                                 # trainings, against 0.59 and 0.58 at 3e-4 (1e-3: 0.72 and 0.51, 2e-3: 0.39)
                                 # (docs/results/2026-12-24-learning-rate.md)
+DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout start from a grounding-only training
+                                # shipped with the package (robobert/assets/README.md); "none": from scratch
 
 
 @dataclasses.dataclass
@@ -115,8 +117,9 @@ class QuickstartConfig(Config):
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
-    # with robotic mixup, at a peak learning rate of 3e-4
-    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4}
+    # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch
+    LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
+                       "pretrained_grounding": "none"}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -163,6 +166,9 @@ class QuickstartConfig(Config):
     "target" (where the instruction's object is), "target+gripper" (it and where the hand is) or "all"."""
     grounding_target: GroundingTarget = "named"
     """How the readout finds the instruction's object (``GroundingConfig.target``): "map" or "named"."""
+    pretrained_grounding: str = DEFAULT_PRETRAINED_GROUNDING
+    """What the policy's language connector, CNN and grounding readout start from (``GroundingConfig.pretrained``):
+    a shipped name ("playtable"), a file of ``robobert export-grounding``, or "none" (learnt from scratch)."""
     grounding_only_steps: int = 0
     """Steps before stage 1 that train the grounding loss alone (a pre-stage: stage 1 runs ``steps_stage1``
     more with ``train.grounding_only_steps`` of them first); their time comes out of training's share."""
@@ -214,6 +220,11 @@ class QuickstartConfig(Config):
                 f"got {self.grounding_condition!r}")
         require(self.grounding_target in GROUNDING_TARGETS,
                 f"grounding_target must be map or named, got {self.grounding_target!r}")
+        require(bool(self.pretrained_grounding.strip()),
+                "pretrained_grounding must name shipped weights, a file, or 'none'")
+        require(self.pretrained_grounding == "none" or self.grounding_weight > 0 or self.grounding_condition != "none",
+                "pretrained_grounding loads a grounding readout that neither trains (grounding_weight 0) nor "
+                "conditions the action head (grounding_condition none): pass --pretrained-grounding none")
         require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")
         require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
                 "grounding_only_steps need a grounding_weight > 0")
@@ -452,8 +463,9 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
+        pretrained = None if cfg.pretrained_grounding == "none" else cfg.pretrained_grounding
         policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition,
-                                                                   target=cfg.grounding_target))
+                                                                   target=cfg.grounding_target, pretrained=pretrained))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         if frames is not None and not frames.is_dir():
             raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "
@@ -592,6 +604,10 @@ def register(subparsers) -> None:
     p.add_argument("--grounding-only-steps", type=int, default=None, metavar="N",
                    help="train the grounding loss alone for N steps before stage 1 (a pre-stage; needs a grounding "
                         "weight > 0; its time comes out of training's share; default 0)")
+    p.add_argument("--pretrained-grounding", default=None, metavar="NAME|FILE|none",
+                   help="what the language connector, the CNN and the grounding readout start from: the weights "
+                        "shipped for the play table (playtable, the default; robobert/assets/README.md), a file of "
+                        "`robobert export-grounding`, or none (learnt from scratch, as before 2026-12-24)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
                         "measured, about 10 s; a resumed run keeps its own)")

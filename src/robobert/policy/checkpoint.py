@@ -59,9 +59,14 @@ def save_policy(policy, folder: str | Path) -> Path:
     return folder
 
 
-def _read_weights(path: Path) -> dict[str, torch.Tensor]:
+def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and the header metadata of a safetensors file; a pickle or a corrupt file is refused by
+    name (:class:`CheckpointError`)."""
+    from safetensors import safe_open
     from safetensors.torch import load_file
 
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file not found: {path}")
     with open(path, "rb") as f:
         head = f.read(9)
     # safetensors: 8-byte little-endian header length, then the JSON header ("{"). torch.save writes a
@@ -70,7 +75,9 @@ def _read_weights(path: Path) -> dict[str, torch.Tensor]:
     if not is_safetensors and (head[:2] == b"PK" or (head[:1] == b"\x80" and head[1:2] in b"\x02\x03\x04\x05")):
         _refuse_pickle(path)
     try:
-        return load_file(str(path))
+        with safe_open(str(path), framework="pt") as f:
+            metadata = dict(f.metadata() or {})
+        return load_file(str(path)), metadata
     except Exception as e:  # safetensors raises its own error types for corrupt headers
         raise CheckpointError(f"{path} is not a valid safetensors file: {e}") from e
 
@@ -96,7 +103,7 @@ def load_policy(cls, folder: str | Path, device=None):
         config = PolicyConfig.load(folder / CONFIG_NAME)
     except ConfigError as e:
         raise CheckpointError(f"{folder / CONFIG_NAME} is not a valid policy config: {e}") from e
-    state = _read_weights(weights)
+    state, _ = read_weights(weights)
     arch = None
     if config.vision.backbone == "clip":
         if not (folder / VISION_NAME).is_file():

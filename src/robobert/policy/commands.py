@@ -1,4 +1,5 @@
-"""``robobert export-onnx``: a checkpoint's inference graphs for the onnxruntime backend; and
+"""``robobert export-onnx``: a checkpoint's inference graphs for the onnxruntime backend;
+``robobert export-grounding``: a policy's grounding-pretrained perception as one file; and
 :func:`describe`, the parameter table of ``robobert info`` (the verb is the training area's, which knows
 the stages whose freezings the table counts)."""
 
@@ -81,6 +82,30 @@ def _export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_grounding(args: argparse.Namespace) -> int:
+    import datetime
+
+    from robobert import __version__
+    from robobert.policy.policy import RoboBERTPolicy
+    from robobert.policy.pretrained_grounding import save_pretrained_grounding
+
+    folder = Path(args.policy)
+    if (folder / "policy").is_dir() and not (folder / "config.json").is_file():
+        folder = folder / "policy"  # a run folder: its final policy
+    try:
+        policy = RoboBERTPolicy.from_pretrained(folder)
+        provenance = {"note": args.note or "", "robobert": __version__,
+                      "exported": datetime.date.today().isoformat(),
+                      "demonstrations": policy.demonstrations.to_dict() if policy.demonstrations else None}
+        out = save_pretrained_grounding(policy, args.out, provenance)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"robobert export-grounding: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB): the connector, vision encoder and grounding readout "
+          f"of {folder}; a fresh policy starts from it with grounding.pretrained={str(out)!r}")
+    return 0
+
+
 def _camera_size(text: str) -> tuple[str, tuple[int, int]]:
     """"CAMERA=HxW" (or "CAMERA=N", square) -> (camera, (height, width))."""
     cam, sep, size = text.partition("=")
@@ -102,3 +127,14 @@ def register(subparsers) -> None:
     p.add_argument("--camera-size", type=_camera_size, action="append", metavar="CAMERA=HxW",
                    help="frame size of a camera the policy keeps at native resolution (repeatable)")
     p.set_defaults(func=_export_onnx)
+
+    p = subparsers.add_parser(
+        "export-grounding", help="export a policy's grounding-pretrained perception for new policies to start from",
+        description="Write the language connector, the vision encoder and the grounding readout of POLICY (a policy "
+                    "folder or a run folder; typically a grounding-only training) to OUT (safetensors) with the "
+                    "configuration they fit. A fresh policy whose grounding.pretrained names OUT starts from them; "
+                    "the package ships one as 'playtable' (robobert/assets/README.md: how it was made).")
+    p.add_argument("policy", help="policy folder (config.json + model.safetensors) or run folder")
+    p.add_argument("out", help="output file (.safetensors)")
+    p.add_argument("--note", default=None, help="how the weights were trained, kept in the file's metadata")
+    p.set_defaults(func=_export_grounding)

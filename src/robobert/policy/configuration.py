@@ -158,12 +158,18 @@ class GroundingConfig(Config):
 
     ``window`` says how a map is read as a position: 0 the soft-argmax over the whole grid, ``r > 0`` over
     the ``(2r + 1)^2`` cells around its peak (:func:`robobert.policy.grounding.peak_soft_argmax`); the loss
-    does not depend on it, so it can be changed on a trained policy."""
+    does not depend on it, so it can be changed on a trained policy.
+
+    ``pretrained`` names weights a *fresh* policy's language connector, vision encoder and this readout start
+    from (:mod:`robobert.policy.pretrained_grounding`): a grounding-only training exported by ``robobert
+    export-grounding``, or ``"playtable"``, the one shipped with the package (the CPU counterpart of the
+    paper's pretrained CLIP). A policy loaded from a checkpoint keeps its own weights."""
 
     objects: tuple[str, ...] = ()
     condition: GroundingCondition = "none"
     target: GroundingTarget = "map"
     window: int = 0
+    pretrained: str | None = None
 
     def validate(self) -> None:
         require(len(set(self.objects)) == len(self.objects), f"grounding.objects has duplicates: {self.objects}")
@@ -178,6 +184,10 @@ class GroundingConfig(Config):
                 f"grounding.target={self.target!r} needs a grounding readout (grounding.objects)")
         require(isinstance(self.window, int) and self.window >= 0,
                 f"grounding.window must be an integer >= 0, got {self.window!r}")
+        require(self.pretrained is None or (isinstance(self.pretrained, str) and self.pretrained.strip() != ""),
+                f"grounding.pretrained must be a shipped name or a file path, got {self.pretrained!r}")
+        require(self.pretrained is None or bool(self.objects),
+                "grounding.pretrained needs a grounding readout (grounding.objects) to load into")
 
     def positions_per_camera(self) -> int:
         """How many (x, y) positions per camera and frame the readout adds to the action head's condition."""

@@ -46,7 +46,7 @@ class RoboBERTPolicy(nn.Module):
     """The RoboBERT model and its inference API (see docs/contracts.md, "The policy").
 
     ``pretrained=False`` builds the BERT and the ViT from their configurations with random weights
-    (no download), e.g. for ``robobert info`` or tests.
+    (no download), e.g. for ``robobert info`` or tests, and leaves ``grounding.pretrained`` unloaded.
     """
 
     def __init__(self, config: PolicyConfig, pretrained: bool = True, *, _vision_arch: dict | None = None,
@@ -80,6 +80,10 @@ class RoboBERTPolicy(nn.Module):
         # what the training demonstrations were (camera sizes, source); set by training, saved beside the
         # weights as demonstrations.json (robobert.policy.demonstrations); None: not known
         self.demonstrations = None
+        if pretrained and cfg.grounding.pretrained:  # a checkpoint (pretrained=False) brings its own weights
+            from robobert.policy.pretrained_grounding import load_pretrained_grounding
+
+            load_pretrained_grounding(self, cfg.grounding.pretrained)
         self.freeze(Freezing())  # sets self.freezing: what is frozen now
 
     # ------------------------------------------------------------------ basics

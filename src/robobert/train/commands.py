@@ -106,6 +106,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "or the named objects' positions chosen by a classifier of the instruction (named)")
     p.add_argument("--grounding-window", type=int, metavar="R",
                    help="read each grounding map within R cells of its peak (0: the whole grid; tiny: 1)")
+    p.add_argument("--pretrained-grounding", metavar="NAME|FILE",
+                   help="start the language connector, the CNN and the grounding readout of a fresh policy from "
+                        "these weights: 'playtable' (shipped, for the quickstart's tiny policy) or a file of "
+                        "`robobert export-grounding`; 'none' clears it")
     p.add_argument("--condition-dropout", type=float, metavar="P",
                    help="dropout on the fused features of the action head's condition while training (not on the "
                         "grounding positions beside them), so the head learns to follow the readout")
@@ -158,13 +162,16 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 def _policy_overrides(policy, args: argparse.Namespace):
     """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` / ``--grounding-target`` /
-    ``--grounding-window`` applied to a PolicyConfig."""
+    ``--grounding-window`` / ``--pretrained-grounding`` applied to a PolicyConfig."""
     if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if getattr(args, "grounding_target", None):
         policy = policy.replace(grounding=policy.grounding.replace(target=args.grounding_target))
     if getattr(args, "grounding_window", None) is not None:
         policy = policy.replace(grounding=policy.grounding.replace(window=args.grounding_window))
+    if getattr(args, "pretrained_grounding", None):
+        pretrained = None if args.pretrained_grounding == "none" else args.pretrained_grounding
+        policy = policy.replace(grounding=policy.grounding.replace(pretrained=pretrained))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:
@@ -223,7 +230,9 @@ def build_run_config(args: argparse.Namespace):
             changes.update(steps=steps, epochs=None)
         if epochs is not None:
             changes["epochs"] = epochs
-        if args.grounding_only_steps is not None and name in ("stage1", "direct"):
+        # the pre-stage opens the recipe's first stage; a stage the recipe does not run keeps its own (its steps
+        # may be fewer than the pre-stage's)
+        if args.grounding_only_steps is not None and name == first and name in ("stage1", "direct"):
             changes["grounding_only_steps"] = args.grounding_only_steps
         if args.grad_clip is not None:
             changes["grad_clip"] = args.grad_clip if args.grad_clip > 0 else None
