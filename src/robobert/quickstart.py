@@ -6,8 +6,9 @@ Five phases, each resumable, each recorded in ``OUT/phases.json`` once finished:
 2. ``convert``   into the fast store;
 3. ``train``     the ``tiny`` preset through both stages (standard language with the vision encoder
                  frozen but for its last block, then the standard and natural sentences with
-                 everything unfrozen),
-                 with the paper's augmentations;
+                 everything unfrozen), with the paper's augmentations; its CNN, language connector
+                 and grounding readout start from the shipped ``playtable`` weights
+                 (``pretrained_grounding``; robobert/assets/README.md);
 4. ``evaluate``  CALVIN's long-horizon protocol in the unseen scene D with the held-out evaluation
                  sentences, plus a rollout video of the first chain;
 5. ``report``    the results table in the terminal and ``OUT/results.md``, the success charts by chain
