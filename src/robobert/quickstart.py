@@ -454,6 +454,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     """
     from robobert.data import AugmentConfig, DataConfig
     from robobert.policy import make_preset
+    from robobert.policy.pretrained_grounding import from_option
     from robobert.train import RunConfig, align_data_with_policy, load_run_config, train
 
     if (run / "run_config.json").is_file():
@@ -464,9 +465,9 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
         policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
-        pretrained = None if cfg.pretrained_grounding == "none" else cfg.pretrained_grounding
-        policy = policy.replace(grounding=policy.grounding.replace(condition=cfg.grounding_condition,
-                                                                   target=cfg.grounding_target, pretrained=pretrained))
+        policy = policy.replace(grounding=policy.grounding.replace(
+            condition=cfg.grounding_condition, target=cfg.grounding_target,
+            pretrained=from_option(cfg.pretrained_grounding)))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         if frames is not None and not frames.is_dir():
             raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "

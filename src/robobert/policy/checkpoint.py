@@ -63,7 +63,6 @@ def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     """The tensors and the header metadata of a safetensors file; a pickle or a corrupt file is refused by
     name (:class:`CheckpointError`)."""
     from safetensors import safe_open
-    from safetensors.torch import load_file
 
     if not path.is_file():
         raise FileNotFoundError(f"weights file not found: {path}")
@@ -75,9 +74,8 @@ def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     if not is_safetensors and (head[:2] == b"PK" or (head[:1] == b"\x80" and head[1:2] in b"\x02\x03\x04\x05")):
         _refuse_pickle(path)
     try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = dict(f.metadata() or {})
-        return load_file(str(path)), metadata
+        with safe_open(str(path), framework="pt") as f:  # one read: the header's metadata and the tensors
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
     except Exception as e:  # safetensors raises its own error types for corrupt headers
         raise CheckpointError(f"{path} is not a valid safetensors file: {e}") from e
 

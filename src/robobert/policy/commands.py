@@ -86,11 +86,12 @@ def _export_grounding(args: argparse.Namespace) -> int:
     import datetime
 
     from robobert import __version__
+    from robobert.policy.checkpoint import CONFIG_NAME
     from robobert.policy.policy import RoboBERTPolicy
     from robobert.policy.pretrained_grounding import save_pretrained_grounding
 
     folder = Path(args.policy)
-    if (folder / "policy").is_dir() and not (folder / "config.json").is_file():
+    if (folder / "policy").is_dir() and not (folder / CONFIG_NAME).is_file():
         folder = folder / "policy"  # a run folder: its final policy
     try:
         policy = RoboBERTPolicy.from_pretrained(folder)

@@ -48,6 +48,11 @@ def fit_of(cfg: PolicyConfig) -> dict[str, Any]:
     return json.loads(json.dumps(fit))  # as the file's metadata holds it (tuples as lists)
 
 
+def from_option(text: str) -> str | None:
+    """The ``grounding.pretrained`` value of a command-line option: ``"none"`` -> None (learnt from scratch)."""
+    return None if text == "none" else text
+
+
 def resolve(source: str | Path) -> Path:
     """A shipped name (:data:`SHIPPED`) or a file path -> the file (FileNotFoundError names both kinds)."""
     name = str(source)

@@ -170,8 +170,9 @@ def _policy_overrides(policy, args: argparse.Namespace):
     if getattr(args, "grounding_window", None) is not None:
         policy = policy.replace(grounding=policy.grounding.replace(window=args.grounding_window))
     if getattr(args, "pretrained_grounding", None):
-        pretrained = None if args.pretrained_grounding == "none" else args.pretrained_grounding
-        policy = policy.replace(grounding=policy.grounding.replace(pretrained=pretrained))
+        from robobert.policy.pretrained_grounding import from_option
+
+        policy = policy.replace(grounding=policy.grounding.replace(pretrained=from_option(args.pretrained_grounding)))
     if args.text_encoder:
         policy = policy.replace(text=policy.text.replace(encoder=args.text_encoder, tokenizer=None))
     if args.vision_model:
