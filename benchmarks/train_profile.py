@@ -6,6 +6,7 @@ mixup, data wait, optimizer and EMA (median over several steps, wall and CPU mil
     python benchmarks/train_profile.py --threads 1
     python benchmarks/train_profile.py --stored-size      # augment at the stored size (before image_sizes)
     python benchmarks/train_profile.py --static-size 96 --obs-steps 1 --down-dims 32,64,128   # a variant's step
+    python benchmarks/train_profile.py --static-size 96 --obs-steps 1 --freeze-blocks 3       # stage 1 with the CNN's leading blocks frozen
 
 The step is cut into segments at component boundaries: each segment's tensor inputs are detached
 leaves, so its forward and its backward can be timed alone (the backward runs segment by segment in
@@ -176,6 +177,8 @@ def profile(store: Path, args) -> dict[str, list[tuple[float, float]]]:
         cfg = cfg.replace(n_obs_steps=args.obs_steps)
     if args.down_dims is not None:
         cfg = cfg.replace(unet=cfg.unet.replace(down_dims=args.down_dims))
+    if args.freeze_blocks is not None:
+        cfg = cfg.replace(vision=cfg.vision.replace(freeze_blocks=args.freeze_blocks))
     sizes = {} if args.stored_size else {c: cfg.vision.size_for(c) for c in cfg.cameras if cfg.vision.size_for(c)}
     data = DataConfig(path=str(store), val_fraction=0.0, use_proprio=cfg.proprio_dim > 0, image_sizes=sizes)
     ds, _ = build_datasets(data, cfg)
@@ -269,13 +272,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--obs-steps", type=int, default=None, help="observation frames per sample (the quickstart: 1)")
     p.add_argument("--down-dims", type=lambda v: tuple(int(c) for c in v.split(",")), default=None,
                    metavar="C1,C2,C3", help="the action head's UNet widths (tiny: 64,128,256)")
+    p.add_argument("--freeze-blocks", type=int, default=None,
+                   help="leading CNN blocks frozen in stage 1 (vision.freeze_blocks; tiny: none)")
     args = p.parse_args(argv)
     configure(args.threads)
     print(f"machine: {machine_line()}", flush=True)
     with tempfile.TemporaryDirectory(prefix="robobert-profile-") as tmp:
         store = make_store(Path(tmp), args.episodes, args.frames, args.static_size, args.gripper_size)
         rows = profile(store, args)
-    shape = "".join(f", {k} {v}" for k, v in (("obs_steps", args.obs_steps), ("down_dims", args.down_dims)) if v)
+    shape = "".join(f", {k} {v}" for k, v in (("obs_steps", args.obs_steps), ("down_dims", args.down_dims),
+                                                            ("freeze_blocks", args.freeze_blocks)) if v)
     print(f"{args.preset} preset{shape}, batch {args.batch_size}, cameras {args.static_size}/{args.gripper_size} px stored, "
           f"{'augmented at the stored size' if args.stored_size else 'resized to the policy input as samples are made'}, "
           f"stage-1 freezing, fp32, num_workers {args.num_workers}, median of {args.repeats} steps:")

@@ -14,14 +14,15 @@ def load_run(run: Path, language: str, threads: int):
     from robobert.data import build_datasets
     from robobert.policy import RoboBERTPolicy
     from robobert.train.config import RunConfig
+    from robobert.files import finished_run
 
-    config_path = next((c for c in (run / "run_config.json", run / "train" / "run_config.json") if c.is_file()), None)
-    if config_path is None or not (run / "policy").is_dir():
+    found = finished_run(run)
+    if found is None:
         raise SystemExit(f"{run}: needs run_config.json (or train/run_config.json) and policy/; "
                          f"pass a finished training or quickstart folder")
     torch.set_num_threads(threads)
-    cfg = RunConfig.load(config_path)
+    cfg = RunConfig.load(found[0])
     train, val = build_datasets(cfg.data, cfg.policy, language=language)
     if val is None:
         raise SystemExit(f"{cfg.data.path}: the run holds out no episodes (data.val_fraction = 0)")
-    return cfg, train, val, RoboBERTPolicy.from_pretrained(run / "policy").eval()
+    return cfg, train, val, RoboBERTPolicy.from_pretrained(found[1]).eval()

@@ -33,11 +33,12 @@ def resolve(target: Path, store: str | None) -> tuple[Path, str, tuple[str, ...]
     """-> (policy folder, training store, training scenes) of a run folder (``run_config.json`` or
     ``train/run_config.json`` beside ``policy/``) or of a policy folder given with ``store``."""
     from robobert.train.config import RunConfig
+    from robobert.files import finished_run
 
-    cfg_path = next((c for c in (target / "run_config.json", target / "train" / "run_config.json") if c.is_file()), None)
-    if cfg_path is not None and (target / "policy").is_dir():
-        cfg = RunConfig.load(cfg_path)
-        return target / "policy", store or cfg.data.path, tuple(cfg.data.scenes)
+    run = finished_run(target)
+    if run is not None:
+        cfg = RunConfig.load(run[0])
+        return run[1], store or cfg.data.path, tuple(cfg.data.scenes)
     if (target / "config.json").is_file():
         if store is None:
             raise SystemExit(f"{target} is a policy folder: pass --store (the store it was trained on)")

@@ -76,3 +76,26 @@ def test_writing_folder_leaves_the_destination_alone_on_error(tmp_path):
             raise RuntimeError("killed")
     assert (dest / "a.txt").read_text() == "old"
     assert not any(staging_folder(dest).iterdir())  # the left-over is cleared before the next write
+
+
+def test_finished_run_finds_a_training_folder_and_a_quickstart_folder(tmp_path):
+    """A ``robobert train`` folder and a quickstart folder both give their run config and final policy;
+    a bare policy folder, or a run whose policy is not written yet, is not a finished run."""
+    from robobert.files import RUN_CONFIG, finished_run
+
+    train = tmp_path / "train_run"
+    (train / "policy").mkdir(parents=True)
+    (train / RUN_CONFIG).write_text("{}")
+    assert finished_run(train) == (train / RUN_CONFIG, train / "policy")
+
+    quick = tmp_path / "quick"
+    (quick / "train").mkdir(parents=True)
+    (quick / "train" / RUN_CONFIG).write_text("{}")
+    assert finished_run(quick) is None  # training not finished: no final policy
+    (quick / "policy").mkdir()
+    assert finished_run(str(quick)) == (quick / "train" / RUN_CONFIG, quick / "policy")
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "config.json").write_text("{}")
+    assert finished_run(bare) is None

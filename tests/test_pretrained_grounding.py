@@ -110,6 +110,7 @@ def test_weights_for_another_configuration_or_of_a_bad_file_are_refused_by_name(
 def test_export_grounding_writes_what_a_policy_folder_holds(saved, bert, tmp_path):
     source, _ = saved
     source.save_pretrained(tmp_path / "run" / "policy")
+    (tmp_path / "run" / "run_config.json").write_text("{}")  # a run folder: its final policy is exported
     out = tmp_path / "exported.safetensors"
     done = subprocess.run([sys.executable, "-m", "robobert.cli", "export-grounding", str(tmp_path / "run"), str(out),
                            "--note", "a grounding-only training"], capture_output=True, text=True)

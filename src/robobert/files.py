@@ -32,6 +32,7 @@ MARKER = ".robobert"
 LOCK_FILE = ".robobert.lock"
 STAGING_PREFIX = ".tmp-"    # a folder being written: ``<parent>/.tmp-<name>`` until it is installed as ``<name>``
 _ASIDE_PREFIX = ".old-"     # holds a replaced folder between the two renames of install_folder(keep_others=False)
+RUN_CONFIG = "run_config.json"  # a training run's configuration, in its folder (a quickstart's: in train/)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -246,3 +247,12 @@ class FolderLock:
 
 def _command_line() -> list[str]:
     return [Path(sys.argv[0]).name, *sys.argv[1:]][:12] if sys.argv else []
+
+
+def finished_run(folder: str | Path) -> tuple[Path, Path] | None:
+    """A run folder's ``(run configuration, final policy folder)``: a ``robobert train`` folder holds
+    ``RUN_CONFIG`` beside ``policy/``, a quickstart folder ``train/RUN_CONFIG`` beside ``policy/``. None when
+    ``folder`` is neither (a bare policy folder, or a run whose final policy is not written yet)."""
+    folder = Path(folder)
+    config = next((c for c in (folder / RUN_CONFIG, folder / "train" / RUN_CONFIG) if c.is_file()), None)
+    return (config, folder / "policy") if config is not None and (folder / "policy").is_dir() else None

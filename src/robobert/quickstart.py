@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from robobert.config import Config, ConfigError, require
-from robobert.files import atomic_write_json, copy_folder
+from robobert.files import RUN_CONFIG, atomic_write_json, copy_folder
 from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGETS, GroundingCondition, GroundingTarget
 from robobert.sim.scenes import MAX_JITTER
 
@@ -457,7 +457,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     from robobert.policy.pretrained_grounding import from_option
     from robobert.train import RunConfig, align_data_with_policy, load_run_config, train
 
-    if (run / "run_config.json").is_file():
+    if (run / RUN_CONFIG).is_file():
         result = train(load_run_config(run), resume=True, progress=progress, threads=threads)
     else:
         if augment is None:

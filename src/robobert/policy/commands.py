@@ -86,13 +86,12 @@ def _export_grounding(args: argparse.Namespace) -> int:
     import datetime
 
     from robobert import __version__
-    from robobert.policy.checkpoint import CONFIG_NAME
     from robobert.policy.policy import RoboBERTPolicy
     from robobert.policy.pretrained_grounding import save_pretrained_grounding
+    from robobert.files import finished_run
 
-    folder = Path(args.policy)
-    if (folder / "policy").is_dir() and not (folder / CONFIG_NAME).is_file():
-        folder = folder / "policy"  # a run folder: its final policy
+    run = finished_run(args.policy)
+    folder = run[1] if run else Path(args.policy)  # a run folder: its final policy
     try:
         policy = RoboBERTPolicy.from_pretrained(folder)
         provenance = {"note": args.note or "", "robobert": __version__,

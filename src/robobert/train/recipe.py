@@ -22,15 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from robobert.config import STAGES, ConfigError
-from robobert.files import LOCK_FILE, MARKER, FolderLock, copy_folder, describe_entries, is_owned, mark_owned
+from robobert.files import LOCK_FILE, MARKER, RUN_CONFIG, FolderLock, copy_folder, describe_entries, is_owned, mark_owned
 from robobert.runtime.threads import configure
 from robobert.train.config import RunConfig, data_for_policy
 from robobert.train.checkpoint import latest_checkpoint
 from robobert.train.resume import check_length, check_resume, stage_length
 from robobert.train.trainer import DONE, StageResult, run_stage
 
-RUN_CONFIG = "run_config.json"
 RUN_KIND = "training-run"
+
 
 
 @dataclasses.dataclass
