@@ -178,3 +178,32 @@ def test_a_training_run_starts_its_fresh_policy_from_the_file_and_records_it(sav
     assert all(torch.allclose(want[k], v, atol=1e-6) for k, v in _perception(trained).items())
     saved_cfg = json.loads((tmp_path / "run" / "run_config.json").read_text())
     assert saved_cfg["policy"]["grounding"]["pretrained"] == str(path)
+
+
+def test_stage1_freezes_a_pretrained_cnn_but_its_last_block_and_one_step_leaves_those_blocks_alone(saved, bert):
+    """As the paper's stage 1 keeps its pretrained CLIP frozen but for the last block, a CNN that starts from
+    grounding-pretrained weights keeps its leading blocks: they do not move in a training step, while the last
+    block, the FiLM maps and the readout do; stage 2 trains all of it. A CNN learnt from scratch trains whole."""
+    from robobert.policy.freezing import Freezing
+
+    _, path = saved
+    policy = RoboBERTPolicy(_cfg(bert, pretrained=str(path)))
+    policy.freeze(Freezing(vision="leading"))
+    *leading, last = policy.vision.blocks
+    assert leading and not any(p.requires_grad for b in leading for p in b.parameters())
+    assert all(p.requires_grad for p in last.parameters())
+    before = {k: v.clone() for k, v in policy.vision.state_dict().items()}
+    pixels = torch.rand(2, 3, 32, 32)
+    film = None if policy.vision.film is None else torch.randn(2, policy.vision.film[0].in_features)
+    opt = torch.optim.SGD(policy.trainable_parameters(), lr=0.1)
+    policy.vision(pixels, film).square().mean().backward()
+    opt.step()
+    after = policy.vision.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith(("blocks.1.", "film.", "out.")) for k in moved), moved
+    assert any(k.startswith("blocks.1.") for k in moved)
+    policy.freeze(Freezing())
+    assert all(p.requires_grad for p in policy.vision.parameters())
+    scratch = RoboBERTPolicy(_cfg(bert))
+    scratch.freeze(Freezing(vision="leading"))
+    assert all(p.requires_grad for p in scratch.vision.parameters())

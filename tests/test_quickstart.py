@@ -43,7 +43,8 @@ def test_default_plan_is_the_measured_one():
     from robobert.quickstart import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2381, 1191, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 3169, 1585, 100)
+    assert (cfg.pretrained_grounding, cfg.unet_widths) == ("playtable", [32, 64, 128])
     assert cfg.obs_steps == 1 and (cfg.augment, cfg.mixup) == (True, False)
     assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart, cfg.random_looks) == (0.5, 0.15, True, 0.5)
     assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
@@ -53,9 +54,16 @@ def test_default_plan_is_the_measured_one():
     moved, still = estimate_seconds(cfg)["collect"], estimate_seconds(own)["collect"]
     assert moved == pytest.approx(still * JITTERED_DEMO_FACTOR)
     assert 41.5 * 60 < sum(estimate_seconds(cfg).values()) < 43 * 60
-    # on the host of the measured run (speed 1.121) the plan gives the steps that ran there: 1967 + 984
-    here = plan(40, speed=1.121)
+    # on the host of the measured run (speed 1.121), with the head and the CNN it had, the plan gives the steps
+    # that ran there: 1967 + 984
+    here = plan(40, speed=1.121, pretrained_grounding="none", unet_widths=[64, 128, 256])
     assert abs(here.steps_stage1 + here.steps_stage2 - (1967 + 984)) / (1967 + 984) < 0.005
+    # the narrower head (0.805 of the step) and stage 1's frozen leading blocks (0.90 of a stage-2 step) buy
+    # the steps of the same training time
+    wide = plan(40, pretrained_grounding="none", unet_widths=[64, 128, 256])
+    ratio = (cfg.steps_stage1 + cfg.steps_stage2) / (wide.steps_stage1 + wide.steps_stage2)
+    assert ratio == pytest.approx(1 / (0.805 * (2 / 3 * 0.90 + 1 / 3)), rel=0.005)
+    assert estimate_seconds(cfg)["train"] == pytest.approx(estimate_seconds(wide)["train"], rel=0.005)
 
 
 @pytest.mark.slow
@@ -347,11 +355,12 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 
 
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
-                                         ("lr", 3e-4), ("pretrained_grounding", "none")])
+                                         ("lr", 3e-4), ("pretrained_grounding", "none"),
+                                         ("unet_widths", [64, 128, 256])])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch): it loads so, and resuming it with the new
+    learnt from scratch; tiny's UNet widths): it loads so, and resuming it with the new
     default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
@@ -384,12 +393,15 @@ def test_grounding_frames_cost_their_render_and_their_steps():
 
 
 def test_a_grounding_only_pre_stage_costs_its_measured_share_of_the_training_budget():
-    from robobert.quickstart import GROUNDING_ONLY_STEP_FACTOR
+    from robobert.quickstart import GROUNDING_ONLY_STEP_FACTOR, STAGE1_FROZEN_STEP_FACTOR
 
     plain, pre = plan(40, grounding_frames=10000), plan(40, grounding_frames=10000, grounding_only_steps=300)
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
     assert pre.grounding_only_steps == 300 and plain.grounding_only_steps == 0
-    assert steps(plain) - steps(pre) == pytest.approx(300 * GROUNDING_ONLY_STEP_FACTOR, abs=2)
+    # a pre-stage step costs GROUNDING_ONLY_STEP_FACTOR of a stage-2 step; the plan's mix of stages, a third
+    # in stage 2 and two thirds in the cheaper stage 1, costs (2/3 * STAGE1_FROZEN_STEP_FACTOR + 1/3) of one
+    mix = 2 / 3 * STAGE1_FROZEN_STEP_FACTOR + 1 / 3
+    assert steps(plain) - steps(pre) == pytest.approx(300 * GROUNDING_ONLY_STEP_FACTOR / mix, abs=2)
     assert abs(estimate_seconds(pre)["train"] - estimate_seconds(plain)["train"]) < 5.0  # the same budget
     with pytest.raises(ConfigError, match="grounding_weight"):
         QuickstartConfig(grounding_only_steps=10, grounding_weight=0.0)
@@ -408,7 +420,7 @@ def _run_config_of(cfg: QuickstartConfig, tmp_path: Path, monkeypatch):
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(train_mod, "train", fake_train)
-    (tmp_path / "store").mkdir()
+    (tmp_path / "store").mkdir(parents=True)
     with pytest.raises(RuntimeError, match="stop here"):
         train_policy(cfg, tmp_path / "store", tmp_path / "run", tmp_path / "policy")
     return seen["cfg"]
@@ -456,6 +468,24 @@ def test_the_learning_rate_reaches_both_stages_and_the_cli(tmp_path, monkeypatch
         assert qs.config_from_args(args).lr == want
     with pytest.raises(ConfigError, match="lr"):
         QuickstartConfig(lr=0.0)
+
+
+def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):
+    """``unet_widths`` (default 32, 64, 128) is the policy's ``unet.down_dims``; ``--unet-widths`` sets it and
+    widths the UNet's group norms cannot split are refused by name before anything is recorded."""
+    import argparse
+
+    import robobert.quickstart as qs
+
+    assert _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch).policy.unet.down_dims == (32, 64, 128)
+    run_cfg = _run_config_of(QuickstartConfig(unet_widths=[64, 128, 256]), tmp_path / "b", monkeypatch)
+    assert run_cfg.policy.unet.down_dims == (64, 128, 256)
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--unet-widths", "16,32"])
+    assert qs.config_from_args(args).unet_widths == [16, 32]
+    with pytest.raises(ConfigError, match="unet_widths"):
+        QuickstartConfig(unet_widths=[12, 24])
 
 
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):

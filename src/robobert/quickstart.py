@@ -29,7 +29,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from robobert.config import Config, ConfigError, require
 from robobert.files import RUN_CONFIG, atomic_write_json, copy_folder
@@ -107,6 +107,15 @@ LEARNING_RATE = 6e-4            # peak of both stages: at the plan's 2951 steps 
                                 # (docs/results/2026-12-24-learning-rate.md)
 DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout start from a grounding-only training
                                 # shipped with the package (robobert/assets/README.md); "none": from scratch
+DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
+                                # training time of the last default run, 1.10 and 1.02 in D over two trainings against
+                                # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
+UNET_STEP_SHARE = 0.26          # the UNet's share of the quickstart's step at tiny's widths (64, 128, 256;
+                                # benchmarks/train_profile.py --static-size 96 --obs-steps 1: 98 of 378 ms); its
+                                # convolutions' work grows with the square of the widths: 0.805 of the step at 32, 64,
+                                # 128 (benchmarks/stage_step_cost.py, stage 2: 295 / 368 ms = 0.80)
+STAGE1_FROZEN_STEP_FACTOR = 0.90  # a stage-1 step with a grounding-pretrained CNN's leading blocks frozen, relative to
+                                # a stage-2 step (benchmarks/stage_step_cost.py --threads 2, UNet 32, 64, 128: 266 / 295 ms)
 
 
 @dataclasses.dataclass
@@ -120,7 +129,7 @@ class QuickstartConfig(Config):
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
     # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
-                       "pretrained_grounding": "none"}
+                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256]}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -170,6 +179,8 @@ class QuickstartConfig(Config):
     pretrained_grounding: str = DEFAULT_PRETRAINED_GROUNDING
     """What the policy's language connector, CNN and grounding readout start from (``GroundingConfig.pretrained``):
     a shipped name ("playtable"), a file of ``robobert export-grounding``, or "none" (learnt from scratch)."""
+    unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
+    """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
     """Steps before stage 1 that train the grounding loss alone (a pre-stage: stage 1 runs ``steps_stage1``
     more with ``train.grounding_only_steps`` of them first); their time comes out of training's share."""
@@ -226,6 +237,8 @@ class QuickstartConfig(Config):
         require(self.pretrained_grounding == "none" or self.grounding_weight > 0 or self.grounding_condition != "none",
                 "pretrained_grounding loads a grounding readout that neither trains (grounding_weight 0) nor "
                 "conditions the action head (grounding_condition none): pass --pretrained-grounding none")
+        require(len(self.unet_widths) >= 1 and all(w >= 8 and w % 8 == 0 for w in self.unet_widths),
+                f"unet_widths must be one or more multiples of 8 (the UNet's group norms), got {self.unet_widths}")
         require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")
         require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
                 "grounding_only_steps need a grounding_weight > 0")
@@ -244,11 +257,14 @@ class QuickstartConfig(Config):
                 "gripper_size": (self.gripper_size, self.gripper_size)}
 
 
-def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, obs_steps: int = 2) -> float:
+def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, obs_steps: int = 2,
+                           unet_widths: Sequence[int] = (64, 128, 256)) -> float:
     """One optimizer step at batch 32 under the measured rates, with the grounding loss when its weight > 0 and
     ``frames_per_batch`` grounding frames beside it (their cost taken as proportional to their number), for
-    samples of ``obs_steps`` observation frames (each costs ``OBS_FRAME_SHARE`` of the two-frame step)."""
+    samples of ``obs_steps`` observation frames (each costs ``OBS_FRAME_SHARE`` of the two-frame step), with an
+    action head of ``unet_widths`` (``UNET_STEP_SHARE`` of the step at tiny's, scaled by the widths squared)."""
     base = SECONDS_PER_TRAIN_STEP * (1.0 + (obs_steps - 2) * OBS_FRAME_SHARE)
+    base *= 1.0 - UNET_STEP_SHARE + UNET_STEP_SHARE * (unet_widths[0] / 64) ** 2
     if grounding_weight <= 0:
         return base
     return base * (GROUNDING_STEP_FACTOR + (GROUNDING_FRAMES_STEP_FACTOR - 1.0) * frames_per_batch / 16)
@@ -256,12 +272,18 @@ def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, o
 
 def _step_seconds(cfg: QuickstartConfig) -> float:
     return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0,
-                                  cfg.obs_steps)
+                                  cfg.obs_steps, cfg.unet_widths)
+
+
+def _stage1_factor(cfg: QuickstartConfig) -> float:
+    """A stage-1 step over a stage-2 step: cheaper when a grounding-pretrained CNN keeps its leading blocks frozen."""
+    return STAGE1_FROZEN_STEP_FACTOR if cfg.pretrained_grounding != "none" else 1.0
 
 
 def _train_reference_seconds(cfg: QuickstartConfig) -> float:
     """The training phase at the reference speed: both stages' steps and the grounding-only pre-stage."""
-    steps = cfg.steps_stage1 + cfg.steps_stage2 + cfg.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR
+    steps = (cfg.steps_stage1 * _stage1_factor(cfg) + cfg.steps_stage2
+             + cfg.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR)
     return steps * _step_seconds(cfg) * cfg.batch_size / 32
 
 
@@ -301,7 +323,7 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     render = probe.grounding_frames * SECONDS_PER_GROUNDING_FRAME / probe.workers
     pre_stage = probe.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR * step_s
     train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render - pre_stage)
-    steps = max(20, int(train_s / step_s))
+    steps = max(20, int(train_s / (step_s * (2 / 3 * _stage1_factor(probe) + 1 / 3))))  # two thirds in stage 1
     fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
     fields.update({k: v for k, v in overrides.items() if k in ("steps_stage1", "steps_stage2")})
     return QuickstartConfig(**fields)
@@ -467,7 +489,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
         policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
         policy = policy.replace(grounding=policy.grounding.replace(
             condition=cfg.grounding_condition, target=cfg.grounding_target,
-            pretrained=from_option(cfg.pretrained_grounding)))
+            pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         if frames is not None and not frames.is_dir():
             raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "
@@ -610,6 +632,9 @@ def register(subparsers) -> None:
                    help="what the language connector, the CNN and the grounding readout start from: the weights "
                         "shipped for the play table (playtable, the default; robobert/assets/README.md), a file of "
                         "`robobert export-grounding`, or none (learnt from scratch, as before 2026-12-24)")
+    p.add_argument("--unet-widths", type=lambda v: [int(c) for c in v.split(",")], default=None, metavar="C1,C2,...",
+                   help="the action head's UNet channel widths, one per level (default "
+                        f"{','.join(map(str, DEFAULT_UNET_WIDTHS))}; the tiny preset's: 64,128,256)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
                         "measured, about 10 s; a resumed run keeps its own)")

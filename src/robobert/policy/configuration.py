@@ -70,7 +70,7 @@ class VisionConfig(Config):
     camera_sizes: dict[str, int] = field(default_factory=dict)  # per-camera override of image_size
     mean: tuple[float, float, float] | None = None  # None: CLIP's statistics (clip) / 0.5 (conv)
     std: tuple[float, float, float] | None = None
-    freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last block
+    freeze_blocks: int | None = None  # leading blocks frozen in stage 1; None: all but the last of a pretrained encoder
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 block each (the first: conv_stem_stride)
     conv_stem_stride: int = 2  # the first block's strided conv: 2 (5x5, stride 2) or 4 (4x4 patches, stride 4)
     conv_dim: int = 128  # token width of the conv backbone

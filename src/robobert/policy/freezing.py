@@ -20,8 +20,9 @@ class Freezing:
     """Which parameters of the policy stay frozen (``requires_grad=False``, eval mode through ``train()``).
 
     ``vision``: ``"leading"`` freezes the vision encoder's embeddings, pre-norm and leading blocks, as many
-    as ``vision.freeze_blocks`` names (default: all but the last block of the pretrained ViT, none of the
-    from-scratch CNN, whose random weights have nothing to protect); ``"none"`` trains all of it (the
+    as ``vision.freeze_blocks`` names (default: all but the last block of the pretrained ViT and of a CNN
+    that starts from grounding-pretrained weights, ``grounding.pretrained``; none of a CNN learnt from scratch,
+    whose random weights have nothing to protect); ``"none"`` trains all of it (the
     ViT's post-norm trains only when ``vision.post_layernorm`` makes it shape the patch tokens).
     The text encoder is frozen in every freezing unless the policy config says ``text.trainable``; the
     language connector, the fusion, the grounding head and the action head always train.

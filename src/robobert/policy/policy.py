@@ -449,7 +449,7 @@ class RoboBERTPolicy(nn.Module):
     def freeze(self, freezing: Freezing) -> None:
         """Freeze what ``freezing`` names (:class:`robobert.policy.freezing.Freezing`) and unfreeze the rest:
         with ``vision="leading"`` the vision encoder's leading ``freeze_blocks`` blocks (default: all but the
-        ViT's last); the text encoder stays frozen (eval mode) unless ``text.trainable``; connector, fusion
+        last of the ViT, and of the CNN when ``grounding.pretrained`` starts it); the text encoder stays frozen (eval mode) unless ``text.trainable``; connector, fusion
         and head always train. Frozen modules stay in eval mode."""
         if not isinstance(freezing, Freezing):
             raise TypeError(f"freeze takes a Freezing (what stays frozen), got {freezing!r}; a training stage's "
@@ -459,7 +459,9 @@ class RoboBERTPolicy(nn.Module):
         if not self.config.text.trainable:
             self.text_encoder.requires_grad_(False)
             frozen.append(self.text_encoder)
-        n = default_freeze_blocks(self.config.vision, self.vision.num_blocks) if freezing.vision == "leading" else 0
+        n = (default_freeze_blocks(self.config.vision, self.vision.num_blocks,
+                                   pretrained_cnn=self.config.grounding.pretrained is not None)
+             if freezing.vision == "leading" else 0)
         self.vision.freeze_leading(n)
         self._frozen = frozen + self.vision.frozen_modules()
         self.freezing = freezing

@@ -223,9 +223,10 @@ def default_normalization(cfg: VisionConfig) -> tuple[tuple[float, float, float]
     return tuple(cfg.mean or base_mean), tuple(cfg.std or base_std)
 
 
-def default_freeze_blocks(cfg: VisionConfig, num_blocks: int) -> int:
-    """Leading blocks frozen in stage 1: ``freeze_blocks`` if set, else all but the last block for the
-    (pretrained) ViT, and none for the from-scratch CNN (freezing random weights would teach nothing)."""
+def default_freeze_blocks(cfg: VisionConfig, num_blocks: int, pretrained_cnn: bool = False) -> int:
+    """Leading blocks frozen in stage 1: ``freeze_blocks`` if set, else all but the last block of a pretrained
+    encoder (the ViT; the CNN when it starts from grounding-pretrained weights, ``pretrained_cnn``), and none of
+    a CNN learnt from scratch (freezing random weights would teach nothing)."""
     if cfg.freeze_blocks is not None:
         return min(cfg.freeze_blocks, num_blocks)
-    return num_blocks - 1 if cfg.backbone == "clip" else 0
+    return num_blocks - 1 if cfg.backbone == "clip" or pretrained_cnn else 0
