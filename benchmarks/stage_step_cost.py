@@ -31,13 +31,12 @@ def _dims(text: str) -> tuple[int, ...]:
 
 def build(stage: str, down_dims: tuple[int, ...], scratch: bool):
     """The quickstart's policy with ``down_dims`` UNet widths, frozen as ``stage`` freezes it."""
-    from robobert.policy import RoboBERTPolicy, make_preset
-    from robobert.quickstart import DEFAULT_PRETRAINED_GROUNDING
+    from robobert.policy import RoboBERTPolicy
+    from robobert.quickstart import QuickstartConfig, policy_config
     from robobert.train.config import STAGE_FREEZING
 
-    cfg = make_preset("tiny", n_obs_steps=1)
-    cfg = cfg.replace(unet=cfg.unet.replace(down_dims=down_dims), grounding=cfg.grounding.replace(
-        condition="target+gripper", target="named", pretrained=None if scratch else DEFAULT_PRETRAINED_GROUNDING))
+    quickstart = QuickstartConfig(unet_widths=list(down_dims))
+    cfg = policy_config(quickstart.replace(pretrained_grounding="none") if scratch else quickstart)
     policy = RoboBERTPolicy(cfg)
     policy.freeze(STAGE_FREEZING[stage])
     policy.set_action_stats({"min": -np.ones(cfg.action_dim), "max": np.ones(cfg.action_dim)})

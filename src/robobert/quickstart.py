@@ -237,8 +237,10 @@ class QuickstartConfig(Config):
         require(self.pretrained_grounding == "none" or self.grounding_weight > 0 or self.grounding_condition != "none",
                 "pretrained_grounding loads a grounding readout that neither trains (grounding_weight 0) nor "
                 "conditions the action head (grounding_condition none): pass --pretrained-grounding none")
-        require(len(self.unet_widths) >= 1 and all(w >= 8 and w % 8 == 0 for w in self.unet_widths),
-                f"unet_widths must be one or more multiples of 8 (the UNet's group norms), got {self.unet_widths}")
+        try:  # the policy config's own rules for the widths (the group norms, the horizon's down-sampling)
+            tiny.replace(unet=tiny.unet.replace(down_dims=tuple(self.unet_widths)))
+        except ConfigError as e:
+            raise ConfigError(f"unet_widths {self.unet_widths}: {e}") from e
         require(self.grounding_only_steps >= 0, f"grounding_only_steps must be >= 0, got {self.grounding_only_steps}")
         require(self.grounding_only_steps == 0 or self.grounding_weight > 0,
                 "grounding_only_steps need a grounding_weight > 0")
@@ -255,6 +257,18 @@ class QuickstartConfig(Config):
         """``{"static_size": (H, W), "gripper_size": (H, W)}``, as recording and evaluation both take them."""
         return {"static_size": (self.static_size, self.static_size),
                 "gripper_size": (self.gripper_size, self.gripper_size)}
+
+
+def policy_config(cfg: QuickstartConfig):
+    """The policy the quickstart trains (a :class:`robobert.policy.PolicyConfig`): ``tiny`` with ``cfg``'s
+    observation frames, grounding condition and target, pretrained perception and UNet widths."""
+    from robobert.policy import make_preset
+    from robobert.policy.pretrained_grounding import from_option
+
+    policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
+    return policy.replace(grounding=policy.grounding.replace(
+        condition=cfg.grounding_condition, target=cfg.grounding_target,
+        pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
 
 
 def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, obs_steps: int = 2,
@@ -475,8 +489,6 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
     ``cfg.mirror`` > 0).
     """
     from robobert.data import AugmentConfig, DataConfig
-    from robobert.policy import make_preset
-    from robobert.policy.pretrained_grounding import from_option
     from robobert.train import RunConfig, align_data_with_policy, load_run_config, train
 
     if (run / RUN_CONFIG).is_file():
@@ -486,10 +498,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
             augment = AugmentConfig(mixup=cfg.mixup) if cfg.augment else AugmentConfig.none()
             if cfg.mirror > 0:
                 augment = augment.replace(mirror=True, mirror_prob=cfg.mirror)
-        policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
-        policy = policy.replace(grounding=policy.grounding.replace(
-            condition=cfg.grounding_condition, target=cfg.grounding_target,
-            pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
+        policy = policy_config(cfg)
         frames = Path(store).parent / GROUNDING_FRAMES if cfg.grounding_frames else None  # beside the store
         if frames is not None and not frames.is_dir():
             raise ConfigError(f"grounding_frames={cfg.grounding_frames} but {frames} (beside the store) does not "

@@ -32,7 +32,6 @@ from robobert.train.trainer import DONE, StageResult, run_stage
 RUN_KIND = "training-run"
 
 
-
 @dataclasses.dataclass
 class TrainResult:
     """What :func:`train` did: the stages run (or skipped as already done) and the final policy."""
