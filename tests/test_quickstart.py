@@ -12,7 +12,8 @@ import pytest
 
 from robobert.ablation import VARIANTS, augment_config, store_camera_sizes, summarize
 from robobert.config import ConfigError
-from robobert.quickstart import PHASES, QuickstartConfig, estimate_seconds, plan, run_quickstart, train_policy
+from robobert.quickstart import (PHASES, QuickstartConfig, estimate_seconds, measured_speed, plan, planned_steps,
+                                 replan, run_quickstart, train_policy)
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
@@ -37,27 +38,31 @@ def test_plan_scales_with_budget():
 def test_default_plan_is_the_measured_one():
     """The default budget records 5 demonstrations per task and scene and evaluates 100 chains (the README's
     run), in moved and traded layouts with the readout's target and gripper positions given to the action head,
-    one observation frame per sample. In the scenes' own layouts its estimate at the reference speed is about
-    41 minutes; the moved layouts' slower recording adds its measured time on top (it is not taken from
-    training): about 42 minutes (the measured run: 40)."""
+    one observation frame per sample. Its estimate at the reference speed is 40 minutes; in the scenes' own
+    layouts, which record faster, it keeps the steps and finishes sooner."""
     from robobert.quickstart import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 3169, 1585, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2680, 1341, 100)
     assert (cfg.pretrained_grounding, cfg.unet_widths) == ("playtable", [32, 64, 128])
     assert cfg.obs_steps == 1 and (cfg.augment, cfg.mixup) == (True, False)
     assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart, cfg.random_looks) == (0.5, 0.15, True, 0.5)
     assert (cfg.grounding_condition, cfg.grounding_target, cfg.grounding_weight) == ("target+gripper", "named", 0.2)
     own = plan(40, fixture_jitter=0.0, fixture_lights_apart=False)
     assert (own.steps_stage1, own.steps_stage2) == (cfg.steps_stage1, cfg.steps_stage2)
-    assert 40 * 60 <= sum(estimate_seconds(own).values()) < 41.5 * 60
+    assert 38 * 60 <= sum(estimate_seconds(own).values()) < 39 * 60
     moved, still = estimate_seconds(cfg)["collect"], estimate_seconds(own)["collect"]
     assert moved == pytest.approx(still * JITTERED_DEMO_FACTOR)
-    assert 41.5 * 60 < sum(estimate_seconds(cfg).values()) < 43 * 60
-    # on the host of the measured run (speed 1.121), with the head and the CNN it had, the plan gives the steps
-    # that ran there: 1967 + 984
-    here = plan(40, speed=1.121, pretrained_grounding="none", unet_widths=[64, 128, 256])
-    assert abs(here.steps_stage1 + here.steps_stage2 - (1967 + 984)) / (1967 + 984) < 0.005
+    assert 39.9 * 60 < sum(estimate_seconds(cfg).values()) < 40.1 * 60
+    # the last default run (QF) recorded in 522.7 s and converted in 139.9 s where the probe had read 1.368:
+    # the phases ran at 1.035, and training gets the steps that keep 40 minutes at that speed
+    probed = plan(40, speed=1.368)
+    done = {"collect": {"seconds": 522.7, "resumed": False}, "convert": {"seconds": 139.9, "resumed": False}}
+    again = replan(probed, done)
+    assert again.speed == pytest.approx(1.035, abs=0.002)
+    assert (again.steps_stage1, again.steps_stage2) == planned_steps(probed, again.speed)
+    assert again.steps_stage1 + again.steps_stage2 > 1.3 * (probed.steps_stage1 + probed.steps_stage2)
+    assert sum(estimate_seconds(again).values()) == pytest.approx(40 * 60, rel=0.01)
     # the narrower head (0.805 of the step) and stage 1's frozen leading blocks (0.90 of a stage-2 step) buy
     # the steps of the same training time
     wide = plan(40, pretrained_grounding="none", unet_widths=[64, 128, 256])
@@ -199,7 +204,7 @@ def test_ablation_variants_switch_exactly_their_augmentations(tmp_path):
 def test_the_plan_gives_a_slower_machine_fewer_steps_and_keeps_the_data_and_the_benchmark():
     ref = plan(40)
     total = sum(estimate_seconds(ref).values())
-    for speed in (0.7, 1.5, 2.0):
+    for speed in (0.7, 1.3, 1.6):  # at 2 the other phases alone leave training less than its floor
         cfg = plan(40, speed=speed)
         assert (cfg.episodes_per_task, cfg.chains, cfg.speed) == (ref.episodes_per_task, ref.chains, speed)
         assert ((cfg.steps_stage1 > ref.steps_stage1) == (speed < 1)) and cfg.steps_stage2 * 2 == pytest.approx(
@@ -210,6 +215,52 @@ def test_the_plan_gives_a_slower_machine_fewer_steps_and_keeps_the_data_and_the_
     assert plan(40, speed=2.0, steps_stage1=7).steps_stage1 == 7  # explicit steps win
     with pytest.raises(ConfigError, match="speed"):
         plan(40, speed=0.0)
+
+
+def test_training_is_replanned_for_the_speed_its_recording_and_conversion_ran_at(tmp_path, monkeypatch):
+    """Once recording and conversion are timed, the planned steps are sized for the speed they ran at (not the
+    probe's): what train_policy gets, what phases.json and results.json record. Explicit steps, a resumed phase
+    and ``replan`` off keep the plan's steps."""
+    import robobert.quickstart as qs
+
+    cfg = plan(40, out=str(tmp_path / "qs"), speed=2.0)
+    reference = estimate_seconds(cfg.replace(speed=1.0))
+    fast = {p: {"seconds": reference[p] * 0.8, "resumed": False} for p in ("collect", "convert")}
+    assert measured_speed(cfg, fast) == pytest.approx(0.8)
+    for resumed in ("collect", "convert"):
+        assert measured_speed(cfg, {**fast, resumed: {**fast[resumed], "resumed": True}}) is None
+    assert measured_speed(cfg, {"collect": fast["collect"]}) is None
+    assert measured_speed(cfg, {p: {"seconds": v["seconds"]} for p, v in fast.items()}) is None  # recorded before
+    assert replan(cfg.replace(replan=False), fast) == cfg.replace(replan=False)
+    mixed = replan(cfg.replace(steps_stage1=7), fast)  # the stage given explicitly keeps its steps
+    assert (mixed.steps_stage1, mixed.steps_stage2) == (7, planned_steps(cfg, 0.8)[1]) and mixed.speed == 0.8
+    assert planned_steps(cfg, 0.8)[1] > 2 * cfg.steps_stage2
+
+    seen = {}
+    monkeypatch.setattr(qs, "_collect", lambda c, data, progress: {"frames": 1, "resumed": False})
+    monkeypatch.setattr(qs, "_convert", lambda data, store, progress: {"frames": 1, "resumed": False})
+    monkeypatch.setattr(qs.time, "perf_counter", iter(range(0, 10 ** 6, 10)).__next__)  # every phase takes 10 s
+
+    def fake_train(c, store, run, policy_dir, **kw):
+        seen["train"] = c
+        return policy_dir, {}
+
+    def fake_report(c, out, paths, phases, log):
+        (out / "results.json").write_text(json.dumps({"phases": phases.done}))
+        return {}
+
+    monkeypatch.setattr(qs, "train_policy", fake_train)
+    monkeypatch.setattr(qs, "evaluate_policy", lambda *a, **kw: {"avg_len": 0.0})
+    monkeypatch.setattr(qs, "_report", fake_report)
+    logs: list[str] = []
+    done = run_quickstart(cfg, progress=False, log=logs.append)["phases"]
+    speed = 20.0 / (reference["collect"] + reference["convert"])  # 10 s each
+    trained = seen["train"]
+    assert trained.speed == pytest.approx(speed, abs=1e-3) and trained.budget_minutes == cfg.budget_minutes
+    assert (trained.steps_stage1, trained.steps_stage2) == planned_steps(cfg, trained.speed)
+    assert done["train"]["steps"] == [trained.steps_stage1, trained.steps_stage2] and done["train"]["speed"] == trained.speed
+    assert any("training takes" in line for line in logs), logs
+    assert qs.QuickstartConfig.load(tmp_path / "qs" / qs.QUICKSTART_CONFIG) == cfg  # the plan stays as it was made
 
 
 def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
@@ -231,7 +282,11 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
     given = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "b"), "--speed", "1"]))
     fixed = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "c"), "--steps-stage1", "5",
                                                    "--steps-stage2", "3"]))
-    assert measured == [1] and given.to_dict() == {**plan(40).to_dict(), "out": str(tmp_path / "b")}
+    assert measured == [1] and given.to_dict() == {**plan(40).to_dict(), "out": str(tmp_path / "b"), "replan": False}
+    assert cfg.replan and not given.replan  # a given speed is the plan's: no re-plan unless asked for
+    asked = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "i"), "--speed", "1",
+                                                   "--replan"]))
+    assert asked.replan and measured == [1]
     assert (fixed.steps_stage1, fixed.steps_stage2, fixed.speed) == (5, 3, 1.0)
     named = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(tmp_path / "d"), "--speed", "1",
                                                    "--grounding-condition", "target", "--grounding-target", "named"]))
@@ -356,7 +411,7 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
                                          ("lr", 3e-4), ("pretrained_grounding", "none"),
-                                         ("unet_widths", [64, 128, 256])])
+                                         ("unet_widths", [64, 128, 256]), ("replan", False)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN

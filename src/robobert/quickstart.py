@@ -70,18 +70,18 @@ GROUNDING_FRAMES_STEP_FACTOR = 1.27  # a step with 16 grounding frames beside th
 GROUNDING_ONLY_STEP_FACTOR = 0.72  # a grounding-only step (the pre-stage's: no action head), relative to a step with the
                                    # grounding loss beside the action loss, with the same 16 frames beside both
                                    # (benchmarks/grounding_cost.py --frames 16 --only --threads 1: 1.180 / 1.631 s)
-SECONDS_PER_CHAIN = 6.1         # one evaluation chain of 360 steps per subtask, per worker (at an average length of 0.21);
-                                # longer chains take longer
+SECONDS_PER_CHAIN = 8.2         # one evaluation chain of 360 steps per subtask, per worker, at an average length of
+                                # about 1 (the four default quickstarts of 2026-12-24 took 1.30-1.38 times the 6.1 s
+                                # measured at 0.21, relative to their recording's speed); longer chains take longer
 # Shares of the budget each phase gets; converting takes what the demonstrations need. The default budget
-# records 5 demonstrations per task and scene and evaluates 100 chains; training gets what keeps the whole
-# run's estimate near 41 minutes at the reference speed in the scenes' own layouts (on a slower machine it
-# gets less: :func:`plan`). Moved fixtures (the default) take JITTERED_DEMO_FACTOR longer to record, and that
-# time is not taken from training: the default's estimate is about 42 minutes there, and it measured 40.
+# records 5 demonstrations per task and scene (in moved fixtures, which take JITTERED_DEMO_FACTOR longer) and
+# evaluates 100 chains; training gets what keeps the whole run's estimate at 40 minutes at the reference speed
+# (on a slower machine it gets less: :func:`plan`, and again when training starts: :func:`replan`).
 MIN_TRAIN_FRACTION = 0.25       # a slow machine keeps at least this much of the training share's steps
 DEFAULT_BUDGET_MINUTES = 40.0
 SHARE_COLLECT = 0.172
-SHARE_TRAIN = 0.665
-SHARE_EVALUATE = 0.128          # 100 chains at SECONDS_PER_CHAIN on 2 workers
+SHARE_TRAIN = 0.5625
+SHARE_EVALUATE = 0.172          # 100 chains at SECONDS_PER_CHAIN on 2 workers
 DEFAULT_GROUNDING_WEIGHT = 0.2  # the object-grounding loss beside the action loss (docs/results/2026-12-17-grounding.md)
 # Moved and traded fixtures with the readout's target and gripper positions given to the action head, at the
 # plan's steps: 0.43 in D against 0.26 with the positions alone and 0.24 for the plain objective
@@ -129,7 +129,7 @@ class QuickstartConfig(Config):
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
     # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
-                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256]}
+                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -189,6 +189,11 @@ class QuickstartConfig(Config):
     speed: float = 1.0
     """This machine's tiny training step over the reference machine's (``REFERENCE_STEP_SECONDS``), measured
     when the plan was made; every rate of the plan is multiplied by it. 1: as fast."""
+    replan: bool = True
+    """When training starts, size the planned training steps again for the speed the recording and the
+    conversion ran at (:func:`replan`; ``speed``, a 10 s probe, is the first guess): steps given explicitly, and
+    phases resumed from an interruption, leave them as they are. The steps trained are in ``OUT/phases.json``
+    and ``OUT/results.json``."""
     workers: int = 2
     video_chains: int = 1
     seed: int = 0
@@ -328,19 +333,55 @@ def plan(budget_minutes: float, workers: int = 2, n_tasks: int | None = None, sp
     fields = dict(budget_minutes=float(budget_minutes), episodes_per_task=episodes, chains=chains, workers=workers,
                   speed=float(speed))
     fields.update({k: v for k, v in overrides.items() if k not in ("steps_stage1", "steps_stage2")})
-    probe = QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1})  # the plan's sizes but its steps
-    # the time the other phases take here beyond the reference machine's comes out of training
-    others = estimate_seconds(probe.replace(speed=1.0))
-    extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
-    step_s = _step_seconds(probe) * speed
-    # rendering the frames comes out of training's share (at the reference speed: ``extra`` holds the rest)
-    render = probe.grounding_frames * SECONDS_PER_GROUNDING_FRAME / probe.workers
-    pre_stage = probe.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR * step_s
-    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render - pre_stage)
-    steps = max(20, int(train_s / (step_s * (2 / 3 * _stage1_factor(probe) + 1 / 3))))  # two thirds in stage 1
-    fields.update(steps_stage1=max(10, int(steps * 2 / 3)), steps_stage2=max(10, steps - int(steps * 2 / 3)))
+    steps_stage1, steps_stage2 = planned_steps(QuickstartConfig(**{**fields, "steps_stage1": 1, "steps_stage2": 1}))
+    fields.update(steps_stage1=steps_stage1, steps_stage2=steps_stage2)
     fields.update({k: v for k, v in overrides.items() if k in ("steps_stage1", "steps_stage2")})
     return QuickstartConfig(**fields)
+
+
+def planned_steps(cfg: QuickstartConfig, speed: float | None = None) -> tuple[int, int]:
+    """The training steps (stage 1, stage 2) that :func:`plan` gives ``cfg``'s budget, data and chains at ``speed``
+    (default ``cfg.speed``): training's share of the budget less what the other phases take here beyond the
+    reference machine's time, less rendering grounding frames and the pre-stage; two thirds in stage 1."""
+    speed = cfg.speed if speed is None else speed
+    seconds = cfg.budget_minutes * 60.0
+    others = estimate_seconds(cfg.replace(speed=1.0))
+    extra = (speed - 1.0) * sum(v for k, v in others.items() if k != "train")
+    step_s = _step_seconds(cfg) * speed
+    # rendering the frames comes out of training's share (at the reference speed: ``extra`` holds the rest)
+    render = cfg.grounding_frames * SECONDS_PER_GROUNDING_FRAME / cfg.workers
+    pre_stage = cfg.grounding_only_steps * GROUNDING_ONLY_STEP_FACTOR * step_s
+    train_s = max(MIN_TRAIN_FRACTION * seconds * SHARE_TRAIN, seconds * SHARE_TRAIN - extra - render - pre_stage)
+    steps = max(20, int(train_s / (step_s * (2 / 3 * _stage1_factor(cfg) + 1 / 3))))  # two thirds in stage 1
+    return max(10, int(steps * 2 / 3)), max(10, steps - int(steps * 2 / 3))
+
+
+def measured_speed(cfg: QuickstartConfig, done: dict[str, dict[str, Any]]) -> float | None:
+    """The speed the finished ``collect`` and ``convert`` phases ran at (``done``: ``OUT/phases.json``): their wall
+    time over their estimate at the reference speed. None when either has not finished or was resumed (its
+    seconds then cover only its last part).
+
+    On the four default quickstarts of 2026-12-24 that reading came within 0.90-1.08 of the training's own
+    (the 10 s probe of ``speed`` read 1.37 where all three phases ran at 1.04)."""
+    if any(p not in done or done[p].get("resumed", True) for p in ("collect", "convert")):
+        return None
+    reference = estimate_seconds(cfg.replace(speed=1.0))
+    speed = (done["collect"]["seconds"] + done["convert"]["seconds"]) / (reference["collect"] + reference["convert"])
+    return min(max(speed, 0.01), 99.0)
+
+
+def replan(cfg: QuickstartConfig, done: dict[str, dict[str, Any]]) -> QuickstartConfig:
+    """``cfg`` with its planned training steps sized again for :func:`measured_speed` (and ``speed`` set to it);
+    ``cfg`` itself when it does not ``replan``, when the speed cannot be measured, or for the stages whose steps
+    were not the plan's (given explicitly)."""
+    speed = measured_speed(cfg, done) if cfg.replan else None
+    if speed is None:
+        return cfg
+    speed = round(speed, 3)
+    before, after = planned_steps(cfg), planned_steps(cfg, speed)
+    given = (cfg.steps_stage1, cfg.steps_stage2)
+    steps = [a if g == b else g for g, b, a in zip(given, before, after)]
+    return cfg.replace(speed=speed, steps_stage1=steps[0], steps_stage2=steps[1])
 
 
 def measure_speed(threads: int | None = None) -> float:
@@ -413,16 +454,30 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
     phases = Phases(out)
     paths = _paths(out)
     estimates = estimate_seconds(cfg)
+    trained = cfg  # the training's own steps and speed: :func:`replan` once recording and conversion are done
+
+    def train_phase() -> dict[str, Any]:
+        policy_dir = train_policy(trained, paths["store"], paths["run"], paths["policy"], progress=progress,
+                                  threads=threads)[0]
+        return {"policy": policy_dir.name, "steps": [trained.steps_stage1, trained.steps_stage2],
+                "speed": trained.speed}
+
     steps: dict[str, Callable[[], dict[str, Any]]] = {
         "collect": lambda: _collect(cfg, paths["data"], progress),
         "convert": lambda: _convert(paths["data"], paths["store"], progress),
-        "train": lambda: {"policy": train_policy(cfg, paths["store"], paths["run"], paths["policy"],
-                                                 progress=progress, threads=threads)[0].name},
+        "train": train_phase,
         "evaluate": lambda: {"avg_len": evaluate_policy(cfg, paths["policy"], paths["eval"], progress,
                                                         threads=threads)["avg_len"]},
         "report": lambda: _report(cfg, out, paths, phases, log),
     }
     for i, name in enumerate(PHASES, 1):
+        if name == "train" and name not in phases.done and not (paths["run"] / RUN_CONFIG).is_file():
+            trained = replan(cfg, phases.done)
+            if trained is not cfg:
+                log(f"[robobert] recording and conversion ran at {trained.speed:.2f} x the reference machine's time "
+                    f"(the probe guessed {cfg.speed:.2f}): training takes {trained.steps_stage1} + "
+                    f"{trained.steps_stage2} steps (planned: {cfg.steps_stage1} + {cfg.steps_stage2})")
+                estimates = estimate_seconds(trained)
         left = sum(estimates[p] for p in PHASES[i - 1:] if p not in phases.done)
         if name in phases.done and name != "report":
             log(f"[{i}/{len(PHASES)}] {name}: done earlier ({_fmt(phases.done[name]['seconds'])}), skipped")
@@ -444,8 +499,9 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
                          workers=cfg.workers, seed=cfg.seed, fixture_jitter=cfg.fixture_jitter,
                          fixture_swap=cfg.fixture_swap, random_looks=cfg.random_looks,
                          fixture_lights_apart=cfg.fixture_lights_apart and cfg.fixture_jitter > 0, **cfg.camera_sizes)
+    resumed = data.is_dir() and any(data.iterdir())  # demonstrations recorded earlier are kept, not timed
     split = collect(ccfg, progress=progress)
-    done = {"frames": len(list(split.glob("episode_*.npz")))}
+    done = {"frames": len(list(split.glob("episode_*.npz"))), "resumed": resumed}
     if cfg.grounding_frames:
         from robobert.sim.grounding_frames import GroundingFramesConfig, render_grounding_frames
 
@@ -460,11 +516,12 @@ def _collect(cfg: QuickstartConfig, data: Path, progress: bool) -> dict[str, Any
 def _convert(data: Path, store_dir: Path, progress: bool) -> dict[str, Any]:
     from robobert.data import Store, convert, is_store
 
+    resumed = store_dir.exists()
     if is_store(store_dir):  # converted earlier, the phase record was not written: reuse it
         store = Store(store_dir, verify=True)
     else:  # a fresh conversion, or the resume of an interrupted one
         store = convert(data / "training", store_dir, progress=progress)
-    return {"frames": store.n_frames, "annotations": len(store.annotations)}
+    return {"frames": store.n_frames, "annotations": len(store.annotations), "resumed": resumed}
 
 
 def prepare_store(cfg: QuickstartConfig, progress: bool = True) -> Path:
@@ -551,7 +608,8 @@ def _report(cfg: QuickstartConfig, out: Path, paths: dict[str, Path], phases: Ph
     results = json.loads((eval_dir / "results.json").read_text())
     summary = results["summary"]
     results["quickstart"] = {"config": cfg.to_dict(),
-                             "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()}}
+                             "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()},
+                             "train_steps": phases.done.get("train", {}).get("steps")}
     atomic_write_json(out / "results.json", results)
     for name in ("success_by_length.png", "success_by_task.png"):
         if (eval_dir / name).is_file():
@@ -646,7 +704,10 @@ def register(subparsers) -> None:
                         f"{','.join(map(str, DEFAULT_UNET_WIDTHS))}; the tiny preset's: 64,128,256)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
                    help="this machine's training step time over the reference machine's, for the plan (default: "
-                        "measured, about 10 s; a resumed run keeps its own)")
+                        "measured, about 10 s; a resumed run keeps its own; given, it also stands for --no-replan)")
+    p.add_argument("--replan", action=argparse.BooleanOptionalAction, default=None,
+                   help="size the training steps again when training starts, for the speed that recording and "
+                        "conversion ran at (default on; --no-replan: the plan's steps)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cli)
 
@@ -661,7 +722,9 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
     if (overrides.get("fixture_jitter") == 0 and not overrides.get("grounding_frames", DEFAULT_GROUNDING_FRAMES)
             and "fixture_lights_apart" not in overrides):
         overrides["fixture_lights_apart"] = False  # nothing moves the lights then: the default does not apply
-    if overrides.get("speed") is None and not {"steps_stage1", "steps_stage2"} <= set(overrides):
+    if overrides.get("speed") is not None:  # a speed given on the command line is the plan's, not a first guess
+        overrides.setdefault("replan", False)
+    elif not {"steps_stage1", "steps_stage2"} <= set(overrides):
         overrides["speed"] = planned_speed(Path(args.out), getattr(args, "threads", None))
     return plan(args.budget, workers=args.workers, out=args.out, **overrides)
 
@@ -674,7 +737,8 @@ def planned_speed(out: Path, threads: int | None = None, log: Callable[[str], No
         return QuickstartConfig.load(saved).speed
     speed = round(measure_speed(threads), 3)
     log(f"[robobert] a tiny training step takes {speed * REFERENCE_STEP_SECONDS:.2f} s here ({speed:.2f} x the reference machine's "
-        f"{REFERENCE_STEP_SECONDS:.2f} s): the plan's training steps are sized for that (--speed to set it)")
+        f"{REFERENCE_STEP_SECONDS:.2f} s): the plan's training steps are sized for that until recording and "
+        f"conversion are timed (--speed to set it)")
     return speed
 
 
