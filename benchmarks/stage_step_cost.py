@@ -24,9 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from _machine import machine_line  # noqa: E402
 
-
-def _dims(text: str) -> tuple[int, ...]:
-    return tuple(int(c) for c in text.split(","))
+from robobert.config import int_list  # noqa: E402
 
 
 def build(stage: str, down_dims: tuple[int, ...], scratch: bool):
@@ -45,7 +43,7 @@ def build(stage: str, down_dims: tuple[int, ...], scratch: bool):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--down-dims", type=_dims, nargs="+", default=[(64, 128, 256), (32, 64, 128)],
+    p.add_argument("--down-dims", type=int_list, nargs="+", default=[(64, 128, 256), (32, 64, 128)],
                    metavar="C1,C2,C3", help="UNet widths to compare (tiny: 64,128,256)")
     p.add_argument("--stages", nargs="+", default=["stage1", "stage2"], choices=["stage1", "stage2"])
     p.add_argument("--scratch", action="store_true", help="a CNN learnt from scratch (nothing frozen in stage 1)")

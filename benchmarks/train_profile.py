@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
+from robobert.config import int_list  # noqa: E402
 from robobert.runtime.threads import configure  # noqa: E402
 
 from _machine import machine_line  # noqa: E402
@@ -270,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stored-size", action="store_true",
                    help="batches at the stored size, resized by the policy in the step (as before image_sizes)")
     p.add_argument("--obs-steps", type=int, default=None, help="observation frames per sample (the quickstart: 1)")
-    p.add_argument("--down-dims", type=lambda v: tuple(int(c) for c in v.split(",")), default=None,
+    p.add_argument("--down-dims", type=int_list, default=None,
                    metavar="C1,C2,C3", help="the action head's UNet widths (tiny: 64,128,256)")
     p.add_argument("--freeze-blocks", type=int, default=None,
                    help="leading CNN blocks frozen in stage 1 (vision.freeze_blocks; tiny: none)")

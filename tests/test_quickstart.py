@@ -541,6 +541,8 @@ def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_p
     assert qs.config_from_args(args).unet_widths == [16, 32]
     with pytest.raises(ConfigError, match="unet_widths"):
         QuickstartConfig(unet_widths=[12, 24])
+    with pytest.raises(SystemExit):  # argparse's usage error, naming what it could not read
+        parser.parse_args(["quickstart", "--unet-widths", "32,sixty-four"])
 
 
 def test_training_asks_for_the_grounding_frames_it_is_configured_with(tmp_path):

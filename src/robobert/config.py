@@ -167,6 +167,17 @@ class Config:
         return cls.from_dict(data, _where=path.name)
 
 
+def int_list(text: str) -> tuple[int, ...]:
+    """An argparse ``type`` for comma-separated integers ("32,64,128" -> (32, 64, 128)); a clear error otherwise."""
+    import argparse
+
+    try:
+        values = tuple(int(c) for c in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers (e.g. 32,64,128)")
+    return values
+
+
 def require(cond: bool, message: str) -> None:
     """Raise :class:`ConfigError` with ``message`` unless ``cond``."""
     if not cond:

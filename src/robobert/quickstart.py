@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from robobert.config import Config, ConfigError, require
+from robobert.config import Config, ConfigError, int_list, require
 from robobert.files import RUN_CONFIG, atomic_write_json, copy_folder
 from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGETS, GroundingCondition, GroundingTarget
 from robobert.sim.scenes import MAX_JITTER
@@ -699,7 +699,7 @@ def register(subparsers) -> None:
                    help="what the language connector, the CNN and the grounding readout start from: the weights "
                         "shipped for the play table (playtable, the default; robobert/assets/README.md), a file of "
                         "`robobert export-grounding`, or none (learnt from scratch, as before 2026-12-24)")
-    p.add_argument("--unet-widths", type=lambda v: [int(c) for c in v.split(",")], default=None, metavar="C1,C2,...",
+    p.add_argument("--unet-widths", type=lambda v: list(int_list(v)), default=None, metavar="C1,C2,...",
                    help="the action head's UNet channel widths, one per level (default "
                         f"{','.join(map(str, DEFAULT_UNET_WIDTHS))}; the tiny preset's: 64,128,256)")
     p.add_argument("--speed", type=float, default=None, metavar="FACTOR",
