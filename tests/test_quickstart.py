@@ -40,7 +40,7 @@ def test_default_plan_is_the_measured_one():
     run), in moved and traded layouts with the readout's target and gripper positions given to the action head,
     one observation frame per sample. Its estimate at the reference speed is 40 minutes; in the scenes' own
     layouts, which record faster, it keeps the steps and finishes sooner."""
-    from robobert.quickstart import JITTERED_DEMO_FACTOR
+    from robobert.quickstart.budget import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
     assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2680, 1341, 100)
@@ -222,6 +222,7 @@ def test_training_is_replanned_for_the_speed_its_recording_and_conversion_ran_at
     probe's): what train_policy gets, what phases.json and results.json record. Explicit steps, a resumed phase
     and ``replan`` off keep the plan's steps."""
     import robobert.quickstart as qs
+    import robobert.quickstart.phases as phases
 
     cfg = plan(40, out=str(tmp_path / "qs"), speed=2.0)
     reference = estimate_seconds(cfg.replace(speed=1.0))
@@ -237,9 +238,9 @@ def test_training_is_replanned_for_the_speed_its_recording_and_conversion_ran_at
     assert planned_steps(cfg, 0.8)[1] > 2 * cfg.steps_stage2
 
     seen = {}
-    monkeypatch.setattr(qs, "_collect", lambda c, data, progress: {"frames": 1, "resumed": False})
-    monkeypatch.setattr(qs, "_convert", lambda data, store, progress: {"frames": 1, "resumed": False})
-    monkeypatch.setattr(qs.time, "perf_counter", iter(range(0, 10 ** 6, 10)).__next__)  # every phase takes 10 s
+    monkeypatch.setattr(phases, "_collect", lambda c, data, progress: {"frames": 1, "resumed": False})
+    monkeypatch.setattr(phases, "_convert", lambda data, store, progress: {"frames": 1, "resumed": False})
+    monkeypatch.setattr(phases.time, "perf_counter", iter(range(0, 10 ** 6, 10)).__next__)  # every phase takes 10 s
 
     def fake_train(c, store, run, policy_dir, **kw):
         seen["train"] = c
@@ -249,16 +250,17 @@ def test_training_is_replanned_for_the_speed_its_recording_and_conversion_ran_at
         (out / "results.json").write_text(json.dumps({"phases": phases.done}))
         return {}
 
-    monkeypatch.setattr(qs, "train_policy", fake_train)
-    monkeypatch.setattr(qs, "evaluate_policy", lambda *a, **kw: {"avg_len": 0.0})
-    monkeypatch.setattr(qs, "_report", fake_report)
+    monkeypatch.setattr(phases, "train_policy", fake_train)
+    monkeypatch.setattr(phases, "evaluate_policy", lambda *a, **kw: {"avg_len": 0.0})
+    monkeypatch.setattr(phases, "_report", fake_report)
     logs: list[str] = []
     done = run_quickstart(cfg, progress=False, log=logs.append)["phases"]
     speed = 20.0 / (reference["collect"] + reference["convert"])  # 10 s each
     trained = seen["train"]
     assert trained.speed == pytest.approx(speed, abs=1e-3) and trained.budget_minutes == cfg.budget_minutes
     assert (trained.steps_stage1, trained.steps_stage2) == planned_steps(cfg, trained.speed)
-    assert done["train"]["steps"] == [trained.steps_stage1, trained.steps_stage2] and done["train"]["speed"] == trained.speed
+    assert done["train"]["steps"] == [trained.steps_stage1, trained.steps_stage2]
+    assert done["train"]["speed"] == trained.speed
     assert any("training takes" in line for line in logs), logs
     assert qs.QuickstartConfig.load(tmp_path / "qs" / qs.QUICKSTART_CONFIG) == cfg  # the plan stays as it was made
 
@@ -272,7 +274,7 @@ def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeyp
     qs.register(parser.add_subparsers())
     out = tmp_path / "qs"
     measured = []
-    monkeypatch.setattr(qs, "measure_speed", lambda threads=None: measured.append(threads) or 1.7)
+    monkeypatch.setattr(qs.budget, "measure_speed", lambda threads=None: measured.append(threads) or 1.7)
     cfg = qs.config_from_args(parser.parse_args(["quickstart", "--out", str(out), "--threads", "1"]))
     assert measured == [1] and cfg.speed == 1.7 and cfg.steps_stage1 < plan(40).steps_stage1
     out.mkdir()
@@ -330,7 +332,7 @@ def test_lights_apart_reaches_the_demonstrations_and_the_frames(tmp_path, monkey
         seen.clear()
         cfg = QuickstartConfig(out=str(tmp_path / "q"), fixture_jitter=jitter, grounding_frames=frames,
                                fixture_lights_apart=True)
-        qs._collect(cfg, tmp_path / "q" / "data", progress=False)
+        qs.phases._collect(cfg, tmp_path / "q" / "data", progress=False)
         assert seen["collect"].fixture_lights_apart == (jitter > 0)
         assert ("frames" in seen) == (frames > 0) and (not frames or seen["frames"].lights_apart)
     with pytest.raises(ConfigError, match="fixture_lights_apart"):
@@ -396,7 +398,7 @@ def test_the_step_measurement_runs_its_untimed_warm_up_steps_before_the_timed_on
 def test_observation_frames_cost_their_measured_share_of_the_training_step():
     """One observation frame per sample costs OBS_FRAME_SHARE less of the two-frame step: the plan gives it that
     many more steps in the same training time, and a bad frame count is refused by name."""
-    from robobert.quickstart import OBS_FRAME_SHARE
+    from robobert.quickstart.budget import OBS_FRAME_SHARE
 
     one, two = plan(40, obs_steps=1), plan(40, obs_steps=2)
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
@@ -448,7 +450,7 @@ def test_grounding_frames_cost_their_render_and_their_steps():
 
 
 def test_a_grounding_only_pre_stage_costs_its_measured_share_of_the_training_budget():
-    from robobert.quickstart import GROUNDING_ONLY_STEP_FACTOR, STAGE1_FROZEN_STEP_FACTOR
+    from robobert.quickstart.budget import GROUNDING_ONLY_STEP_FACTOR, STAGE1_FROZEN_STEP_FACTOR
 
     plain, pre = plan(40, grounding_frames=10000), plan(40, grounding_frames=10000, grounding_only_steps=300)
     steps = lambda c: c.steps_stage1 + c.steps_stage2  # noqa: E731
@@ -502,7 +504,7 @@ def test_the_cli_turns_mixup_off_and_on(tmp_path):
 
     parser = argparse.ArgumentParser()
     qs.register(parser.add_subparsers())
-    for flags, want in (([], qs.DEFAULT_MIXUP), (["--no-mixup"], False), (["--mixup"], True)):
+    for flags, want in (([], qs.config.DEFAULT_MIXUP), (["--no-mixup"], False), (["--mixup"], True)):
         args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
         assert qs.config_from_args(args).mixup is want
 
@@ -518,7 +520,7 @@ def test_the_learning_rate_reaches_both_stages_and_the_cli(tmp_path, monkeypatch
     assert run_cfg.stage1.train.lr == run_cfg.stage2.train.lr == run_cfg.direct.train.lr == 7e-4
     parser = argparse.ArgumentParser()
     qs.register(parser.add_subparsers())
-    for flags, want in (([], qs.LEARNING_RATE), (["--lr", "2e-4"], 2e-4)):
+    for flags, want in (([], qs.config.LEARNING_RATE), (["--lr", "2e-4"], 2e-4)):
         args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
         assert qs.config_from_args(args).lr == want
     with pytest.raises(ConfigError, match="lr"):

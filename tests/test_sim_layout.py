@@ -173,7 +173,8 @@ def test_quickstart_and_collect_options_reach_the_recording(tmp_path):
     import argparse
     import json
 
-    from robobert.quickstart import _collect, config_from_args, register
+    from robobert.quickstart import config_from_args, register
+    from robobert.quickstart.phases import _collect
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
