@@ -263,6 +263,12 @@ def test_training_is_replanned_for_the_speed_its_recording_and_conversion_ran_at
     assert done["train"]["speed"] == trained.speed
     assert any("training takes" in line for line in logs), logs
     assert qs.QuickstartConfig.load(tmp_path / "qs" / qs.QUICKSTART_CONFIG) == cfg  # the plan stays as it was made
+    # recording resumed after an interruption: the plan's steps, and a line that says why
+    seen.clear(), logs.clear()
+    monkeypatch.setattr(phases, "_collect", lambda c, data, progress: {"frames": 1, "resumed": True})
+    run_quickstart(cfg.replace(out=str(tmp_path / "again")), progress=False, log=logs.append)
+    assert (seen["train"].steps_stage1, seen["train"].steps_stage2) == (cfg.steps_stage1, cfg.steps_stage2)
+    assert any("keeps the plan's" in line for line in logs), logs
 
 
 def test_the_cli_measures_the_speed_once_and_a_resume_keeps_it(tmp_path, monkeypatch):

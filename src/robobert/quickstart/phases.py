@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from robobert.config import ConfigError
 from robobert.files import RUN_CONFIG, atomic_write_json, copy_folder
-from robobert.quickstart.budget import estimate_seconds, replan
+from robobert.quickstart.budget import estimate_seconds, measured_speed, replan
 from robobert.quickstart.config import QUICKSTART_CONFIG, QuickstartConfig, policy_config
 
 PHASES = ("collect", "convert", "train", "evaluate", "report")
@@ -87,6 +87,9 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
                     f"(the probe guessed {cfg.speed:.2f}): training takes {trained.steps_stage1} + "
                     f"{trained.steps_stage2} steps (planned: {cfg.steps_stage1} + {cfg.steps_stage2})")
                 estimates = estimate_seconds(trained)
+            elif cfg.replan and measured_speed(cfg, phases.done) is None:
+                log(f"[robobert] recording or conversion resumed after an interruption, so their time does not "
+                    f"measure this machine: training keeps the plan's {cfg.steps_stage1} + {cfg.steps_stage2} steps")
         left = sum(estimates[p] for p in PHASES[i - 1:] if p not in phases.done)
         if name in phases.done and name != "report":
             log(f"[{i}/{len(PHASES)}] {name}: done earlier ({_fmt(phases.done[name]['seconds'])}), skipped")
