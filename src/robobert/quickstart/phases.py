@@ -80,7 +80,7 @@ def run_quickstart(cfg: QuickstartConfig, progress: bool = True, log: Callable[[
         "report": lambda: _report(cfg, out, paths, phases, log),
     }
     for i, name in enumerate(PHASES, 1):
-        if name == "train" and name not in phases.done and not (paths["run"] / RUN_CONFIG).is_file():
+        if name == "train" and name not in phases.done:  # a resumed training gets the same: phases.done is as then
             trained = replan(cfg, phases.done)
             if trained is not cfg:
                 log(f"[robobert] recording and conversion ran at {trained.speed:.2f} x the reference machine's time "
