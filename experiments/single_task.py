@@ -46,13 +46,18 @@ def block_approach(trace: list, target: int, grasp_radius: float = 0.03) -> tupl
             bool(others.min() < dists[:, target].min()))
 
 
+PRIOR_DRAWS = 20  # states drawn per trial at most until a prior task is done (--after)
 DESCENT_Z = 0.08  # m above the table: the neutral pose holds the gripper at 0.25, fixtures and blocks reach 0.06
 DESCENT_RADIUS = 0.08  # m in the table plane: farther from every fixture and block is "nothing"
 
 
 def descent_step(trace: list) -> int | None:
-    """Index of the first step of ``trace`` whose tcp is below DESCENT_Z, None when it never goes down."""
-    return next((i for i, (tcp, _, _) in enumerate(trace) if tcp[2] < DESCENT_Z), None)
+    """Index of the first step of ``trace`` whose tcp is below DESCENT_Z after having been above it (a trial that
+    starts low, where another task ended, has to rise first), None when it never goes down."""
+    above = next((i for i, (tcp, _, _) in enumerate(trace) if tcp[2] >= DESCENT_Z), None)
+    if above is None:
+        return None
+    return next((i for i, (tcp, _, _) in enumerate(trace) if i > above and tcp[2] < DESCENT_Z), None)
 
 
 def place_distance(place, xy) -> float:
@@ -107,6 +112,42 @@ def describe_place(place) -> str:
         return "({:.2f}, {:.2f})".format(*place)
     (x0, y0), (x1, y1) = place
     return f"({x0:.2f}..{x1:.2f}, {y0:.2f})" if abs(y0 - y1) < 1e-9 else f"({x0:.2f}, {y0:.2f})-({x1:.2f}, {y1:.2f})"
+
+
+def draw_prior(state, target: str, rng, exclude: tuple[str, ...] = ()) -> str | None:
+    """A task to run before ``target`` from the symbolic ``state``, uniformly among the play table's tasks that
+    can be attempted in it and after which ``target`` still can (never ``target`` itself nor one of ``exclude``);
+    None when there is none."""
+    from robobert.task_model import PLAYTABLE
+
+    def keeps_target(task: str) -> bool:
+        after = PLAYTABLE.next_states(state, task)
+        return bool(after) and all(PLAYTABLE.can_attempt(s, target) for s in after)
+
+    options = [t for t in PLAYTABLE.task_order if t != target and t not in exclude and keeps_target(t)]
+    return options[int(rng.integers(len(options)))] if options else None
+
+
+RISE_STEPS = 30
+
+
+def rise(env) -> None:
+    """Move a PlayTableEnv's hand straight up (relative action +z, gripper as commanded) until it reaches the
+    neutral pose's height, for at most RISE_STEPS steps."""
+    import numpy as np
+
+    from robobert.sim.robot import NEUTRAL_TCP
+
+    for _ in range(RISE_STEPS):
+        if env.get_info()["robot"]["tcp_pos"][2] >= NEUTRAL_TCP[2] - 0.005:
+            break
+        env.step(np.array([0, 0, 1, 0, 0, 0, env.gripper_action], dtype=np.float32))
+
+
+def end_pose(trace: list) -> tuple[float, bool]:
+    """Where a rollout left the hand: (tcp height in m, gripper closed (last action < 0)) at its last step."""
+    tcp, grip, _ = trace[-1]
+    return float(tcp[2]), bool(grip < 0)
 
 
 MOVABLE = ("button", "led", "switch", "lightbulb", "drawer")
@@ -251,6 +292,19 @@ def main() -> None:
                    help="(a policy whose head follows the readout, grounding.condition 'target' or "
                         "'target+gripper') at every plan, "
                         "compare the readout's position of the task's object with its true pixel, per camera")
+    p.add_argument("--after", choices=["none", "expert", "policy"], default="none",
+                   help="before each trial, run one random other task (one after which the trial's task can still "
+                        "be done) by the scripted expert or by the policy itself, as in a chain: does the task fail "
+                        "after another one, and after whose? A trial whose prior task the policy fails is drawn "
+                        "again")
+    p.add_argument("--then", choices=["stay", "rise", "neutral"], default="stay",
+                   help="(with --after) what happens to the arm between the prior task and the trial: it stays where "
+                        "the prior task left it (as in a chain), rises straight up to the neutral pose's height "
+                        f"keeping its gripper and yaw (at most {RISE_STEPS} steps), or is put back in the neutral "
+                        "pose with the gripper open (the scene keeps its state): which part of where the prior task "
+                        "left the arm the trial fails from")
+    p.add_argument("--save-traces", default=None, metavar="FILE.json",
+                   help="write every trial's trace (task, success, prior task, tcp xyz and gripper action per step)")
     p.add_argument("--points", action="store_true",
                    help="after the table, list where each failed trial first went down (x, y in m)")
     args = p.parse_args()
@@ -264,6 +318,7 @@ def main() -> None:
     from robobert.sim.experts import ScriptedExpert
     from robobert.sim.recorder import prepare_state, run_expert_tasks
     from robobert.sim.scenes import BLOCKS, get_scene
+    from robobert.sim.symbolic import task_state
     from robobert.sim.tasks import check_task, named_block, standard_sentence
 
     class TrialEnv(PlayTableEvalEnv):
@@ -274,6 +329,7 @@ def main() -> None:
         def __init__(self, *a, **kw):
             super().__init__(*a, **kw)
             self.trace: list = []
+            self.yaws: list = []  # tcp yaw (rad) per step, beside the trace
 
         def get_obs(self):
             return self.env.get_obs()
@@ -283,11 +339,16 @@ def main() -> None:
             robot, blocks = out[3]["robot"], out[3]["blocks"]
             self.trace.append((np.asarray(robot["tcp_pos"]), float(robot["gripper_action"]),
                                np.array([blocks[b]["pos"] for b in BLOCKS])))
+            self.yaws.append(float(robot["tcp_euler"][2]))
             return out
 
         def eval_sentence(self, task: str) -> str:
             return standard_sentence(task) if args.sentence == "standard" else super().eval_sentence(task)
 
+    if args.then != "stay" and args.after == "none":
+        raise SystemExit("--then acts between a prior task and the trial: give --after expert or --after policy")
+    if args.readout and args.after == "policy":
+        raise SystemExit("--readout traces the trial's task only: it cannot be combined with --after policy")
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     for task in tasks:
         check_task(task)
@@ -316,25 +377,59 @@ def main() -> None:
     print(f"checkpoint: {args.checkpoint}, scene {args.scene}{' with ' + ', '.join(args.move) if args.move else ''}, "
           f"{args.trials} trials per task, "
           f"{args.sentence} sentences, at most {args.max_steps} steps")
+    if args.after != "none":
+        print(f"each trial after one random other task, done by the {'scripted expert' if args.after == 'expert' else 'policy'}"
+              + {"stay": "", "rise": ", then the hand rises straight up", "neutral": ", then the arm is put back in its "
+                 "neutral pose"}[args.then])
     print("| task | successes | trials | mean steps of a success | failures: closest approach to the block "
           "(median) | failures: gripper closed within 3 cm of it | failures: nearer another block | "
           "failures: first went down at | wall time |")
     print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
     places = scene_places(layout)
-    total, points = 0, {}
+    total, points, priors, saved = 0, {}, {}, []
     for k, task in enumerate(tasks):
         named = named_block(task)
         wins, steps, misses, descents, t0 = 0, [], [], [], time.perf_counter()
         for trial in range(args.trials):
-            rng = np.random.default_rng([args.seed, k, trial])
-            torch.manual_seed(args.seed * 100_003 + trial)
-            pre = prepare_state(env.env, task, rng)
-            if not run_expert_tasks(env.env, expert, pre, args.max_steps)[0]:
-                raise RuntimeError(f"the scripted expert failed a prerequisite ({', '.join(pre)}) of {task}")
-            env.trace = []
+            for draw in range(PRIOR_DRAWS):
+                rng = np.random.default_rng([args.seed, k, trial] + ([draw] if draw else []))
+                torch.manual_seed(args.seed * 100_003 + trial)
+                pre = prepare_state(env.env, task, rng)
+                if not run_expert_tasks(env.env, expert, pre, args.max_steps)[0]:
+                    raise RuntimeError(f"the scripted expert failed a prerequisite ({', '.join(pre)}) of {task}")
+                if args.after == "none":
+                    break
+                prior = draw_prior(task_state(env.env.get_info()), task, rng)
+                if prior is None:
+                    continue
+                env.trace = []
+                if args.after == "expert":
+                    ok = run_expert_tasks(env.env, expert, [prior], args.max_steps)[0]
+                    if not ok:
+                        raise RuntimeError(f"the scripted expert failed {prior} before {task}")
+                    info = env.env.get_info()["robot"]
+                    env.trace = [(np.asarray(info["tcp_pos"]), float(info["gripper_action"]), None)]
+                else:
+                    ok = run_subtask(env, policy, prior, args.max_steps).success
+                if ok and args.then == "rise":
+                    rise(env.env)
+                elif ok and args.then == "neutral":
+                    env.env.reset_robot()
+                by = priors.setdefault(task, {"failed": 0, "done": []})
+                if ok and expert.feasible(task):
+                    by["done"].append((prior, *end_pose(env.trace)))
+                    break
+                by["failed"] += 1
+            else:
+                raise RuntimeError(f"no prior task done before {task} in {PRIOR_DRAWS} draws")
+            env.trace, env.yaws = [], []
             if readout is not None:
                 readout.start(task)
             result = run_subtask(env, policy, task, args.max_steps)
+            saved.append({"task": task, "trial": trial, "success": result.success,
+                          "prior": prior if args.after != "none" else None,
+                          "tcp": [[round(float(v), 4) for v in tcp] for tcp, _, _ in env.trace],
+                          "gripper": [float(g) for _, g, _ in env.trace], "yaw": [round(y, 4) for y in env.yaws]})
             if readout is not None:
                 readout.finish(task, result.success)
             wins += result.success
@@ -362,6 +457,20 @@ def main() -> None:
     print(f"all tasks: {total} / {args.trials * len(tasks)}")
     if readout is not None:
         print(readout.table())
+    if args.save_traces:
+        import json
+
+        Path(args.save_traces).write_text(json.dumps({"scene": args.scene, "after": args.after,
+                                                      "fixtures": {n: np.asarray(p).tolist() for n, p in places.items()},
+                                                      "trials": saved}))
+    if priors:
+        print("the prior tasks: how often the policy failed one (the trial drawn again), and where the done ones left "
+              "the hand:")
+        for task, by in priors.items():
+            done = by["done"]
+            print(f"{task}: {by['failed']} prior failed; done: {', '.join(p for p, _, _ in done)}; hand height "
+                  f"{np.median([z for _, z, _ in done]):.3f} m (median), gripper closed {sum(c for *_, c in done)} / "
+                  f"{len(done)}")
     if args.points:
         print("fixtures (x, y): " + ", ".join(f"{n} {describe_place(p)}" for n, p in places.items()))
         for task, where in points.items():

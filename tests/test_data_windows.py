@@ -197,3 +197,61 @@ def test_separate_validation_store(store, tmp_path):
     assert len(train.annotations) == sum(a.scene in ("calvin_scene_A", "calvin_scene_B") for a in store.annotations)
     assert val.frames is not train.frames and len(val.annotations) == len(val_store.annotations)
     np.testing.assert_array_equal(val[0]["actions"][0].numpy(), val_store.array("actions")[0])
+
+
+def test_boundary_windows_of_a_subtask_after_another_are_repeated():
+    from robobert.data.windows import follows_another, repeat_boundaries
+    # episode 0: two subtasks back to back, then one after a gap; episode 1 starts where episode 0's first ends
+    anns = [_ann(0, 10), _ann(10, 10), _ann(25, 10), _ann(10, 10, episode=1)]
+    assert follows_another(anns).tolist() == [False, True, False, False]
+    idx = window_index(anns, n_obs_steps=2, horizon=4, window_end="pad")
+    out = repeat_boundaries(idx, anns, n_obs_steps=2, frames=3, repeats=3)
+    extra = out[len(idx):]
+    # the 2nd annotation's windows whose first observation row is 10, 11 or 12 come twice more
+    assert len(out) == len(idx) + 2 * 3 and set(extra[:, 0].tolist()) == {1}
+    assert sorted((extra[:, 1] - 1).tolist()) == [10, 10, 11, 11, 12, 12]
+    np.testing.assert_array_equal(out[:len(idx)], idx)
+    np.testing.assert_array_equal(repeat_boundaries(idx, anns, 2, frames=3, repeats=1), idx)
+    np.testing.assert_array_equal(repeat_boundaries(idx, anns, 2, frames=0, repeats=3), idx)
+    with pytest.raises(ValueError, match="repeats"):
+        repeat_boundaries(idx, anns, 2, frames=3, repeats=0)
+    with pytest.raises(Exception, match="boundary_repeats"):
+        DataConfig(path="x", boundary_repeats=0)
+
+
+def test_build_datasets_repeats_boundary_windows_in_training_only(tmp_path):
+    spec = SyntheticSpec(n_episodes=4, frames_per_episode=30, window=10, stride=10, static_size=20,
+                         gripper_size=10, scenes=("A",))  # annotations back to back: [0, 9], [10, 19], [20, 29]
+    store = convert(make_calvin_dataset(tmp_path / "training", spec), tmp_path / "store", progress=False)
+    shape = WindowShape(cameras=CAMS, n_obs_steps=1, horizon=4)
+    base_cfg = DataConfig(path=str(store.path), val_fraction=0.25, use_proprio=False)
+    base, base_val = build_datasets(base_cfg, shape)
+    more, more_val = build_datasets(base_cfg.replace(boundary_frames=4, boundary_repeats=3), shape)
+    follows = sum(1 for a in base.annotations if any(b.episode == a.episode and b.end == a.start - 1
+                                                     for b in base.annotations))
+    assert follows > 0 and len(more) == len(base) + follows * 4 * 2
+    assert len(more_val) == len(base_val)  # validation windows are never repeated
+    t = int(more.index[len(base)][1])  # a repeated window is an ordinary sample of its row
+    np.testing.assert_array_equal(more[len(base)]["images"]["rgb_static"].numpy(),
+                                  store.array("rgb_static")[t:t + 1])
+
+
+def test_train_and_quickstart_command_lines_set_the_boundary_repeats(tmp_path):
+    import argparse
+
+    from robobert.quickstart import QuickstartConfig
+    from robobert.quickstart.cli import config_from_args
+    from robobert.quickstart.cli import register as register_quickstart
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path), "--boundary-repeats", "3"])
+    assert build_run_config(args).data.boundary_repeats == 3
+    args = parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path)])
+    assert build_run_config(args).data.boundary_repeats == 1
+    parser = argparse.ArgumentParser()
+    register_quickstart(parser.add_subparsers())
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "qs"), "--boundary-repeats", "2", "--speed", "1"])
+    assert config_from_args(args).boundary_repeats == 2
+    assert QuickstartConfig.from_dict({}).boundary_repeats >= 1

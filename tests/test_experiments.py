@@ -43,6 +43,11 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
             (np.array([0.4, 0.3, low]), 1.0, blocks)]
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "switch"
     assert mod.descent_step(path) == 1 and mod.descent_step(path[:1]) is None
+    # a trial that starts low (where another task ended) is traced from where it comes down after rising
+    assert mod.descent_step([(np.array([0.1, 0.0, low]), 1.0, blocks)] + path) == 2
+    assert mod.descent_step([(np.array([0.1, 0.0, low]), 1.0, blocks)] * 3) is None
+    assert mod.end_pose(path) == (pytest.approx(low), False)
+    assert mod.end_pose(path[:1] + [(np.array([0.0, 0.0, 0.05]), -1.0, blocks)]) == (pytest.approx(0.05), True)
     path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
     assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"
@@ -93,6 +98,20 @@ def test_steps_curve_length_cap_and_rarely_solved_tasks():
     # a: 1 of 8 (not rare), b: 2 of 12 (not rare at 10%), c: too few attempts to judge
     assert mod.rarely_solved(rows) == {}
     assert mod.rarely_solved(rows, rate=0.2) == {"a": (1, 8), "b": (2, 12)}
+
+
+def test_single_task_draws_a_prior_task_after_which_the_trial_task_can_still_be_done():
+    mod = _load("single_task")
+    from robobert.task_model import PLAYTABLE
+    state = {"red_block": "table", "blue_block": "table", "pink_block": "slider_right", "slider": "left",
+             "drawer": "closed", "led": 0, "lightbulb": 0, "grasped": 0}
+    rng = np.random.default_rng(0)
+    drawn = {mod.draw_prior(state, "open_drawer", rng) for _ in range(200)}
+    assert "open_drawer" not in drawn and None not in drawn and len(drawn) > 5
+    for prior in drawn:  # each can be attempted now, and the drawer can still be opened after it
+        assert PLAYTABLE.can_attempt(state, prior)
+        assert all(PLAYTABLE.can_attempt(after, "open_drawer") for after in PLAYTABLE.next_states(state, prior))
+    assert mod.draw_prior(state, "open_drawer", rng, exclude=tuple(drawn)) is None
 
 
 def test_single_task_readout_trace_measures_the_readout_against_the_true_pixel(tmp_path):

@@ -145,6 +145,15 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
         assert row.split("|")[3].strip() == "1"  # trials
         if who == "expert":
             assert row.split("|")[2].strip() == "1", run.stdout
+    # after another task done by the expert, the arm raised first: the traces are written, the prior named
+    saved = tmp_path / "traces.json"
+    after = subprocess.run([sys.executable, str(trials), "expert", "--tasks", "open_drawer", "--trials", "1",
+                            "--threads", "1", "--after", "expert", "--then", "rise", "--save-traces", str(saved)],
+                           capture_output=True, text=True, timeout=300)
+    assert after.returncode == 0 and "then the hand rises straight up" in after.stdout, after.stderr[-2000:]
+    (trial,) = json.loads(saved.read_text())["trials"]
+    assert trial["success"] and trial["prior"] not in (None, "open_drawer") and trial["tcp"][0][2] > 0.2, trial
+    assert "open_drawer: 0 prior failed; done: " + trial["prior"] in after.stdout, after.stdout
     # the block-position probe reads the run, and says plainly that this run has no block task
     probe = subprocess.run([sys.executable, str(EXPERIMENTS / "block_probe.py"), str(out), "--threads", "1"],
                            capture_output=True, text=True, timeout=300)

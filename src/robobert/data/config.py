@@ -195,6 +195,15 @@ class DataConfig(Config):
     (``robobert.data.resize``); ``align_data_with_policy`` sets the policy's input sizes, and training on
     a GPU leaves the resize to the GPU. Empty: the stored size."""
 
+    boundary_frames: int = 16
+    """How many first rows of a subtask that starts where another one ended (``windows.follows_another``)
+    count as its boundary: the arm leaves the last task's object, usually rising first."""
+    boundary_repeats: int = 1
+    """How many times per epoch a training window whose first observation lies in such a boundary is drawn
+    (1: once, as every other window). In a chain every subtask after the first starts there, and a policy
+    that sees these windows as rarely as the recording holds them may stay low by the last object instead
+    of rising (validation windows are never repeated)."""
+
     grounding_frames: str | None = None
     """A folder of labelled still frames in random fixture layouts (``robobert grounding-frames``,
     :mod:`robobert.data.grounding_frames`) that ``train.grounding_frames`` draws from; None: none."""
@@ -202,4 +211,6 @@ class DataConfig(Config):
     def validate(self) -> None:
         for cam, size in self.image_sizes.items():
             require(size >= 8, f"image_sizes[{cam!r}] too small: {size}")
+        require(self.boundary_frames >= 0, f"boundary_frames must be >= 0, got {self.boundary_frames}")
+        require(self.boundary_repeats >= 1, f"boundary_repeats must be >= 1, got {self.boundary_repeats}")
         require(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")

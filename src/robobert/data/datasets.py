@@ -158,7 +158,8 @@ def build_datasets(cfg: DataConfig, policy: WindowShape | Any, language: Languag
         raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")
     mirror = dict(mirror_prob=cfg.augment.mirror_prob if cfg.augment.mirror else 0.0,
                   mirror_signs=cfg.augment.mirror_action_signs)
-    train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common, **mirror)
+    train = WindowDataset(store, train_anns, make_pool(train_anns, language, excluded), **common, **mirror,
+                          boundary_frames=cfg.boundary_frames, boundary_repeats=cfg.boundary_repeats)
     if len(train) == 0:
         raise DataError(f"{store.path}: no training window fits n_obs_steps={shape.n_obs_steps}, "
                         f"horizon={shape.horizon}, window_end='{cfg.window_end}'")

@@ -54,6 +54,29 @@ def window_index(annotations: Sequence[StoredAnnotation], n_obs_steps: int, hori
     return np.concatenate(rows) if rows else np.zeros((0, 2), np.int64)
 
 
+def follows_another(annotations: Sequence[StoredAnnotation]) -> np.ndarray:
+    """``(N,) bool``: whether each annotation starts right where another annotation of its recording ends
+    (its first row is the row after that one's last): a subtask that begins where another task left the arm,
+    as every subtask after a chain's first does."""
+    ends = {(a.episode, a.end) for a in annotations}
+    return np.array([(a.episode, a.start - 1) in ends for a in annotations], dtype=bool)
+
+
+def repeat_boundaries(index: np.ndarray, annotations: Sequence[StoredAnnotation], n_obs_steps: int,
+                      frames: int, repeats: int) -> np.ndarray:
+    """``index`` (:func:`window_index`) with each window whose first observation row lies in the first
+    ``frames`` rows of an annotation that :func:`follows_another` listed ``repeats`` times in all (1: as is)."""
+    if repeats < 1 or frames < 0:
+        raise ValueError(f"boundary repeats must be >= 1 and frames >= 0, got {repeats} and {frames}")
+    if repeats == 1 or frames == 0 or len(index) == 0:
+        return index
+    follows = follows_another(annotations)
+    starts = np.array([a.start for a in annotations], dtype=np.int64)
+    first_obs = index[:, 1] - (n_obs_steps - 1)
+    near = follows[index[:, 0]] & (first_obs - starts[index[:, 0]] < frames)
+    return np.concatenate([index] + [index[near]] * (repeats - 1))
+
+
 def split_by_episode(annotations: Sequence[StoredAnnotation], val_fraction: float, seed: int
                      ) -> tuple[list[int], list[int]]:
     """Positions of the training and validation annotations; whole episodes go to validation.
@@ -95,8 +118,8 @@ class WindowDataset(Dataset):
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
                  cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
                  use_proprio: bool = True, mirror_prob: float = 0.0,
-                 mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS, image_sizes: dict[str, int] | None = None
-                 ) -> None:
+                 mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS, image_sizes: dict[str, int] | None = None,
+                 boundary_frames: int = 0, boundary_repeats: int = 1) -> None:
         missing = [c for c in cameras if c not in frames.cameras]
         if missing:
             raise ValueError(f"cameras {missing} are not in the data (has {list(frames.cameras)})")
@@ -113,7 +136,8 @@ class WindowDataset(Dataset):
         self.horizon = horizon
         self.window_end = window_end
         self.use_proprio = use_proprio
-        self.index = window_index(self.annotations, n_obs_steps, horizon, window_end)
+        self.index = repeat_boundaries(window_index(self.annotations, n_obs_steps, horizon, window_end),
+                                       self.annotations, n_obs_steps, boundary_frames, boundary_repeats)
         unknown = sorted({a.task for a in self.annotations} - set(pool.tasks))
         if unknown:
             raise ValueError(f"tasks {unknown} have no sentences in the language pool")

@@ -12,7 +12,7 @@ from typing import Callable
 from robobert.config import ConfigError, int_list, require
 from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGETS
 import robobert.quickstart.budget as budget
-from robobert.quickstart.config import (DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER, DEFAULT_FIXTURE_SWAP,
+from robobert.quickstart.config import (DEFAULT_BOUNDARY_REPEATS, DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER, DEFAULT_FIXTURE_SWAP,
                                         DEFAULT_GROUNDING_FRAMES, DEFAULT_GROUNDING_WEIGHT, DEFAULT_MIXUP,
                                         DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE, QUICKSTART_CONFIG,
                                         QuickstartConfig)
@@ -35,6 +35,10 @@ def register(subparsers) -> None:
     p.add_argument("--follow-up-tasks", "--chain", dest="follow_up_tasks", type=int, default=None, metavar="K",
                    help="extra recorded tasks chained after each demonstration's task (--chain: the same; "
                         "override the budget's plan)")
+    p.add_argument("--boundary-repeats", type=int, default=None, metavar="N",
+                   help="draw the training windows at the start of a subtask recorded right after another task N "
+                        "times per epoch, where a chain's later subtasks start (not in the paper; default "
+                        f"{DEFAULT_BOUNDARY_REPEATS}: once)")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")

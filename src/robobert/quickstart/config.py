@@ -36,6 +36,7 @@ LEARNING_RATE = 6e-4            # peak of both stages: at the plan's 2951 steps 
                                 # (docs/results/2026-12-24-learning-rate.md)
 DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout start from a grounding-only training
                                 # shipped with the package (robobert/assets/README.md); "none": from scratch
+DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded after another task, drawn this often
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -62,6 +63,9 @@ class QuickstartConfig(Config):
     episodes_per_task: int = 3
     follow_up_tasks: int = 1
     """Extra recorded tasks chained after each demonstration's task (``CollectConfig.follow_up_tasks``)."""
+    boundary_repeats: int = DEFAULT_BOUNDARY_REPEATS
+    """Times per epoch a training window at the start of a subtask recorded right after another task is drawn
+    (``DataConfig.boundary_repeats``; its first ``DataConfig.boundary_frames`` rows; not in the paper); 1: once."""
     steps_stage1: int = 2000
     steps_stage2: int = 1000
     batch_size: int = 32
@@ -141,6 +145,7 @@ class QuickstartConfig(Config):
         most = tiny.horizon - tiny.n_action_steps + 1
         require(1 <= self.obs_steps <= most, f"obs_steps must be between 1 and {most} (the tiny preset executes "
                                              f"{tiny.n_action_steps} of {tiny.horizon} actions), got {self.obs_steps}")
+        require(self.boundary_repeats >= 1, f"boundary_repeats must be >= 1, got {self.boundary_repeats}")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")

@@ -174,7 +174,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
                               f"exist: render them with `robobert grounding-frames {frames} --frames "
                               f"{cfg.grounding_frames}` or pass --grounding-frames 0")
         run_cfg = RunConfig(out=str(run), recipe=recipe, policy=policy,
-                            data=DataConfig(path=str(store), augment=augment,
+                            data=DataConfig(path=str(store), augment=augment, boundary_repeats=cfg.boundary_repeats,
                                             grounding_frames=None if frames is None else str(frames)))
 
         def stage_train(stage, steps: int, seed: int, grounding_only: int = 0):
