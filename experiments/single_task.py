@@ -22,6 +22,12 @@ that fixture moved (``PlayTableEnv.set_layout``), to ask whether a policy goes t
 or to a place it remembers. ``--readout`` (a policy whose head is given the readout's target) checks, at every
 plan, whether the readout is on the task's object (``ReadoutTrace``); ``--action-steps TA`` re-plans after TA
 actions instead of the policy's ``n_action_steps``.
+
+``--after expert`` (or ``policy``) first runs one random other task, so that the trial starts where that task left
+the arm, as every subtask after a chain's first does; ``--then rise`` or ``neutral`` raises the hand or resets the
+arm in between, which tells the scene's state apart from the arm's pose as the cause of a failure:
+
+    python experiments/single_task.py runs/quickstart/policy --scene D --tasks open_drawer --trials 12 --after expert
 """
 
 from __future__ import annotations

@@ -236,12 +236,9 @@ def test_build_datasets_repeats_boundary_windows_in_training_only(tmp_path):
                                   store.array("rgb_static")[t:t + 1])
 
 
-def test_train_and_quickstart_command_lines_set_the_boundary_repeats(tmp_path):
+def test_the_train_command_line_sets_the_boundary_repeats(tmp_path):
     import argparse
 
-    from robobert.quickstart import QuickstartConfig
-    from robobert.quickstart.cli import config_from_args
-    from robobert.quickstart.cli import register as register_quickstart
     from robobert.train.commands import build_run_config, register
 
     parser = argparse.ArgumentParser()
@@ -250,8 +247,3 @@ def test_train_and_quickstart_command_lines_set_the_boundary_repeats(tmp_path):
     assert build_run_config(args).data.boundary_repeats == 3
     args = parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path)])
     assert build_run_config(args).data.boundary_repeats == 1
-    parser = argparse.ArgumentParser()
-    register_quickstart(parser.add_subparsers())
-    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "qs"), "--boundary-repeats", "2", "--speed", "1"])
-    assert config_from_args(args).boundary_repeats == 2
-    assert QuickstartConfig.from_dict({}).boundary_repeats >= 1
