@@ -428,12 +428,11 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
                                          ("lr", 3e-4), ("pretrained_grounding", "none"),
-                                         ("unet_widths", [64, 128, 256]), ("replan", False),
-                                         ("boundary_repeats", 1)])
+                                         ("unet_widths", [64, 128, 256]), ("replan", False)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch; tiny's UNet widths; the plan's steps; every window once): it loads so, and resuming it with the new
+    learnt from scratch; tiny's UNet widths; the plan's steps): it loads so, and resuming it with the new
     default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
@@ -544,18 +543,18 @@ def test_the_learning_rate_reaches_both_stages_and_the_cli(tmp_path, monkeypatch
 
 
 def test_the_boundary_repeats_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):
-    """``boundary_repeats`` (default 3) is the training data's ``DataConfig.boundary_repeats``; ``--boundary-repeats``
-    sets it and 0 is refused by name."""
+    """``boundary_repeats`` (default 1: every window once) is the training data's ``DataConfig.boundary_repeats``;
+    ``--boundary-repeats`` sets it and 0 is refused by name."""
     import argparse
 
     import robobert.quickstart as qs
 
-    assert qs.config.DEFAULT_BOUNDARY_REPEATS == 3
-    assert _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch).data.boundary_repeats == 3
-    assert _run_config_of(QuickstartConfig(boundary_repeats=1), tmp_path / "b", monkeypatch).data.boundary_repeats == 1
+    assert qs.config.DEFAULT_BOUNDARY_REPEATS == 1
+    assert _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch).data.boundary_repeats == 1
+    assert _run_config_of(QuickstartConfig(boundary_repeats=3), tmp_path / "b", monkeypatch).data.boundary_repeats == 3
     parser = argparse.ArgumentParser()
     qs.register(parser.add_subparsers())
-    for flags, want in (([], 3), (["--boundary-repeats", "2"], 2)):
+    for flags, want in (([], 1), (["--boundary-repeats", "2"], 2)):
         args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", *flags])
         assert qs.config_from_args(args).boundary_repeats == want
     with pytest.raises(ConfigError, match="boundary_repeats"):

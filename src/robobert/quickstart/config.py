@@ -36,9 +36,9 @@ LEARNING_RATE = 6e-4            # peak of both stages: at the plan's 2951 steps 
                                 # (docs/results/2026-12-24-learning-rate.md)
 DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout start from a grounding-only training
                                 # shipped with the package (robobert/assets/README.md); "none": from scratch
-DEFAULT_BOUNDARY_REPEATS = 3     # windows at the start of a subtask recorded after another task, drawn 3 times: on
-                                # 60 paired single-task trials in D after another task 33 against 23 successes, and
-                                # 1.09 in D against 0.90 (docs/results/2026-12-25-after-another-task.md)
+DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded after another task, drawn once: drawn 3
+                                # times, two trainings gave 1.09 and 0.66 in D against 0.90-1.10 for four of this
+                                # default (docs/results/2026-12-25-after-another-task.md)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -53,11 +53,10 @@ class QuickstartConfig(Config):
 
     LEGACY_FIELDS = {"chain": "follow_up_tasks"}  # saved before follow_up_tasks had its name
     # saved before these fields existed: those runs trained on two frames, on demonstrations in the scenes' own looks,
-    # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch, tiny's UNet widths, the
-    # plan's steps, and every training window drawn once per epoch
+    # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch, tiny's UNet widths and the
+    # plan's steps
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
-                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False,
-                       "boundary_repeats": 1}
+                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
