@@ -301,8 +301,8 @@ def main() -> None:
     p.add_argument("--after", choices=["none", "expert", "policy"], default="none",
                    help="before each trial, run one random other task (one after which the trial's task can still "
                         "be done) by the scripted expert or by the policy itself, as in a chain: does the task fail "
-                        "after another one, and after whose? A trial whose prior task the policy fails is drawn "
-                        "again")
+                        "after another one, and after whose? A trial whose prior task fails is drawn again (at most "
+                        f"{PRIOR_DRAWS} times)")
     p.add_argument("--then", choices=["stay", "rise", "neutral"], default="stay",
                    help="(with --after) what happens to the arm between the prior task and the trial: it stays where "
                         "the prior task left it (as in a chain), rises straight up to the neutral pose's height "
@@ -410,9 +410,7 @@ def main() -> None:
                     continue
                 env.trace = []
                 if args.after == "expert":
-                    ok = run_expert_tasks(env.env, expert, [prior], args.max_steps)[0]
-                    if not ok:
-                        raise RuntimeError(f"the scripted expert failed {prior} before {task}")
+                    ok = run_expert_tasks(env.env, expert, [prior], args.max_steps)[0]  # a failure: drawn again
                     info = env.env.get_info()["robot"]
                     env.trace = [(np.asarray(info["tcp_pos"]), float(info["gripper_action"]), None)]
                 else:
@@ -470,8 +468,8 @@ def main() -> None:
                                                       "fixtures": {n: np.asarray(p).tolist() for n, p in places.items()},
                                                       "trials": saved}))
     if priors:
-        print("the prior tasks: how often the policy failed one (the trial drawn again), and where the done ones left "
-              "the hand:")
+        print(f"the prior tasks: how often the {args.after} failed one (the trial drawn again), and where the done ones "
+              "left the hand:")
         for task, by in priors.items():
             done = by["done"]
             print(f"{task}: {by['failed']} prior failed; done: {', '.join(p for p, _, _ in done)}; hand height "
