@@ -150,10 +150,9 @@ def rise(env) -> None:
         env.step(np.array([0, 0, 1, 0, 0, 0, env.gripper_action], dtype=np.float32))
 
 
-def end_pose(trace: list) -> tuple[float, bool]:
-    """Where a rollout left the hand: (tcp height in m, gripper closed (last action < 0)) at its last step."""
-    tcp, grip, _ = trace[-1]
-    return float(tcp[2]), bool(grip < 0)
+def end_pose(robot: dict) -> tuple[float, bool]:
+    """Where a task left the hand, from an info's ``robot`` entry: (tcp height in m, gripper closed (action < 0))."""
+    return float(robot["tcp_pos"][2]), bool(robot["gripper_action"] < 0)
 
 
 MOVABLE = ("button", "led", "switch", "lightbulb", "drawer")
@@ -408,20 +407,18 @@ def main() -> None:
                 prior = draw_prior(task_state(env.env.get_info()), task, rng)
                 if prior is None:
                     continue
-                env.trace = []
                 if args.after == "expert":
                     ok = run_expert_tasks(env.env, expert, [prior], args.max_steps)[0]  # a failure: drawn again
-                    info = env.env.get_info()["robot"]
-                    env.trace = [(np.asarray(info["tcp_pos"]), float(info["gripper_action"]), None)]
                 else:
                     ok = run_subtask(env, policy, prior, args.max_steps).success
+                left = end_pose(env.env.get_info()["robot"])
                 if ok and args.then == "rise":
                     rise(env.env)
                 elif ok and args.then == "neutral":
                     env.env.reset_robot()
                 by = priors.setdefault(task, {"failed": 0, "done": []})
                 if ok and expert.feasible(task):
-                    by["done"].append((prior, *end_pose(env.trace)))
+                    by["done"].append((prior, *left))
                     break
                 by["failed"] += 1
             else:

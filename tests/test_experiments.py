@@ -46,8 +46,8 @@ def test_single_task_block_trace_measures_approach_grasp_and_other_blocks():
     # a trial that starts low (where another task ended) is traced from where it comes down after rising
     assert mod.descent_step([(np.array([0.1, 0.0, low]), 1.0, blocks)] + path) == 2
     assert mod.descent_step([(np.array([0.1, 0.0, low]), 1.0, blocks)] * 3) is None
-    assert mod.end_pose(path) == (pytest.approx(low), False)
-    assert mod.end_pose(path[:1] + [(np.array([0.0, 0.0, 0.05]), -1.0, blocks)]) == (pytest.approx(0.05), True)
+    assert mod.end_pose({"tcp_pos": path[-1][0], "gripper_action": 1.0}) == (pytest.approx(low), False)
+    assert mod.end_pose({"tcp_pos": [0.0, 0.0, 0.05], "gripper_action": -1.0}) == (pytest.approx(0.05), True)
     path[1] = (np.array([0.28, 0.02, low]), 1.0, blocks)
     assert mod.first_descent(path, places, ("red", "blue", "pink")) == "blue"
     assert mod.first_descent(path[:1], places, ("red", "blue", "pink")) == "none"

@@ -155,6 +155,9 @@ class WindowShape(Config):
         return cls(cameras=tuple(policy.cameras), n_obs_steps=int(policy.n_obs_steps), horizon=int(policy.horizon))
 
 
+BOUNDARY_FRAMES = 16  # first rows of a subtask recorded right after another that count as its boundary
+
+
 @dataclasses.dataclass
 class DataConfig(Config):
     """Where the converted store lives and how training samples are cut from it.
@@ -195,7 +198,7 @@ class DataConfig(Config):
     (``robobert.data.resize``); ``align_data_with_policy`` sets the policy's input sizes, and training on
     a GPU leaves the resize to the GPU. Empty: the stored size."""
 
-    boundary_frames: int = 16
+    boundary_frames: int = BOUNDARY_FRAMES
     """How many first rows of a subtask that starts where another one ended (``windows.follows_another``)
     count as its boundary: the arm leaves the last task's object, usually rising first."""
     boundary_repeats: int = 1

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from robobert.data.config import WindowEnd
+from robobert.data.config import BOUNDARY_FRAMES, WindowEnd
 from robobert.data.labels import label_key, mirror_labels
 from robobert.data.language import LanguagePool
 from robobert.data.mirror import (MIRROR_ACTION_SIGNS, mirror_actions, mirror_images, mirror_task_map,
@@ -119,7 +119,7 @@ class WindowDataset(Dataset):
                  cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
                  use_proprio: bool = True, mirror_prob: float = 0.0,
                  mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS, image_sizes: dict[str, int] | None = None,
-                 boundary_frames: int = 0, boundary_repeats: int = 1) -> None:
+                 boundary_frames: int = BOUNDARY_FRAMES, boundary_repeats: int = 1) -> None:
         missing = [c for c in cameras if c not in frames.cameras]
         if missing:
             raise ValueError(f"cameras {missing} are not in the data (has {list(frames.cameras)})")
