@@ -60,6 +60,20 @@ def test_sample_follows_the_index_convention(store):
     assert item["task"] == a.task and item["instruction"] == standard_sentence(a.task)
 
 
+def test_proprio_dims_take_the_leading_values_of_robot_obs(store):
+    """A policy with proprio_dim P sees robot_obs[:P], in training as in the evaluation."""
+    from robobert.policy import PolicyConfig
+    from robobert.train.config import data_for_policy
+    cfg = data_for_policy(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False),
+                          PolicyConfig(cameras=CAMS, proprio_dim=7))
+    assert cfg.use_proprio and cfg.proprio_dims == 7
+    train, _ = build_datasets(cfg, W)
+    t = int(train.index[5][1])
+    np.testing.assert_array_equal(train[5]["proprio"].numpy(), store.array("robot_obs")[t - 1:t + 1, :7])
+    with pytest.raises(ValueError, match="proprio_dims must be in"):
+        build_datasets(cfg.replace(proprio_dims=16), W)
+
+
 def test_drop_keeps_only_complete_windows(store):
     cfg = DataConfig(path=str(store.path), window_end="drop", val_fraction=0.0)
     train, _ = build_datasets(cfg, WindowShape(cameras=CAMS, n_obs_steps=2, horizon=8))
@@ -247,3 +261,18 @@ def test_the_train_command_line_sets_the_boundary_repeats(tmp_path):
     assert build_run_config(args).data.boundary_repeats == 3
     args = parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path)])
     assert build_run_config(args).data.boundary_repeats == 1
+
+
+def test_the_train_command_line_sets_the_proprio_dim(tmp_path):
+    """``--proprio-dim P`` gives the policy P proprio values and the data the same prefix of robot_obs."""
+    import argparse
+
+    from robobert.train.commands import build_run_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    cfg = build_run_config(parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path),
+                                              "--proprio-dim", "7"]))
+    assert cfg.policy.proprio_dim == 7 and cfg.data.use_proprio and cfg.data.proprio_dims == 7
+    cfg = build_run_config(parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path)]))
+    assert cfg.policy.proprio_dim == 0 and not cfg.data.use_proprio

@@ -14,7 +14,8 @@ from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGET
 import robobert.quickstart.budget as budget
 from robobert.quickstart.config import (DEFAULT_BOUNDARY_REPEATS, DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER,
                                         DEFAULT_FIXTURE_SWAP, DEFAULT_GROUNDING_FRAMES, DEFAULT_GROUNDING_WEIGHT, DEFAULT_MIXUP,
-                                        DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE, QUICKSTART_CONFIG,
+                                        DEFAULT_PROPRIO_DIM, DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE,
+                                        QUICKSTART_CONFIG,
                                         QuickstartConfig)
 from robobert.quickstart.phases import run_quickstart
 
@@ -39,6 +40,9 @@ def register(subparsers) -> None:
                    help="draw the training windows at the start of a subtask recorded right after another task N "
                         "times per epoch, where a chain's later subtasks start (not in the paper; default "
                         f"{DEFAULT_BOUNDARY_REPEATS}: once)")
+    p.add_argument("--proprio-dim", type=int, default=None, metavar="P",
+                   help="give the policy the first P values of the robot state (7: tcp position and Euler angles, "
+                        f"gripper width; not in the paper; default {DEFAULT_PROPRIO_DIM})")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")

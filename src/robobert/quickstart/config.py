@@ -39,6 +39,8 @@ DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout sta
 DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded after another task, drawn once: drawn 3
                                 # times, two trainings gave 1.09 and 0.66 in D against 0.90-1.10 for four of this
                                 # default (docs/results/2026-12-25-after-another-task.md)
+DEFAULT_PROPRIO_DIM = 0          # robot state values given to the policy (robot_obs[:P]; 7: tcp xyz, Euler angles,
+                                # gripper width)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -56,7 +58,8 @@ class QuickstartConfig(Config):
     # with robotic mixup, at a peak learning rate of 3e-4, with a CNN learnt from scratch, tiny's UNet widths and the
     # plan's steps
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
-                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False}
+                       "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False,
+                       "proprio_dim": 0}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -109,6 +112,10 @@ class QuickstartConfig(Config):
     pretrained_grounding: str = DEFAULT_PRETRAINED_GROUNDING
     """What the policy's language connector, CNN and grounding readout start from (``GroundingConfig.pretrained``):
     a shipped name ("playtable"), a file of ``robobert export-grounding``, or "none" (learnt from scratch)."""
+    proprio_dim: int = DEFAULT_PROPRIO_DIM
+    """How many leading values of the robot state (``robot_obs``) the policy is given (``PolicyConfig.proprio_dim``;
+    7: the tcp's position and Euler angles and the gripper's width; not in the paper, which sees images and
+    language alone); 0: none."""
     unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
     """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
@@ -149,6 +156,8 @@ class QuickstartConfig(Config):
         require(1 <= self.obs_steps <= most, f"obs_steps must be between 1 and {most} (the tiny preset executes "
                                              f"{tiny.n_action_steps} of {tiny.horizon} actions), got {self.obs_steps}")
         require(self.boundary_repeats >= 1, f"boundary_repeats must be >= 1, got {self.boundary_repeats}")
+        require(0 <= self.proprio_dim <= 15, f"proprio_dim must be between 0 and 15 (robot_obs has 15 values on the "
+                                             f"play table), got {self.proprio_dim}")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
@@ -197,11 +206,11 @@ class QuickstartConfig(Config):
 
 def policy_config(cfg: QuickstartConfig):
     """The policy the quickstart trains (a :class:`robobert.policy.PolicyConfig`): ``tiny`` with ``cfg``'s
-    observation frames, grounding condition and target, pretrained perception and UNet widths."""
+    observation frames, proprioception, grounding condition and target, pretrained perception and UNet widths."""
     from robobert.policy import make_preset
     from robobert.policy.pretrained_grounding import from_option
 
     policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
-    return policy.replace(grounding=policy.grounding.replace(
+    return policy.replace(proprio_dim=cfg.proprio_dim, grounding=policy.grounding.replace(
         condition=cfg.grounding_condition, target=cfg.grounding_target,
         pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
