@@ -53,11 +53,11 @@ def main(argv: list[str] | None = None) -> int:
                       control_period=args.control_period, ca_file=args.ca_file) as client:
         cams = client.spec["cameras"]
         period = client.control_period
-        proprio_dim = int(client.spec.get("proprio_dim") or 0)
+        proprio_index = list(client.spec.get("proprio_indices") or range(int(client.spec.get("proprio_dim") or 0)))
 
         def frame(o: dict) -> tuple[dict, object]:
             images = {c: o["rgb_obs"][c] for c in cams}
-            return images, (o["robot_obs"][:proprio_dim] if proprio_dim else None)
+            return images, (o["robot_obs"][proprio_index] if proprio_index else None)
 
         if args.mode == "act":
             controller = None

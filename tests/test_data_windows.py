@@ -60,18 +60,27 @@ def test_sample_follows_the_index_convention(store):
     assert item["task"] == a.task and item["instruction"] == standard_sentence(a.task)
 
 
-def test_proprio_dims_take_the_leading_values_of_robot_obs(store):
-    """A policy with proprio_dim P sees robot_obs[:P], in training as in the evaluation."""
+def test_the_proprio_is_the_policys_selection_of_robot_obs(store):
+    """A policy with proprio_dim P sees robot_obs[:P], or the values its proprio_indices name, in training as
+    in the evaluation (``env_obs_to_policy_obs``)."""
+    from robobert.evaluate.policies import env_obs_to_policy_obs
     from robobert.policy import PolicyConfig
     from robobert.train.config import data_for_policy
-    cfg = data_for_policy(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False),
-                          PolicyConfig(cameras=CAMS, proprio_dim=7))
-    assert cfg.use_proprio and cfg.proprio_dims == 7
-    train, _ = build_datasets(cfg, W)
-    t = int(train.index[5][1])
-    np.testing.assert_array_equal(train[5]["proprio"].numpy(), store.array("robot_obs")[t - 1:t + 1, :7])
-    with pytest.raises(ValueError, match="proprio_dims must be in"):
-        build_datasets(cfg.replace(proprio_dims=16), W)
+    robot_obs = store.array("robot_obs")
+    for policy, index in ((PolicyConfig(cameras=CAMS, proprio_dim=7), [0, 1, 2, 3, 4, 5, 6]),
+                          (PolicyConfig(cameras=CAMS, proprio_dim=3, proprio_indices=(2, 6, 14)), [2, 6, 14])):
+        cfg = data_for_policy(DataConfig(path=str(store.path), val_fraction=0.0, use_proprio=False), policy)
+        assert cfg.use_proprio and list(cfg.proprio_indices) == index
+        train, _ = build_datasets(cfg, W)
+        t = int(train.index[5][1])
+        np.testing.assert_array_equal(train[5]["proprio"].numpy(), robot_obs[t - 1:t + 1][:, index])
+        obs = {"rgb_obs": {c: np.zeros((4, 4, 3), np.uint8) for c in CAMS}, "robot_obs": robot_obs[t]}
+        np.testing.assert_array_equal(env_obs_to_policy_obs(obs, CAMS, policy.proprio_selection())["proprio"],
+                                      robot_obs[t][index])
+    with pytest.raises(ValueError, match="must lie in"):
+        build_datasets(cfg.replace(proprio_indices=(2, 15)), W)
+    with pytest.raises(Exception, match="proprio_indices"):
+        PolicyConfig(cameras=CAMS, proprio_dim=2, proprio_indices=(2, 3, 4))
 
 
 def test_drop_keeps_only_complete_windows(store):
@@ -273,6 +282,9 @@ def test_the_train_command_line_sets_the_proprio_dim(tmp_path):
     register(parser.add_subparsers())
     cfg = build_run_config(parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path),
                                               "--proprio-dim", "7"]))
-    assert cfg.policy.proprio_dim == 7 and cfg.data.use_proprio and cfg.data.proprio_dims == 7
+    assert cfg.policy.proprio_dim == 7 and cfg.data.use_proprio and list(cfg.data.proprio_indices) == list(range(7))
+    cfg = build_run_config(parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path),
+                                              "--proprio-indices", "2,3,4,5,6"]))
+    assert cfg.policy.proprio_dim == 5 and list(cfg.data.proprio_indices) == [2, 3, 4, 5, 6]
     cfg = build_run_config(parser.parse_args(["train", "--out", str(tmp_path), "--data", str(tmp_path)]))
     assert cfg.policy.proprio_dim == 0 and not cfg.data.use_proprio

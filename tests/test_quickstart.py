@@ -428,11 +428,11 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
                                          ("lr", 3e-4), ("pretrained_grounding", "none"),
-                                         ("unet_widths", [64, 128, 256]), ("replan", False)])
+                                         ("unet_widths", [64, 128, 256]), ("replan", False), ("proprio_dim", 0)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch; tiny's UNet widths; the plan's steps): it loads so, and resuming it with the new
+    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state): it loads so, and resuming it with the new
     default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
@@ -559,6 +559,26 @@ def test_the_boundary_repeats_reach_the_run_config_and_the_command_line(tmp_path
         assert qs.config_from_args(args).boundary_repeats == want
     with pytest.raises(ConfigError, match="boundary_repeats"):
         QuickstartConfig(boundary_repeats=0)
+
+
+def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
+    """``proprio_dim`` (default 7: robot_obs[:7]) is the policy's ``proprio_dim`` and the data loads those values
+    of ``robot_obs``; ``--proprio-dim 0`` trains on images and language alone, as the paper does."""
+    import argparse
+
+    import robobert.quickstart as qs
+
+    run_cfg = _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch)
+    assert run_cfg.policy.proprio_dim == 7 and run_cfg.data.use_proprio
+    assert list(run_cfg.data.proprio_indices) == list(range(7))
+    none = _run_config_of(QuickstartConfig(proprio_dim=0), tmp_path / "b", monkeypatch)
+    assert none.policy.proprio_dim == 0 and not none.data.use_proprio
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dim", "0"])
+    assert qs.config_from_args(args).proprio_dim == 0
+    with pytest.raises(ConfigError, match="proprio_dim"):
+        QuickstartConfig(proprio_dim=16)
 
 
 def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):

@@ -153,7 +153,8 @@ def test_session_serves_from_the_policy_config_and_describes_it():
 
     info = policy_info(SPEC, {"rgb_static": (20, 30)})
     assert info == {"cameras": ["rgb_static", "rgb_gripper"], "action_dim": 7, "n_obs_steps": 2, "horizon": 8,
-                    "n_action_steps": 4, "proprio_dim": 0, "gripper_index": -1, "image_sizes": {"rgb_static": [20, 30]}}
+                    "n_action_steps": 4, "proprio_dim": 0, "proprio_indices": [], "gripper_index": -1,
+                    "image_sizes": {"rgb_static": [20, 30]}}
     s = RobotSession(SPEC.replace(n_obs_steps=3), control_period=0.1)
     s.add(parsed(timestamps=1.0))
     assert s.window()[0]["rgb_static"].shape == (3, 20, 30, 3)  # To read from the config

@@ -181,10 +181,10 @@ class DataConfig(Config):
     window_end: WindowEnd = "pad"
     use_proprio: bool = True
     """Include ``proprio`` (the store's ``robot_obs``) in each sample."""
-    proprio_dims: int = 0
-    """How many leading values of ``robot_obs`` make ``proprio`` (0: all of them). The evaluation hands a
-    policy the same prefix of the environment's ``robot_obs``; ``data_for_policy`` sets the policy's
-    ``proprio_dim`` here."""
+    proprio_indices: tuple[int, ...] = ()
+    """Which values of ``robot_obs`` make ``proprio``, in order (empty: all of them). ``data_for_policy`` sets
+    the policy's own (``PolicyConfig.proprio_selection``), which the evaluation reads from the environment's
+    ``robot_obs`` too."""
     scenes: tuple[str, ...] = ()
     """Keep only training annotations recorded in these scenes (``"A"`` matches ``calvin_scene_A``);
     empty: all. A separate ``val_path`` store is used whole."""
@@ -218,7 +218,8 @@ class DataConfig(Config):
     def validate(self) -> None:
         for cam, size in self.image_sizes.items():
             require(size >= 8, f"image_sizes[{cam!r}] too small: {size}")
-        require(self.proprio_dims >= 0, f"proprio_dims must be >= 0, got {self.proprio_dims}")
+        require(all(i >= 0 for i in self.proprio_indices),
+                f"proprio_indices must be >= 0, got {list(self.proprio_indices)}")
         require(self.boundary_frames >= 0, f"boundary_frames must be >= 0, got {self.boundary_frames}")
         require(self.boundary_repeats >= 1, f"boundary_repeats must be >= 1, got {self.boundary_repeats}")
         require(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")

@@ -153,7 +153,7 @@ def build_datasets(cfg: DataConfig, policy: WindowShape | Any, language: Languag
     store, train_anns, val_store, val_anns = _split(cfg)
     excluded = tuple(cfg.exclude_sentences) + tuple(exclude)
     common = dict(cameras=shape.cameras, n_obs_steps=shape.n_obs_steps, horizon=shape.horizon,
-                  window_end=cfg.window_end, use_proprio=cfg.use_proprio, proprio_dims=cfg.proprio_dims,
+                  window_end=cfg.window_end, use_proprio=cfg.use_proprio, proprio_indices=cfg.proprio_indices,
                   image_sizes=cfg.image_sizes)
     if cfg.use_proprio and "robot_obs" not in store.keys:
         raise DataError(f"{store.path}: has no robot_obs; set DataConfig.use_proprio=False")

@@ -117,7 +117,7 @@ class WindowDataset(Dataset):
 
     def __init__(self, frames: FrameTable, annotations: Sequence[StoredAnnotation], pool: LanguagePool,
                  cameras: Sequence[str], n_obs_steps: int, horizon: int, window_end: WindowEnd = "pad",
-                 use_proprio: bool = True, proprio_dims: int = 0, mirror_prob: float = 0.0,
+                 use_proprio: bool = True, proprio_indices: Sequence[int] = (), mirror_prob: float = 0.0,
                  mirror_signs: Sequence[float] = MIRROR_ACTION_SIGNS, image_sizes: dict[str, int] | None = None,
                  boundary_frames: int = BOUNDARY_FRAMES, boundary_repeats: int = 1) -> None:
         missing = [c for c in cameras if c not in frames.cameras]
@@ -137,9 +137,10 @@ class WindowDataset(Dataset):
         self.window_end = window_end
         self.use_proprio = use_proprio
         width = len(frames.proprio_stats["proprio_mean"]) if use_proprio else 0
-        if proprio_dims < 0 or proprio_dims > width:
-            raise ValueError(f"proprio_dims must be in [0, {width}] (robot_obs has {width} values), got {proprio_dims}")
-        self.proprio_dims = proprio_dims or width
+        if use_proprio and any(not 0 <= i < width for i in proprio_indices):
+            raise ValueError(f"proprio_indices {list(proprio_indices)} must lie in [0, {width}): robot_obs has "
+                             f"{width} values")
+        self.proprio_indices = list(proprio_indices) or list(range(width))
         self.index = repeat_boundaries(window_index(self.annotations, n_obs_steps, horizon, window_end),
                                        self.annotations, n_obs_steps, boundary_frames, boundary_repeats)
         unknown = sorted({a.task for a in self.annotations} - set(pool.tasks))
@@ -214,6 +215,6 @@ class WindowDataset(Dataset):
                                      for c, x in labels.items()}
             item["target_object"] = torch.tensor(self._target_object(task), dtype=torch.int64)
         if self.use_proprio:
-            proprio = self.frames.get("robot_obs", o0, t + 1)[:, :self.proprio_dims]
+            proprio = self.frames.get("robot_obs", o0, t + 1)[:, self.proprio_indices]
             item["proprio"] = torch.from_numpy(np.ascontiguousarray(proprio, dtype=np.float32))
         return item

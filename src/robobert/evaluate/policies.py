@@ -13,7 +13,7 @@ Three adapters:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -50,12 +50,13 @@ class ObservationMismatch(ValueError):
 
 
 def env_obs_to_policy_obs(
-    obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio_dim: int | None
+    obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio: int | Sequence[int] | None
 ) -> dict[str, Any]:
     """CALVIN's observation -> the policy's: ``{"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}``.
 
     Raises :class:`ObservationMismatch` (a ValueError) naming a camera the environment lacks, or when
-    ``robot_obs`` is shorter than ``proprio_dim``.
+    ``robot_obs`` lacks a value of ``proprio``: the indices of ``robot_obs`` the policy takes
+    (``PolicyConfig.proprio_selection``), or a count P for its first P; None or 0: no proprioception.
     """
     rgb = obs.get("rgb_obs")
     if not isinstance(rgb, Mapping):
@@ -66,11 +67,12 @@ def env_obs_to_policy_obs(
             raise ObservationMismatch(f"the policy expects camera {cam!r}; the environment offers {sorted(rgb)}")
         images[cam] = np.asarray(rgb[cam])
     out: dict[str, Any] = {"images": images}
-    if proprio_dim:
+    index = list(range(proprio)) if isinstance(proprio, int) else list(proprio or ())
+    if index:
         robot_obs = np.asarray(obs.get("robot_obs"), dtype=np.float32).reshape(-1)
-        if robot_obs.size < proprio_dim:
-            raise ObservationMismatch(f"the policy expects {proprio_dim} proprio values, robot_obs has {robot_obs.size}")
-        out["proprio"] = robot_obs[:proprio_dim]
+        if robot_obs.size <= max(index):
+            raise ObservationMismatch(f"the policy expects robot_obs values {index}, robot_obs has {robot_obs.size}")
+        out["proprio"] = robot_obs[index]
     return out
 
 
@@ -91,6 +93,7 @@ class CheckpointPolicy:
         cfg = policy.config
         self.cameras = tuple(cfg.cameras)
         self.proprio_dim = getattr(cfg, "proprio_dim", None) or None
+        self.proprio_index = cfg.proprio_selection() if hasattr(cfg, "proprio_selection") else self.proprio_dim
         self._torch = torch
 
     @classmethod
@@ -114,7 +117,7 @@ class CheckpointPolicy:
 
     def act(self, obs: Mapping[str, Any], instruction: str) -> np.ndarray:
         with self._torch.inference_mode():
-            action = self.policy.act(env_obs_to_policy_obs(obs, self.cameras, self.proprio_dim), instruction)
+            action = self.policy.act(env_obs_to_policy_obs(obs, self.cameras, self.proprio_index), instruction)
         action = np.asarray(action, dtype=np.float32).reshape(-1)
         if not np.all(np.isfinite(action)):
             raise FloatingPointError(f"the policy returned a non-finite action {action} for {instruction!r}")

@@ -245,6 +245,10 @@ class PolicyConfig(Config):
     cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
     action_dim: int = 7
     proprio_dim: int = 0  # 0: no proprioception
+    proprio_indices: tuple[int, ...] = ()
+    """Which values of the robot state (CALVIN's ``robot_obs``) make the ``proprio_dim`` proprio values, in
+    order; empty: the first ``proprio_dim`` (:meth:`proprio_selection`). Training and evaluation both read
+    ``robot_obs`` through it; a robot served over the websocket sends the selected values itself."""
     n_obs_steps: int = 2  # To
     horizon: int = 16  # T
     n_action_steps: int = 9  # Ta, executed from chunk index To-1
@@ -262,6 +266,12 @@ class PolicyConfig(Config):
         require(len(set(self.cameras)) == len(self.cameras), f"cameras must be unique: {self.cameras}")
         require(self.action_dim >= 1, f"action_dim must be >= 1, got {self.action_dim}")
         require(self.proprio_dim >= 0, f"proprio_dim must be >= 0, got {self.proprio_dim}")
+        if self.proprio_indices:
+            idx = self.proprio_indices
+            require(len(idx) == self.proprio_dim, f"proprio_indices {list(idx)} must name proprio_dim "
+                                                   f"({self.proprio_dim}) values of the robot state")
+            require(min(idx) >= 0 and len(set(idx)) == len(idx),
+                    f"proprio_indices must be distinct and >= 0, got {list(idx)}")
         require(self.n_obs_steps >= 1, "n_obs_steps must be >= 1")
         require(self.n_action_steps >= 1, "n_action_steps must be >= 1")
         require(self.n_obs_steps - 1 + self.n_action_steps <= self.horizon,
@@ -285,6 +295,11 @@ class PolicyConfig(Config):
         camera + the grounding readout's positions, ``grounding.condition``) + To proprio vectors."""
         positions = self.fusion.keypoints + self.grounding.positions_per_camera()
         return self.n_obs_steps * (self.fusion.d_model + 2 * positions * len(self.cameras) + self.proprio_dim)
+
+    def proprio_selection(self) -> tuple[int, ...]:
+        """The indices into the robot state (``robot_obs``) of the policy's proprio values: ``proprio_indices``,
+        or the first ``proprio_dim``; empty without proprioception."""
+        return tuple(self.proprio_indices) or tuple(range(self.proprio_dim))
 
     def executed_slice(self, whole_horizon: bool = False) -> slice:
         """Where the executed actions lie in a ``(T, A)`` chunk planned from To frames: ``[To-1, To-1+Ta)``

@@ -39,8 +39,9 @@ DEFAULT_PRETRAINED_GROUNDING = "playtable"  # the connector, CNN and readout sta
 DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded after another task, drawn once: drawn 3
                                 # times, two trainings gave 1.09 and 0.66 in D against 0.90-1.10 for four of this
                                 # default (docs/results/2026-12-25-after-another-task.md)
-DEFAULT_PROPRIO_DIM = 0          # robot state values given to the policy (robot_obs[:P]; 7: tcp xyz, Euler angles,
-                                # gripper width)
+DEFAULT_PROPRIO_DIM = 7          # robot state values given to the policy (robot_obs[:7]: tcp xyz, Euler angles,
+                                # gripper width): 1.16 and 1.32 in D over two trainings against 0.90-1.10 for four
+                                # without (docs/results/2026-12-25-proprioception.md)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)

@@ -30,14 +30,15 @@ def policy_info(policy: PolicyConfig, image_sizes: Mapping[str, tuple[int, int]]
 
     cameras: camera names the policy expects, each frame ``(H, W, 3)`` uint8.
     action_dim: A; n_obs_steps: To; horizon: T; n_action_steps: Ta.
-    proprio_dim: P (0 when the policy takes no proprioception).
+    proprio_dim: P (0 when the policy takes no proprioception); proprio_indices: which values of CALVIN's
+        ``robot_obs`` those P are (``PolicyConfig.proprio_selection``), for a robot that records that layout.
     gripper_index: action dimension binarised to +-1 (None: none).
     image_sizes: camera -> [H, W] the policy expects (:func:`robobert.serve.engine.expected_camera_sizes`);
         empty: not known, not checked.
     """
     return {"cameras": list(policy.cameras), "action_dim": policy.action_dim, "n_obs_steps": policy.n_obs_steps,
             "horizon": policy.horizon, "n_action_steps": policy.n_action_steps, "proprio_dim": policy.proprio_dim,
-            "gripper_index": policy.gripper_index,
+            "proprio_indices": list(policy.proprio_selection()), "gripper_index": policy.gripper_index,
             "image_sizes": {k: [int(v[0]), int(v[1])] for k, v in (image_sizes or {}).items()}}
 
 

@@ -69,6 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--proprio-dim", type=int, metavar="P",
                    help="give the policy the first P values of the robot state (robot_obs; on CALVIN and the play "
                         "table 7: tcp xyz, tcp Euler angles, gripper width; not in the paper); 0: none (default)")
+    p.add_argument("--proprio-indices", metavar="I,J,...",
+                   help="give the policy these values of the robot state instead (e.g. 2,3,4,5,6: the tcp's "
+                        "height, its Euler angles and the gripper width, not where the hand is over the table)")
     p.add_argument("--boundary-repeats", type=int, metavar="N",
                    help="draw each training window in the first rows (data.boundary_frames) of a subtask recorded "
                         "right after another task N times per epoch (not in the paper; default 1: once)")
@@ -168,9 +171,16 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
 
 def _policy_overrides(policy, args: argparse.Namespace):
     """``--text-encoder`` / ``--vision-model`` / ``--grounding-condition`` / ``--grounding-target`` /
-    ``--grounding-window`` / ``--pretrained-grounding`` / ``--proprio-dim`` applied to a PolicyConfig."""
+    ``--grounding-window`` / ``--pretrained-grounding`` / ``--proprio-dim`` / ``--proprio-indices`` applied to a
+    PolicyConfig."""
     if getattr(args, "proprio_dim", None) is not None:
-        policy = policy.replace(proprio_dim=args.proprio_dim)
+        policy = policy.replace(proprio_dim=args.proprio_dim, proprio_indices=())
+    if getattr(args, "proprio_indices", None):
+        try:
+            index = tuple(int(v) for v in args.proprio_indices.split(",") if v.strip())
+        except ValueError:
+            raise ConfigError(f"--proprio-indices takes comma-separated integers, got {args.proprio_indices!r}")
+        policy = policy.replace(proprio_dim=len(index), proprio_indices=index)
     if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if getattr(args, "grounding_target", None):

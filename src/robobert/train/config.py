@@ -165,7 +165,8 @@ def data_for_policy(data: DataConfig, policy: PolicyConfig) -> DataConfig:
     shrunk to its input sizes as samples are made (``DataConfig.image_sizes``). The windows themselves
     (cameras, To, T) are not copied: ``build_datasets`` reads them from the policy config."""
     sizes = {c: policy.vision.size_for(c) for c in policy.cameras if policy.vision.size_for(c) is not None}
-    return data.replace(use_proprio=policy.proprio_dim > 0, proprio_dims=policy.proprio_dim, image_sizes=sizes)
+    return data.replace(use_proprio=policy.proprio_dim > 0, proprio_indices=policy.proprio_selection(),
+                        image_sizes=sizes)
 
 
 def _default_stage1() -> StageConfig:

@@ -164,8 +164,8 @@ def _build_policy(run_cfg: RunConfig, saved: Any | None, train_ds: Any) -> Any:
     check_raw_action_range(policy.config.normalization, stats,
                            policy.config.diffusion.clip_sample_range if policy.config.diffusion.clip_sample else None)
     if policy.config.proprio_dim:  # the policy standardises its proprioception with the data's statistics
-        p = policy.config.proprio_dim
-        stats.update({k: v[:p] for k, v in train_ds.proprio_stats.items()})
+        sel = list(policy.config.proprio_selection())
+        stats.update({k: v[sel] for k, v in train_ds.proprio_stats.items()})
     policy.set_action_stats(stats)
     return policy
 
