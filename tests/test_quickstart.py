@@ -103,8 +103,9 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
     assert validation["val/action_mse"] == done["validation"]["val/action_mse"]
     assert policy_dir == out / "policy" and (policy_dir / "model.safetensors").is_file()
     # the mirror (not in the paper) is switched on by the quickstart's option and saved with the run
-    mirror_dir, _ = train_policy(cfg.replace(mirror=0.5, steps_stage1=2, steps_stage2=2), out / "store",
-                                 tmp_path / "mirror_run", tmp_path / "mirror_policy", progress=False)
+    mirrored = cfg.replace(mirror=0.5, proprio_dim=0, steps_stage1=2, steps_stage2=2)  # it has no robot state
+    mirror_dir, _ = train_policy(mirrored, out / "store", tmp_path / "mirror_run", tmp_path / "mirror_policy",
+                                 progress=False)
     saved = json.loads((tmp_path / "mirror_run" / "run_config.json").read_text())["data"]["augment"]
     assert saved["mirror"] is True and saved["mirror_prob"] == 0.5
     # so is the readout as the action head's input, a grounding-only pre-stage before stage 1 and the
@@ -577,8 +578,18 @@ def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
     qs.register(parser.add_subparsers())
     args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dim", "0"])
     assert qs.config_from_args(args).proprio_dim == 0
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-indices",
+                              "2,3,4,5,6"])
+    height = qs.config_from_args(args)
+    assert (height.proprio_dim, height.proprio_indices) == (5, [2, 3, 4, 5, 6])
+    run_cfg = _run_config_of(height, tmp_path / "c", monkeypatch)
+    assert run_cfg.policy.proprio_selection() == (2, 3, 4, 5, 6) and list(run_cfg.data.proprio_indices) == [2, 3, 4, 5, 6]
+    with pytest.raises(ConfigError, match="proprio_indices"):
+        QuickstartConfig(proprio_dim=2, proprio_indices=[2, 3, 4])
     with pytest.raises(ConfigError, match="proprio_dim"):
         QuickstartConfig(proprio_dim=16)
+    with pytest.raises(ConfigError, match="mirror"):  # refused before anything is recorded
+        QuickstartConfig(mirror=0.5)
 
 
 def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):

@@ -43,6 +43,9 @@ def register(subparsers) -> None:
     p.add_argument("--proprio-dim", type=int, default=None, metavar="P",
                    help="give the policy the first P values of the robot state (7: tcp position and Euler angles, "
                         f"gripper width; not in the paper; default {DEFAULT_PROPRIO_DIM})")
+    p.add_argument("--proprio-indices", type=lambda v: list(int_list(v)), default=None, metavar="I,J,...",
+                   help="give the policy these values of the robot state instead of the first P (sets P; e.g. "
+                        "2,3,4,5,6: the tcp's height, Euler angles and gripper width, not where the hand is)")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")
@@ -113,6 +116,8 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
                  and k not in ("budget_minutes", "workers", "out")}
     if getattr(args, "no_augment", False):
         overrides["augment"] = False
+    if overrides.get("proprio_indices"):  # the values named are the policy's proprio, however many
+        overrides.setdefault("proprio_dim", len(overrides["proprio_indices"]))
     if (overrides.get("fixture_jitter") == 0 and not overrides.get("grounding_frames", DEFAULT_GROUNDING_FRAMES)
             and "fixture_lights_apart" not in overrides):
         overrides["fixture_lights_apart"] = False  # nothing moves the lights then: the default does not apply

@@ -117,6 +117,10 @@ class QuickstartConfig(Config):
     """How many leading values of the robot state (``robot_obs``) the policy is given (``PolicyConfig.proprio_dim``;
     7: the tcp's position and Euler angles and the gripper's width; not in the paper, which sees images and
     language alone); 0: none."""
+    proprio_indices: list[int] = dataclasses.field(default_factory=list)
+    """Which values of ``robot_obs`` those are instead of the first ``proprio_dim`` (``PolicyConfig.proprio_indices``;
+    e.g. 2-6: the tcp's height, its Euler angles and the gripper width, not the hand's place over the table);
+    empty: the first ``proprio_dim``."""
     unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
     """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
@@ -159,7 +163,14 @@ class QuickstartConfig(Config):
         require(self.boundary_repeats >= 1, f"boundary_repeats must be >= 1, got {self.boundary_repeats}")
         require(0 <= self.proprio_dim <= 15, f"proprio_dim must be between 0 and 15 (robot_obs has 15 values on the "
                                              f"play table), got {self.proprio_dim}")
+        require(not self.proprio_indices or (len(self.proprio_indices) == self.proprio_dim
+                                             and all(0 <= i < 15 for i in self.proprio_indices)),
+                f"proprio_indices {self.proprio_indices} must name proprio_dim ({self.proprio_dim}) values of the "
+                f"play table's 15 robot_obs values")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
+        require(self.mirror == 0 or self.proprio_dim == 0,
+                f"the mirror augmentation does not transform the robot state the policy is given (proprio_dim "
+                f"{self.proprio_dim}): pass --proprio-dim 0 with --mirror")
         require(0.0 <= self.fixture_jitter <= MAX_JITTER,
                 f"fixture_jitter must be between 0 and {MAX_JITTER} m, got {self.fixture_jitter}")
         require(0.0 <= self.fixture_swap <= 1.0, f"fixture_swap is a probability in [0, 1], got {self.fixture_swap}")
@@ -212,6 +223,6 @@ def policy_config(cfg: QuickstartConfig):
     from robobert.policy.pretrained_grounding import from_option
 
     policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
-    return policy.replace(proprio_dim=cfg.proprio_dim, grounding=policy.grounding.replace(
+    return policy.replace(proprio_dim=cfg.proprio_dim, proprio_indices=tuple(cfg.proprio_indices), grounding=policy.grounding.replace(
         condition=cfg.grounding_condition, target=cfg.grounding_target,
         pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))

@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from robobert.config import ConfigError
+from robobert.config import ConfigError, int_list
 from robobert.data.config import AugmentConfig
 from robobert.data.sources import DataError
 from robobert.files import FolderBusyError
@@ -69,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--proprio-dim", type=int, metavar="P",
                    help="give the policy the first P values of the robot state (robot_obs; on CALVIN and the play "
                         "table 7: tcp xyz, tcp Euler angles, gripper width; not in the paper); 0: none (default)")
-    p.add_argument("--proprio-indices", metavar="I,J,...",
+    p.add_argument("--proprio-indices", type=int_list, metavar="I,J,...",
                    help="give the policy these values of the robot state instead (e.g. 2,3,4,5,6: the tcp's "
                         "height, its Euler angles and the gripper width, not where the hand is over the table)")
     p.add_argument("--boundary-repeats", type=int, metavar="N",
@@ -176,11 +176,7 @@ def _policy_overrides(policy, args: argparse.Namespace):
     if getattr(args, "proprio_dim", None) is not None:
         policy = policy.replace(proprio_dim=args.proprio_dim, proprio_indices=())
     if getattr(args, "proprio_indices", None):
-        try:
-            index = tuple(int(v) for v in args.proprio_indices.split(",") if v.strip())
-        except ValueError:
-            raise ConfigError(f"--proprio-indices takes comma-separated integers, got {args.proprio_indices!r}")
-        policy = policy.replace(proprio_dim=len(index), proprio_indices=index)
+        policy = policy.replace(proprio_dim=len(args.proprio_indices), proprio_indices=tuple(args.proprio_indices))
     if getattr(args, "grounding_condition", None):  # refused by GroundingConfig where there is no readout
         policy = policy.replace(grounding=policy.grounding.replace(condition=args.grounding_condition))
     if getattr(args, "grounding_target", None):
