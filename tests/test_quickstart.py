@@ -583,7 +583,8 @@ def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
     height = qs.config_from_args(args)
     assert (height.proprio_dim, height.proprio_indices) == (5, [2, 3, 4, 5, 6])
     run_cfg = _run_config_of(height, tmp_path / "c", monkeypatch)
-    assert run_cfg.policy.proprio_selection() == (2, 3, 4, 5, 6) and list(run_cfg.data.proprio_indices) == [2, 3, 4, 5, 6]
+    assert run_cfg.policy.proprio_selection() == (2, 3, 4, 5, 6)
+    assert list(run_cfg.data.proprio_indices) == [2, 3, 4, 5, 6]
     with pytest.raises(ConfigError, match="proprio_indices"):
         QuickstartConfig(proprio_dim=2, proprio_indices=[2, 3, 4])
     with pytest.raises(ConfigError, match="proprio_dim"):

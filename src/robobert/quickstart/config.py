@@ -223,6 +223,7 @@ def policy_config(cfg: QuickstartConfig):
     from robobert.policy.pretrained_grounding import from_option
 
     policy = make_preset("tiny", n_obs_steps=cfg.obs_steps)
-    return policy.replace(proprio_dim=cfg.proprio_dim, proprio_indices=tuple(cfg.proprio_indices), grounding=policy.grounding.replace(
-        condition=cfg.grounding_condition, target=cfg.grounding_target,
-        pretrained=from_option(cfg.pretrained_grounding)), unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
+    grounding = policy.grounding.replace(condition=cfg.grounding_condition, target=cfg.grounding_target,
+                                         pretrained=from_option(cfg.pretrained_grounding))
+    return policy.replace(proprio_dim=cfg.proprio_dim, proprio_indices=tuple(cfg.proprio_indices), grounding=grounding,
+                          unet=policy.unet.replace(down_dims=tuple(cfg.unet_widths)))
