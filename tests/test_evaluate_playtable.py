@@ -131,7 +131,7 @@ def test_checkpoint_policy_on_the_table(tmp_path):
     env = PlayTableEvalEnv(scene="D")
     try:
         obs = env.reset_to(first_chains(1)[0].initial_state, seed=0)
-        mapped = env_obs_to_policy_obs(obs, wrapped.cameras, wrapped.proprio_dim)
+        mapped = env_obs_to_policy_obs(obs, wrapped.cameras, wrapped.proprio_index)
         assert set(mapped["images"]) == {"rgb_static", "rgb_gripper"}
         assert mapped["images"]["rgb_gripper"].shape == (84, 84, 3)
         wrapped.reset()
@@ -143,7 +143,7 @@ def test_checkpoint_policy_on_the_table(tmp_path):
                        progress=False)
     assert summary["num_chains"] == 1 and 0 <= summary["avg_len"] <= 5
     with pytest.raises(ValueError, match="rgb_gripper"):
-        env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), None)
+        env_obs_to_policy_obs({"rgb_obs": {"rgb_static": np.zeros((4, 4, 3), np.uint8)}}, ("rgb_gripper",), ())
 
 
 def test_worker_processes_exit_cleanly_after_the_last_chain(tmp_path):

@@ -50,13 +50,13 @@ class ObservationMismatch(ValueError):
 
 
 def env_obs_to_policy_obs(
-    obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio: int | Sequence[int] | None
+    obs: Mapping[str, Any], cameras: tuple[str, ...] | list[str], proprio: Sequence[int] = ()
 ) -> dict[str, Any]:
     """CALVIN's observation -> the policy's: ``{"images": {cam: (H, W, 3) uint8}, "proprio": (P,)}``.
 
     Raises :class:`ObservationMismatch` (a ValueError) naming a camera the environment lacks, or when
     ``robot_obs`` lacks a value of ``proprio``: the indices of ``robot_obs`` the policy takes
-    (``PolicyConfig.proprio_selection``), or a count P for its first P; None or 0: no proprioception.
+    (``PolicyConfig.proprio_selection``); empty: no proprioception.
     """
     rgb = obs.get("rgb_obs")
     if not isinstance(rgb, Mapping):
@@ -67,7 +67,7 @@ def env_obs_to_policy_obs(
             raise ObservationMismatch(f"the policy expects camera {cam!r}; the environment offers {sorted(rgb)}")
         images[cam] = np.asarray(rgb[cam])
     out: dict[str, Any] = {"images": images}
-    index = list(range(proprio)) if isinstance(proprio, int) else list(proprio or ())
+    index = list(proprio)
     if index:
         robot_obs = np.asarray(obs.get("robot_obs"), dtype=np.float32).reshape(-1)
         if robot_obs.size <= max(index):
@@ -92,8 +92,7 @@ class CheckpointPolicy:
             self.policy.eval()
         cfg = policy.config
         self.cameras = tuple(cfg.cameras)
-        self.proprio_dim = getattr(cfg, "proprio_dim", None) or None
-        self.proprio_index = cfg.proprio_selection() if hasattr(cfg, "proprio_selection") else self.proprio_dim
+        self.proprio_index = cfg.proprio_selection()
         self._torch = torch
 
     @classmethod
