@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from websockets.exceptions import InvalidMessage
 
 from robobert.client import ChunkedController, PolicyClient, ServerError
 from robobert.serve import protocol as P
@@ -273,18 +272,20 @@ def test_tls_serves_wss_and_refuses_unverified_or_plain_clients(policy, tmp_path
             PolicyClient(srv.url, token="t").connect()  # the self-signed certificate is not trusted
         with pytest.raises(Exception):
             PolicyClient(srv.url.replace("wss://", "ws://"), token="t", timeout=5).connect()
-        # still serving. Under heavy CPU contention (2 cores, CI), the TLS connection right after a refused
-        # one has been seen to stall until the server's 10 s opening-handshake timeout drops it (about 1 run
-        # in 30, the HTTP upgrade request never reaching the server's handler; cause not found). A server
-        # that stopped serving fails all three attempts.
-        for attempt in range(3):
-            try:
-                with PolicyClient(srv.url, token="t", ca_file=str(cert)) as c:
-                    assert c.ping() > 0
-                break
-            except InvalidMessage:
-                if attempt == 2:
-                    raise
+        with PolicyClient(srv.url, token="t", ca_file=str(cert)) as c:  # still serving
+            assert c.ping() > 0
+        # no TLS 1.3 session tickets (they stalled threaded clients' opening handshakes under load)
+        import socket
+        import ssl
+
+        ctx = ssl.create_default_context(cafile=str(cert))
+        with socket.create_connection(("127.0.0.1", srv.server.port), timeout=5) as raw, \
+                ctx.wrap_socket(raw, server_hostname="127.0.0.1") as s:
+            assert s.version() == "TLSv1.3"
+            s.settimeout(0.5)
+            with pytest.raises(TimeoutError):  # reads whatever the server sends after the handshake
+                s.recv(1)
+            assert s.session is None or not s.session.has_ticket
     with pytest.raises(Exception, match="tls_cert and tls_key"):
         ServeConfig(tls_cert=str(cert))
 

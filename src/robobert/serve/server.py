@@ -58,6 +58,11 @@ class PolicyServer:
                 context.load_cert_chain(self.cfg.tls_cert, self.cfg.tls_key)
             except (OSError, ssl.SSLError) as e:
                 raise OSError(f"cannot load the TLS certificate {self.cfg.tls_cert} / key {self.cfg.tls_key}: {e}") from e
+            # No TLS 1.3 session tickets: the tickets arrive after the handshake, while a threaded client (the
+            # websockets sync client PolicyClient uses) reads on one thread and sends its HTTP upgrade on
+            # another; under CPU load that stalled about 1 connection in 400 until the 10 s opening timeout
+            # dropped it (benchmarks/serve_tls_connect.py). A robot reconnects rarely; resuming is not needed.
+            context.num_tickets = 0
         if not self.cfg.is_loopback and (self.cfg.token is None or context is None):
             log.warning("listening on %s %s: anyone who can reach this address can %s", self.cfg.host,
                         "without a token" if self.cfg.token is None else "without TLS",
