@@ -60,7 +60,7 @@ class PolicyServer:
                 raise OSError(f"cannot load the TLS certificate {self.cfg.tls_cert} / key {self.cfg.tls_key}: {e}") from e
             # No TLS 1.3 session tickets: the tickets arrive after the handshake, while a threaded client (the
             # websockets sync client PolicyClient uses) reads on one thread and sends its HTTP upgrade on
-            # another; under CPU load that stalled about 1 connection in 400 until the 10 s opening timeout
+            # another; under CPU load that stalled about 1 connection in 230 until the 10 s opening timeout
             # dropped it (benchmarks/serve_tls_connect.py). A robot reconnects rarely; resuming is not needed.
             context.num_tickets = 0
         if not self.cfg.is_loopback and (self.cfg.token is None or context is None):
