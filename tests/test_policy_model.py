@@ -218,6 +218,32 @@ def test_normalizer_limits_round_trip_and_constant_dims():
     torch.testing.assert_close(none.unnormalize(none.normalize(x * 7)), x * 7)
 
 
+def test_proprio_dropout_replaces_the_robot_state_by_its_mean(bert):
+    """``loss(proprio_dropout=1)`` trains on the statistics' mean whatever the batch's robot state was; without it
+    the state changes the loss."""
+    cfg = micro_config(proprio_dim=3, text_encoder_path=bert)
+    torch.manual_seed(0)
+    policy = RoboBERTPolicy(cfg).eval()  # no module dropout: the diffusion noise is the loss's only draw
+    policy.set_action_stats({**_stats(7), "proprio_mean": np.array([1.0, -2.0, 0.5]), "proprio_std": np.ones(3)})
+    b = 4
+    batch = {"images": _images(cfg.cameras, b, cfg.n_obs_steps, {"rgb_static": 32, "rgb_gripper": 32}),
+             "actions": torch.rand(b, cfg.horizon, 7), "instruction": ["open the drawer"] * b,
+             "proprio": torch.randn(b, cfg.n_obs_steps, 3)}
+    other = {**batch, "proprio": torch.randn(b, cfg.n_obs_steps, 3) * 3}
+    at_mean = {**batch, "proprio": policy.normalizer.proprio_mean.expand(b, cfg.n_obs_steps, 3).clone()}
+
+    def loss(batch, p=0.0, draw_first=False):
+        torch.manual_seed(1)
+        if draw_first:  # the draw proprio_dropout makes, so that the diffusion noise after it is the same
+            torch.rand(b, 1, 1)
+        with torch.no_grad():
+            return policy.loss(batch, proprio_dropout=p)[0]
+
+    torch.testing.assert_close(loss(batch, 1.0), loss(other, 1.0))
+    torch.testing.assert_close(loss(batch, 1.0), loss(at_mean, draw_first=True))
+    assert not torch.allclose(loss(batch), loss(other))
+
+
 def test_constant_proprio_dimension_passes_through_centred():
     """A zero std given directly gets the same rule as the data statistics (std 1), not a tiny divisor."""
     from robobert.data.stats import proprio_stats

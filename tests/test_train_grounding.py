@@ -71,21 +71,23 @@ def test_beside_the_action_loss_both_are_logged(setup, tmp_path):
     assert float(rows[-1]["train/grounding"]) > 0 and float(rows[-1]["train/action"]) > 0
 
 
-def test_condition_dropout_reaches_the_loss_and_is_validated(setup, tmp_path, monkeypatch):
+def test_condition_and_proprio_dropout_reach_the_loss_and_are_validated(setup, tmp_path, monkeypatch):
     seen = []
     original = RoboBERTPolicy.loss
 
     def spy(self, batch, *a, **kw):
         if self.training:  # validation passes are not dropped
-            seen.append(kw.get("condition_dropout", 0.0))
+            seen.append((kw.get("condition_dropout", 0.0), kw.get("proprio_dropout", 0.0)))
         return original(self, batch, *a, **kw)
 
     monkeypatch.setattr(RoboBERTPolicy, "loss", spy)
-    cfg = _config(setup, tmp_path / "run", condition_dropout=0.4)
+    cfg = _config(setup, tmp_path / "run", condition_dropout=0.4, proprio_dropout=0.3)
     assert train(cfg, progress=False).completed
-    assert seen and set(seen) == {0.4}
+    assert seen and set(seen) == {(0.4, 0.3)}
     with pytest.raises(ConfigError, match="condition_dropout"):
         _config(setup, tmp_path / "run2", condition_dropout=1.0)
+    with pytest.raises(ConfigError, match="proprio_dropout"):
+        _config(setup, tmp_path / "run2", proprio_dropout=1.5)
 
 
 def test_a_store_without_labels_trains_as_before(setup, tmp_path):

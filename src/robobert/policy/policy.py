@@ -263,7 +263,8 @@ class RoboBERTPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training
     def loss(self, batch: Mapping[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
-             condition_dropout: float = 0.0, diffusion_samples: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+             condition_dropout: float = 0.0, diffusion_samples: int = 1, proprio_dropout: float = 0.0
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Diffusion loss of a training batch (docs/contracts.md, "The training batch"), noise or clean
         chunk as target (``DiffusionConfig.prediction``); padded action steps (``action_is_pad``) are
         left out. With ``grounding_weight`` > 0, a grounding head and ``object_labels`` in the batch, plus
@@ -272,7 +273,9 @@ class RoboBERTPolicy(nn.Module):
         drops the fused features of the head's condition (:meth:`fuse_eager`'s ``feature_dropout``), so that it
         learns to act from the grounding positions beside them too (``TrainConfig.condition_dropout``);
         ``diffusion_samples`` noises each action chunk that many times against one pass of the encoders and the
-        fusion (``TrainConfig.diffusion_samples``). Returns (scalar,
+        fusion (``TrainConfig.diffusion_samples``); ``proprio_dropout`` replaces each sample's proprio (all its
+        frames) by the statistics' mean, 0 once standardised, with that probability, so that the head cannot act
+        from the robot state alone (``TrainConfig.proprio_dropout``). Returns (scalar,
         {"loss": float, "action": float, "grounding": float} (the last two when computed))."""
         cfg = self.config
         images = check_images(batch.get("images"), cfg.cameras, cfg.n_obs_steps)
@@ -287,6 +290,10 @@ class RoboBERTPolicy(nn.Module):
                 raise ValueError(f"action_is_pad must have shape ({b}, {cfg.horizon}), got {tuple(pad.shape)}")
             valid = ~pad.to(self.device).bool()
         proprio = check_proprio(batch.get("proprio"), cfg.proprio_dim, (b, cfg.n_obs_steps))
+        if proprio_dropout and proprio is not None:
+            proprio = proprio.to(self.device)
+            dropped = torch.rand(b, 1, 1, device=proprio.device) < proprio_dropout
+            proprio = torch.where(dropped, self.normalizer.proprio_mean.to(proprio.dtype), proprio)
         queries, query_mask, tokens = self._encode(batch, images, b)
         grounded = grounding_weight > 0 and self.grounding is not None and batch.get("object_labels") is not None
         if not (action_loss or grounded):

@@ -64,22 +64,25 @@ class TrainStep(nn.Module):
         self.generator = generator
 
     def forward(self, batch: dict[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
-                frames: dict[str, Any] | None = None, condition_dropout: float = 0.0, diffusion_samples: int = 1
-                ) -> tuple[torch.Tensor, dict[str, float]]:
+                frames: dict[str, Any] | None = None, condition_dropout: float = 0.0, diffusion_samples: int = 1,
+                proprio_dropout: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
         """``frames``: a batch of labelled still frames (:meth:`robobert.data.grounding_frames.GroundingFrames.batch`)
         whose grounding loss, times ``grounding_weight``, is added (augmented like the images, never mixed);
-        ``condition_dropout``, ``diffusion_samples``: :meth:`RoboBERTPolicy.loss`'s."""
+        ``condition_dropout``, ``diffusion_samples``, ``proprio_dropout``: :meth:`RoboBERTPolicy.loss`'s."""
         if self.augmenter is not None:
             batch = self.augmenter.images(batch, self.generator)
         batch = dict(batch)
         batch["lang_emb"], batch["lang_mask"] = self.policy.encode_instructions(list(batch["instruction"]))
         if self.augmenter is not None:
             batch = self.augmenter.mixup(batch, self.generator)
-        if grounding_weight == 0 and action_loss and not condition_dropout and diffusion_samples == 1:
+        if (grounding_weight == 0 and action_loss and not condition_dropout and diffusion_samples == 1
+                and not proprio_dropout):
             return self.policy.loss(batch)  # the plain contract: any policy with loss(batch)
         extra = {"condition_dropout": condition_dropout} if condition_dropout else {}
         if diffusion_samples != 1:
             extra["diffusion_samples"] = diffusion_samples
+        if proprio_dropout:
+            extra["proprio_dropout"] = proprio_dropout
         loss, logs = self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss, **extra)
         if frames is not None and grounding_weight > 0:
             if self.augmenter is not None:

@@ -122,6 +122,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--condition-dropout", type=float, metavar="P",
                    help="dropout on the fused features of the action head's condition while training (not on the "
                         "grounding positions beside them), so the head learns to follow the readout")
+    p.add_argument("--proprio-dropout", type=float, metavar="P",
+                   help="replace a training sample's robot state by its mean with probability P, so the action "
+                        "head also learns to act from the images (not in the paper; default 0)")
     p.add_argument("--diffusion-samples", type=int, metavar="K",
                    help="noise each sample's action chunk K times per step (own noise and diffusion step each) "
                         "after one pass of the encoders: more action-head updates per image (default 1)")
@@ -166,7 +169,7 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
               "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight",
               "grounding_frames_per_batch": "grounding_frames", "condition_dropout": "condition_dropout",
-              "diffusion_samples": "diffusion_samples"}
+              "diffusion_samples": "diffusion_samples", "proprio_dropout": "proprio_dropout"}
 
 
 def _policy_overrides(policy, args: argparse.Namespace):

@@ -90,6 +90,8 @@ class TrainConfig(Config):
                                              # (valid for the play table's symmetric cameras; 0: never)
     condition_dropout: float = 0.0           # dropout on the fused features of the action head's condition (not
                                              # on the grounding positions beside them) in action steps (0: none)
+    proprio_dropout: float = 0.0             # probability that a training sample's robot state is replaced by its
+                                             # mean (0 once standardised), so the head also acts from the images
     diffusion_samples: int = 1               # noisy copies of each sample's action chunk (own noise and diffusion
                                              # step each) the head denoises per step, after one pass of the encoders
 
@@ -122,6 +124,8 @@ class TrainConfig(Config):
                 f"train.grounding_frames_mirror is a probability in [0, 1], got {self.grounding_frames_mirror}")
         require(self.grounding_frames == 0 or self.grounding_weight > 0,
                 "train.grounding_frames needs train.grounding_weight > 0")
+        require(0.0 <= self.proprio_dropout <= 1.0,
+                f"train.proprio_dropout is a probability in [0, 1], got {self.proprio_dropout}")
         require(0.0 <= self.condition_dropout < 1.0,
                 f"train.condition_dropout is a probability in [0, 1), got {self.condition_dropout}")
         require(self.diffusion_samples >= 1, f"train.diffusion_samples must be >= 1, got {self.diffusion_samples}")

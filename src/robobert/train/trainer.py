@@ -241,7 +241,8 @@ class StageLoop:
                     loss, logs = s.step_module(batch, grounding_weight=tc.grounding_weight,
                                                action_loss=self.step >= tc.grounding_only_steps, frames=frames,
                                                condition_dropout=tc.condition_dropout,
-                                               diffusion_samples=tc.diffusion_samples)
+                                               diffusion_samples=tc.diffusion_samples,
+                                               proprio_dropout=tc.proprio_dropout)
                 value = self._finite_loss(loss, stop_flag)
                 s.accelerator.backward(loss / tc.grad_accum)
             losses.append(value)
