@@ -75,14 +75,12 @@ class TrainStep(nn.Module):
         batch["lang_emb"], batch["lang_mask"] = self.policy.encode_instructions(list(batch["instruction"]))
         if self.augmenter is not None:
             batch = self.augmenter.mixup(batch, self.generator)
-        if (grounding_weight == 0 and action_loss and not condition_dropout and diffusion_samples == 1
-                and not proprio_dropout):
-            return self.policy.loss(batch)  # the plain contract: any policy with loss(batch)
-        extra = {"condition_dropout": condition_dropout} if condition_dropout else {}
+        extra = {k: v for k, v in (("condition_dropout", condition_dropout), ("proprio_dropout", proprio_dropout))
+                 if v}
         if diffusion_samples != 1:
             extra["diffusion_samples"] = diffusion_samples
-        if proprio_dropout:
-            extra["proprio_dropout"] = proprio_dropout
+        if grounding_weight == 0 and action_loss and not extra:
+            return self.policy.loss(batch)  # the plain contract: any policy with loss(batch)
         loss, logs = self.policy.loss(batch, grounding_weight=grounding_weight, action_loss=action_loss, **extra)
         if frames is not None and grounding_weight > 0:
             if self.augmenter is not None:
