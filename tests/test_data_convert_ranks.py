@@ -52,10 +52,35 @@ def test_two_rank_processes_give_the_one_process_store_byte_for_byte(calvin, one
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for r in range(2)]
     outputs = [p.communicate(timeout=180)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outputs
-    assert sum("its part is written" in o for o in outputs) == 1       # one rank merged, the other left it
+    # one rank merged; the other left its part to it, or (both parts done before either took the lock)
+    # found the store merged when it took the lock: never both left it, never a rank silent
+    assert sum("its part is written" in o for o in outputs) <= 1, outputs
+    assert all("its part is written" in o or f"store {dst}" in o for o in outputs), outputs
     assert _files(dst) == _files(one)
     assert not parts_dir(dst).exists() and not Path(f"{dst}.partial").exists()
     Store(dst, verify=True)
+
+
+def test_both_ranks_done_at_once_one_merges_and_the_other_finds_the_store(calvin, one, tmp_path, monkeypatch):
+    """Both parts complete before either rank takes the lock: the first merges (and removes the
+    parts), the second finds the store merged and returns it, leaving no lock folder behind."""
+    import robobert.data.convert_ranks as convert_ranks
+
+    dst, plan = tmp_path / "store", make_plan(calvin, chunk_frames=CHUNK)
+    real_lock, order = convert_ranks.folder_lock, []
+
+    def other_rank_first(folder):  # rank 1 has written its part; rank 0 finishes and merges before its lock
+        if not order:
+            order.append("rank 0")
+            order.append(convert_ranks.convert_part(plan, dst, Shard(0, 2), workers=1, progress=False))
+        return real_lock(folder)
+
+    monkeypatch.setattr(convert_ranks, "folder_lock", other_rank_first)
+    found = convert_ranks.convert_part(plan, dst, Shard(1, 2), workers=1, progress=False)
+    assert isinstance(order[1], Store) and order[1].path == dst       # rank 0 merged
+    assert found is not None and found.path == dst                     # rank 1 found it merged
+    assert _files(dst) == _files(one)
+    assert not parts_dir(dst).exists()
 
 
 def test_a_rank_that_died_resumes_alone_and_the_last_rank_merges(calvin, one, tmp_path, monkeypatch):
