@@ -593,6 +593,29 @@ def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
         QuickstartConfig(mirror=0.5)
 
 
+def test_the_robot_state_dropout_reaches_both_stages(tmp_path, monkeypatch):
+    """``--proprio-dropout P`` is both stages' ``TrainConfig.proprio_dropout`` (default 0); it is refused out of
+    [0, 1] and without a robot state to drop."""
+    import argparse
+
+    import robobert.quickstart as qs
+
+    plain = _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch)
+    assert plain.stage1.train.proprio_dropout == plain.stage2.train.proprio_dropout == 0.0
+    parser = argparse.ArgumentParser()
+    qs.register(parser.add_subparsers())
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dropout", "0.5"])
+    cfg = qs.config_from_args(args)
+    assert cfg.proprio_dropout == 0.5
+    run_cfg = _run_config_of(cfg, tmp_path / "b", monkeypatch)
+    assert (run_cfg.stage1.train.proprio_dropout, run_cfg.stage2.train.proprio_dropout,
+            run_cfg.direct.train.proprio_dropout) == (0.5, 0.5, 0.5)
+    with pytest.raises(ConfigError, match="proprio_dropout"):
+        QuickstartConfig(proprio_dropout=1.5)
+    with pytest.raises(ConfigError, match="proprio_dim > 0"):
+        QuickstartConfig(proprio_dim=0, proprio_dropout=0.5)
+
+
 def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):
     """``unet_widths`` (default 32, 64, 128) is the policy's ``unet.down_dims``; ``--unet-widths`` sets it and
     widths the UNet's group norms cannot split are refused by name before anything is recorded."""

@@ -14,7 +14,7 @@ from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGET
 import robobert.quickstart.budget as budget
 from robobert.quickstart.config import (DEFAULT_BOUNDARY_REPEATS, DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER,
                                         DEFAULT_FIXTURE_SWAP, DEFAULT_GROUNDING_FRAMES, DEFAULT_GROUNDING_WEIGHT, DEFAULT_MIXUP,
-                                        DEFAULT_PROPRIO_DIM, DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE,
+                                        DEFAULT_PROPRIO_DIM, DEFAULT_PROPRIO_DROPOUT, DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE,
                                         QUICKSTART_CONFIG,
                                         QuickstartConfig)
 from robobert.quickstart.phases import run_quickstart
@@ -46,6 +46,10 @@ def register(subparsers) -> None:
     p.add_argument("--proprio-indices", type=lambda v: list(int_list(v)), default=None, metavar="I,J,...",
                    help="give the policy these values of the robot state instead of the first P (sets P; e.g. "
                         "2,3,4,5,6: the tcp's height, Euler angles and gripper width, not where the hand is)")
+    p.add_argument("--proprio-dropout", type=float, default=None, metavar="PROB",
+                   help="replace a training sample's robot state by its mean with probability PROB, so that the "
+                        f"policy must look rather than act from the state alone (not in the paper; default "
+                        f"{DEFAULT_PROPRIO_DROPOUT:g}; needs P > 0)")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")

@@ -42,6 +42,9 @@ DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded af
 DEFAULT_PROPRIO_DIM = 7          # robot state values given to the policy (robot_obs[:7]: tcp xyz, Euler angles,
                                 # gripper width): 1.16 and 1.32 in D over two trainings against 0.90-1.10 for four
                                 # without (docs/results/2026-12-25-proprioception.md)
+DEFAULT_PROPRIO_DROPOUT = 0.0    # robot state replaced by its mean in this share of the training samples: with the
+                                # hand's height, angles and gripper alone, 1.06 and 1.67 in D over two trainings
+                                # (docs/results/2026-12-25-proprioception.md)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -60,7 +63,7 @@ class QuickstartConfig(Config):
     # plan's steps
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
                        "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False,
-                       "proprio_dim": 0}
+                       "proprio_dim": 0, "proprio_dropout": 0.0}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -121,6 +124,10 @@ class QuickstartConfig(Config):
     """Which values of ``robot_obs`` those are instead of the first ``proprio_dim`` (``PolicyConfig.proprio_indices``;
     e.g. 2-6: the tcp's height, its Euler angles and the gripper width, not the hand's place over the table);
     empty: the first ``proprio_dim``."""
+    proprio_dropout: float = DEFAULT_PROPRIO_DROPOUT
+    """Probability that a training sample's robot state is replaced by its mean in both stages
+    (``TrainConfig.proprio_dropout``; not in the paper): the policy cannot act from the state alone and must look;
+    0: never."""
     unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
     """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
@@ -167,6 +174,10 @@ class QuickstartConfig(Config):
                                              and all(0 <= i < 15 for i in self.proprio_indices)),
                 f"proprio_indices {self.proprio_indices} must name proprio_dim ({self.proprio_dim}) values of the "
                 f"play table's 15 robot_obs values")
+        require(0.0 <= self.proprio_dropout <= 1.0,
+                f"proprio_dropout is a probability in [0, 1], got {self.proprio_dropout}")
+        require(self.proprio_dropout == 0 or self.proprio_dim > 0,
+                "proprio_dropout drops the robot state the policy is given: it needs proprio_dim > 0")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(self.mirror == 0 or self.proprio_dim == 0,
                 f"the mirror augmentation does not transform the robot state the policy is given (proprio_dim "
