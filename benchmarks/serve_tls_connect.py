@@ -20,7 +20,6 @@ import argparse
 import multiprocessing
 import ssl
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -95,15 +94,13 @@ def main() -> None:
 
     from robobert.policy import RoboBERTPolicy
     from robobert.policy.testing import make_tiny_bert, micro_config
+    from robobert.serve.testing import self_signed_certificate
 
     torch.set_num_threads(1)
     print(machine_line())
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cert, key = tmp / "cert.pem", tmp / "key.pem"
-        subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key),
-                        "-out", str(cert), "-days", "1", "-subj", "/CN=127.0.0.1",
-                        "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True, timeout=60)
+        cert, key = self_signed_certificate(tmp)
         torch.manual_seed(0)
         policy = RoboBERTPolicy(micro_config(text_encoder_path=make_tiny_bert(tmp / "bert")))
         load = [multiprocessing.Process(target=_busy, daemon=True) for _ in range(args.load)]

@@ -257,12 +257,9 @@ def test_sessions_beyond_the_limit_are_refused_busy(policy):
 
 @pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="needs the openssl command")
 def test_tls_serves_wss_and_refuses_unverified_or_plain_clients(policy, tmp_path):
-    import subprocess
+    from robobert.serve.testing import self_signed_certificate
 
-    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
-                    "-days", "1", "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"],
-                   check=True, capture_output=True, timeout=60)
+    cert, key = self_signed_certificate(tmp_path)
     cfg = ServeConfig(port=0, token="t", tls_cert=str(cert), tls_key=str(key))
     with BackgroundServer(policy, cfg) as srv:
         assert srv.url.startswith("wss://127.0.0.1:")
