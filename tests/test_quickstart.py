@@ -429,11 +429,12 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
                                          ("lr", 3e-4), ("pretrained_grounding", "none"),
-                                         ("unet_widths", [64, 128, 256]), ("replan", False), ("proprio_dim", 0)])
+                                         ("unet_widths", [64, 128, 256]), ("replan", False), ("proprio_dim", 0),
+                                         ("proprio_dropout", 0.0)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state): it loads so, and resuming it with the new
+    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state, none dropped): it loads so, and resuming it with the new
     default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
@@ -594,26 +595,26 @@ def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
 
 
 def test_the_robot_state_dropout_reaches_both_stages(tmp_path, monkeypatch):
-    """``--proprio-dropout P`` is both stages' ``TrainConfig.proprio_dropout`` (default 0); it is refused out of
-    [0, 1] and without a robot state to drop."""
+    """``--proprio-dropout P`` is both stages' ``TrainConfig.proprio_dropout`` (default 0.5); it is refused out of
+    [0, 1]; without a robot state there is nothing to drop and the stages get 0."""
     import argparse
 
     import robobert.quickstart as qs
 
-    plain = _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch)
-    assert plain.stage1.train.proprio_dropout == plain.stage2.train.proprio_dropout == 0.0
+    default = _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch)
+    assert default.stage1.train.proprio_dropout == default.stage2.train.proprio_dropout == 0.5
     parser = argparse.ArgumentParser()
     qs.register(parser.add_subparsers())
-    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dropout", "0.5"])
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dropout", "0.25"])
     cfg = qs.config_from_args(args)
-    assert cfg.proprio_dropout == 0.5
+    assert cfg.proprio_dropout == 0.25
     run_cfg = _run_config_of(cfg, tmp_path / "b", monkeypatch)
     assert (run_cfg.stage1.train.proprio_dropout, run_cfg.stage2.train.proprio_dropout,
-            run_cfg.direct.train.proprio_dropout) == (0.5, 0.5, 0.5)
+            run_cfg.direct.train.proprio_dropout) == (0.25, 0.25, 0.25)
     with pytest.raises(ConfigError, match="proprio_dropout"):
         QuickstartConfig(proprio_dropout=1.5)
-    with pytest.raises(ConfigError, match="proprio_dim > 0"):
-        QuickstartConfig(proprio_dim=0, proprio_dropout=0.5)
+    paper_inputs = _run_config_of(QuickstartConfig(proprio_dim=0), tmp_path / "c", monkeypatch)
+    assert paper_inputs.stage1.train.proprio_dropout == paper_inputs.stage2.train.proprio_dropout == 0.0
 
 
 def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):

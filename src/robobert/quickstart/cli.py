@@ -49,7 +49,7 @@ def register(subparsers) -> None:
     p.add_argument("--proprio-dropout", type=float, default=None, metavar="PROB",
                    help="replace a training sample's robot state by its mean with probability PROB, so that the "
                         f"policy must look rather than act from the state alone (not in the paper; default "
-                        f"{DEFAULT_PROPRIO_DROPOUT:g}; needs P > 0)")
+                        f"{DEFAULT_PROPRIO_DROPOUT:g}; 0: never)")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")

@@ -42,9 +42,9 @@ DEFAULT_BOUNDARY_REPEATS = 1     # windows at the start of a subtask recorded af
 DEFAULT_PROPRIO_DIM = 7          # robot state values given to the policy (robot_obs[:7]: tcp xyz, Euler angles,
                                 # gripper width): 1.16 and 1.32 in D over two trainings against 0.90-1.10 for four
                                 # without (docs/results/2026-12-25-proprioception.md)
-DEFAULT_PROPRIO_DROPOUT = 0.0    # robot state replaced by its mean in this share of the training samples: with the
-                                # hand's height, angles and gripper alone, 1.06 and 1.67 in D over two trainings
-                                # (docs/results/2026-12-25-proprioception.md)
+DEFAULT_PROPRIO_DROPOUT = 0.5    # robot state replaced by its mean in this share of the training samples: three pairs
+                                # on the same demonstrations and steps, 1.21/1.04, 1.03/0.97 and 1.06/0.89 in D; the
+                                # first subtask 65-66% against 55-57% (docs/results/2026-12-25-proprioception.md)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -127,7 +127,7 @@ class QuickstartConfig(Config):
     proprio_dropout: float = DEFAULT_PROPRIO_DROPOUT
     """Probability that a training sample's robot state is replaced by its mean in both stages
     (``TrainConfig.proprio_dropout``; not in the paper): the policy cannot act from the state alone and must look;
-    0: never."""
+    0: never. Without a robot state (``proprio_dim`` 0) there is nothing to drop and the stages get 0."""
     unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
     """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
@@ -176,8 +176,6 @@ class QuickstartConfig(Config):
                 f"play table's 15 robot_obs values")
         require(0.0 <= self.proprio_dropout <= 1.0,
                 f"proprio_dropout is a probability in [0, 1], got {self.proprio_dropout}")
-        require(self.proprio_dropout == 0 or self.proprio_dim > 0,
-                "proprio_dropout drops the robot state the policy is given: it needs proprio_dim > 0")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(self.mirror == 0 or self.proprio_dim == 0,
                 f"the mirror augmentation does not transform the robot state the policy is given (proprio_dim "
