@@ -9,20 +9,15 @@ A split folder holds ``episode_XXXXXXX.npz`` (one compressed npz per frame, 7-di
 from __future__ import annotations
 
 import hashlib
-import threading
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from robobert.data.labels import LAYOUT_FILE, CalvinStaticLabeller, RecordedLabels, label_key
+from robobert.data.npz import read_npz_array
 from robobert.data.pickles import load_pickled_npy
 from robobert.data.sources import Annotation, DataError, FrameSpec, Source, register_source
-
-# numpy parses each .npy header with ast.literal_eval, and CPython 3.11's AST construction is not safe across
-# threads ("SystemError: AST constructor recursion depth mismatch", python/cpython#106905): the conversion's
-# reader threads take their arrays out of the npz files one at a time
-_NPZ_READ_LOCK = threading.Lock()
 
 CALVIN_CAMERAS = ("rgb_static", "rgb_gripper")
 # store key -> npz key
@@ -144,8 +139,7 @@ class CalvinSource(Source):
                 for key, npz_key in self.keys().items():
                     if npz_key not in npz.files:
                         raise DataError(f"{path}: lacks key '{npz_key}' (has {sorted(npz.files)})")
-                    with _NPZ_READ_LOCK:
-                        out[key] = npz[npz_key]
+                    out[key] = read_npz_array(npz, npz_key)  # the conversion reads from threads
         except DataError:
             raise
         except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from robobert._optional import require_module
+from robobert.data.npz import read_npz_array
 from robobert.data.robot_sources.base import (EpisodeRef, RobotDataError, RobotEpisode, RobotSource,
                                               make_episode)
 
@@ -79,7 +80,7 @@ class _EpisodeFile:
 
     def get(self, key: str) -> np.ndarray:
         try:
-            return np.asarray(self._npz[key] if self._npz is not None else self._h5[key][()])
+            return np.asarray(read_npz_array(self._npz, key) if self._npz is not None else self._h5[key][()])
         except ValueError as e:  # npz member stored as a pickle
             raise RobotDataError(f"{self.path}: array {key!r} is a pickled object, which is refused ({e})") from None
         except Exception as e:
