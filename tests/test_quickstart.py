@@ -434,8 +434,8 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state, none dropped): it loads so, and resuming it with the new
-    default is refused by name rather than changing the run under its finished phases."""
+    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state, none dropped): it loads so, and
+    resuming it with the new default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
     del old[field]

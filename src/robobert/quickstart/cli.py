@@ -14,9 +14,8 @@ from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGET
 import robobert.quickstart.budget as budget
 from robobert.quickstart.config import (DEFAULT_BOUNDARY_REPEATS, DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER,
                                         DEFAULT_FIXTURE_SWAP, DEFAULT_GROUNDING_FRAMES, DEFAULT_GROUNDING_WEIGHT, DEFAULT_MIXUP,
-                                        DEFAULT_PROPRIO_DIM, DEFAULT_PROPRIO_DROPOUT, DEFAULT_RANDOM_LOOKS, DEFAULT_UNET_WIDTHS, LEARNING_RATE,
-                                        QUICKSTART_CONFIG,
-                                        QuickstartConfig)
+                                        DEFAULT_PROPRIO_DIM, DEFAULT_PROPRIO_DROPOUT, DEFAULT_RANDOM_LOOKS,
+                                        DEFAULT_UNET_WIDTHS, LEARNING_RATE, QUICKSTART_CONFIG, QuickstartConfig)
 from robobert.quickstart.phases import run_quickstart
 
 def register(subparsers) -> None:
