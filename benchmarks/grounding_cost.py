@@ -4,11 +4,14 @@ One optimizer step (loss, backward, AdamW) on the same synthetic batch at the qu
 96x96, gripper 84x84, To=2, batch 32, labels for the 9 named objects in both cameras), alternating the
 plain action loss, the action loss plus the grounding loss (weight > 0) and, with ``--frames N``, that plus
 the grounding loss of N labelled still frames (``train.grounding_frames``, To = 1), and with ``--only`` the
-grounding-only step of a pre-stage (``train.grounding_only_steps``: no action head), ``--repeats`` rounds of
+grounding-only step of a pre-stage (``train.grounding_only_steps``: no action head), with ``--contrast N`` the
+step with the grounding loss plus the instruction contrast over N of the play table's training sentences
+(``train.instruction_contrast``, the text features cached as in training), ``--repeats`` rounds of
 ``--steps`` steps each; prints the median step time of each and their ratios. Run it beside other work
 only for the ratios: the variants share the machine's state round by round.
 
     python benchmarks/grounding_cost.py --threads 2 --frames 16
+    python benchmarks/grounding_cost.py --threads 2 --contrast 128
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=0, help="also time the step with N grounding frames beside it")
     ap.add_argument("--only", action="store_true",
                     help="also time the grounding-only step (the pre-stage's; with --frames, its frames too)")
+    ap.add_argument("--contrast", type=int, default=0, metavar="N",
+                    help="also time the grounded step plus the instruction contrast over N sentences")
     args = ap.parse_args(argv)
 
     import torch
@@ -73,16 +78,24 @@ def main(argv: list[str] | None = None) -> int:
               "object_labels": {"rgb_static": labels(96)[:n, :1], "rgb_gripper": labels(84)[:n, :1]},
               "instruction": ["push the button"] * n, "target_object": torch.full((n,), 3)}
 
+    from robobert.sim.tasks import TASKS, train_sentences
+
+    pool = [(i, s) for i, t in enumerate(TASKS) for s in train_sentences(t)][: args.contrast]
+    contrast = ([s for _, s in pool], torch.tensor([i for i, _ in pool]))
+
     def step(variant: str) -> None:
         weight = 0.0 if variant == "plain" else args.weight
         loss, _ = policy.loss(batch, grounding_weight=weight, action_loss=variant != "only")
         if variant in ("frames", "only") and n:
             loss = loss + weight * policy.frames_grounding_loss(frames)
+        if variant == "contrast":
+            loss = loss + 0.1 * policy.instruction_contrast_loss(*contrast)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    variants = ["plain", "grounded"] + (["frames"] if n else []) + (["only"] if args.only else [])
+    variants = (["plain", "grounded"] + (["frames"] if n else []) + (["only"] if args.only else [])
+                + (["contrast"] if args.contrast else []))
     for v in variants:  # warm-up
         step(v)
     times: dict[str, list[float]] = {v: [] for v in variants}
@@ -95,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     med = {v: statistics.median(t) for v, t in times.items()}
     names = {"plain": "action loss", "grounded": f"action + grounding (weight {args.weight})",
              "frames": f"action + grounding + {n} grounding frames",
-             "only": "grounding only" + (f" + {n} grounding frames" if n else "")}
+             "only": "grounding only" + (f" + {n} grounding frames" if n else ""),
+             "contrast": f"action + grounding + instruction contrast ({len(pool)} sentences)"}
     print(f"machine: {machine_line()}; torch threads {args.threads} (shared machine: compare the ratios)")
     print(f"tiny, batch {b}, static 96 + gripper 84, To 2; {args.repeats} rounds x {args.steps} steps, alternating")
     print("| variant | median s per step | ratio to the action loss | rounds |")

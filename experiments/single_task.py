@@ -309,7 +309,8 @@ def main() -> None:
                         "pose with the gripper open (the scene keeps its state): which part of where the prior task "
                         "left the arm the trial fails from")
     p.add_argument("--save-traces", default=None, metavar="FILE.json",
-                   help="write every trial's trace (task, success, prior task, tcp xyz and gripper action per step)")
+                   help="write every trial's trace (task, success, prior task, tcp xyz, gripper action, yaw and the "
+                        "three blocks' positions per step)")
     p.add_argument("--points", action="store_true",
                    help="after the table, list where each failed trial first went down (x, y in m)")
     args = p.parse_args()
@@ -430,7 +431,8 @@ def main() -> None:
             saved.append({"task": task, "trial": trial, "success": result.success,
                           "prior": prior if args.after != "none" else None,
                           "tcp": [[round(float(v), 4) for v in tcp] for tcp, _, _ in env.trace],
-                          "gripper": [float(g) for _, g, _ in env.trace], "yaw": [round(y, 4) for y in env.yaws]})
+                          "gripper": [float(g) for _, g, _ in env.trace], "yaw": [round(y, 4) for y in env.yaws],
+                          "blocks": [np.round(np.asarray(b), 4).tolist() for _, _, b in env.trace]})
             if readout is not None:
                 readout.finish(task, result.success)
             wins += result.success

@@ -187,3 +187,16 @@ def test_fixture_reach_tells_a_reachable_drawer_from_one_too_near_the_robot():
     assert solved[(0.40, 0.29, "open_drawer")] is None  # on the button: skipped
     with pytest.raises(ValueError, match="unknown fixture"):
         mod.reach_grid("B", "lamp", [(0.0, 0.4)])
+
+
+def test_instruction_pairs_plan_gap_compares_the_instruction_with_the_noise():
+    pairs = _load("instruction_pairs")
+    base = np.zeros((4, 7))
+    chunks = {("left", 0): base, ("right", 0): base + 0.1, ("left", 1): base + 0.4, ("right", 1): base}
+    lang, noise = pairs.plan_gap(chunks)
+    assert lang == pytest.approx(0.1) and noise == pytest.approx(0.4)
+    import torch
+
+    assert pairs.cosine(torch.tensor([1.0, 0.0]), torch.tensor([[2.0], [0.0]])) == pytest.approx(1.0)
+    assert pairs.cosine(torch.tensor([1.0, 0.0]), torch.tensor([0.0, 3.0])) == pytest.approx(0.0)
+

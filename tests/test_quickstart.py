@@ -43,7 +43,9 @@ def test_default_plan_is_the_measured_one():
     from robobert.quickstart.budget import JITTERED_DEMO_FACTOR
 
     cfg = plan(40)
-    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2680, 1341, 100)
+    assert (cfg.episodes_per_task, cfg.steps_stage1, cfg.steps_stage2, cfg.chains) == (5, 2505, 1253, 100)
+    assert cfg.instruction_contrast == 0.1  # its step costs INSTRUCTION_CONTRAST_STEP_FACTOR: fewer steps
+    assert plan(40, instruction_contrast=0.0).steps_stage1 == pytest.approx(2505 * 1.07, abs=2)
     assert (cfg.pretrained_grounding, cfg.unet_widths) == ("playtable", [32, 64, 128])
     assert cfg.obs_steps == 1 and (cfg.augment, cfg.mixup) == (True, False)
     assert (cfg.fixture_swap, cfg.fixture_jitter, cfg.fixture_lights_apart, cfg.random_looks) == (0.5, 0.15, True, 0.5)
@@ -146,6 +148,11 @@ def test_quickstart_end_to_end_then_resume(tmp_path):
         assert row.split("|")[3].strip() == "1"  # trials
         if who == "expert":
             assert row.split("|")[2].strip() == "1", run.stdout
+    # the instruction pairs: the connector's cosines and the first plans for both directions
+    pairs = subprocess.run([sys.executable, str(EXPERIMENTS / "instruction_pairs.py"), str(out / "policy"),
+                            "--states", "1", "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert pairs.returncode == 0, pairs.stderr[-2000:]
+    assert "| push_pink_block_left | push_pink_block_right |" in pairs.stdout and "| rotate |" in pairs.stdout
     # after another task done by the expert, the arm raised first: the traces are written, the prior named
     saved = tmp_path / "traces.json"
     after = subprocess.run([sys.executable, str(trials), "expert", "--tasks", "open_drawer", "--trials", "1",
@@ -430,11 +437,11 @@ def test_observation_frames_cost_their_measured_share_of_the_training_step():
 @pytest.mark.parametrize("field, then", [("obs_steps", 2), ("random_looks", 0.0), ("mixup", True),
                                          ("lr", 3e-4), ("pretrained_grounding", "none"),
                                          ("unet_widths", [64, 128, 256]), ("replan", False), ("proprio_dim", 0),
-                                         ("proprio_dropout", 0.0)])
+                                         ("proprio_dropout", 0.0), ("instruction_contrast", 0.0)])
 def test_a_quickstart_saved_before_a_field_existed_resumes_only_as_it_ran(tmp_path, field, then):
     """A folder whose saved config lacks a newer field ran as the field's LEGACY_DEFAULTS value says (two
     observation frames; demonstrations in the scenes' own looks; robotic mixup; a peak learning rate of 3e-4; a CNN
-    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state, none dropped): it loads so, and
+    learnt from scratch; tiny's UNet widths; the plan's steps; no robot state, none dropped; no instruction contrast): it loads so, and
     resuming it with the new default is refused by name rather than changing the run under its finished phases."""
     old = _tiny(tmp_path).to_dict()
     assert old[field] != then  # the new default differs from what the old folders ran with
@@ -594,27 +601,30 @@ def test_the_robot_state_reaches_the_policy_and_its_data(tmp_path, monkeypatch):
         QuickstartConfig(mirror=0.5)
 
 
-def test_the_robot_state_dropout_reaches_both_stages(tmp_path, monkeypatch):
-    """``--proprio-dropout P`` is both stages' ``TrainConfig.proprio_dropout`` (default 0.5); it is refused out of
-    [0, 1]; without a robot state there is nothing to drop and the stages get 0."""
+@pytest.mark.parametrize("field, option, default, given, bad", [
+    ("proprio_dropout", "--proprio-dropout", 0.5, 0.25, 1.5),
+    ("instruction_contrast", "--instruction-contrast", 0.1, 0.3, -0.1)])
+def test_a_training_option_reaches_every_stage(tmp_path, monkeypatch, field, option, default, given, bad):
+    """``--proprio-dropout P`` and ``--instruction-contrast W`` are every stage's ``TrainConfig`` field of the same
+    name (defaults 0.5 and 0.1); values out of range are refused by name. Without a robot state there is nothing
+    to drop and the stages get a dropout of 0."""
     import argparse
 
     import robobert.quickstart as qs
 
-    default = _run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch)
-    assert default.stage1.train.proprio_dropout == default.stage2.train.proprio_dropout == 0.5
+    stages = lambda run_cfg: tuple(getattr(getattr(run_cfg, s).train, field)  # noqa: E731
+                                   for s in ("stage1", "stage2", "direct"))
+    assert stages(_run_config_of(QuickstartConfig(), tmp_path / "a", monkeypatch))[:2] == (default, default)
     parser = argparse.ArgumentParser()
     qs.register(parser.add_subparsers())
-    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", "--proprio-dropout", "0.25"])
+    args = parser.parse_args(["quickstart", "--out", str(tmp_path / "q"), "--speed", "1", option, str(given)])
     cfg = qs.config_from_args(args)
-    assert cfg.proprio_dropout == 0.25
-    run_cfg = _run_config_of(cfg, tmp_path / "b", monkeypatch)
-    assert (run_cfg.stage1.train.proprio_dropout, run_cfg.stage2.train.proprio_dropout,
-            run_cfg.direct.train.proprio_dropout) == (0.25, 0.25, 0.25)
-    with pytest.raises(ConfigError, match="proprio_dropout"):
-        QuickstartConfig(proprio_dropout=1.5)
-    paper_inputs = _run_config_of(QuickstartConfig(proprio_dim=0), tmp_path / "c", monkeypatch)
-    assert paper_inputs.stage1.train.proprio_dropout == paper_inputs.stage2.train.proprio_dropout == 0.0
+    assert getattr(cfg, field) == given
+    assert stages(_run_config_of(cfg, tmp_path / "b", monkeypatch)) == (given, given, given)
+    with pytest.raises(ConfigError, match=field):
+        QuickstartConfig(**{field: bad})
+    if field == "proprio_dropout":
+        assert stages(_run_config_of(QuickstartConfig(proprio_dim=0), tmp_path / "c", monkeypatch))[:2] == (0.0, 0.0)
 
 
 def test_the_action_heads_widths_reach_the_run_config_and_the_command_line(tmp_path, monkeypatch):

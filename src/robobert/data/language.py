@@ -11,9 +11,12 @@ Sentences of an exclusion list (the evaluation sentences) are never in any pool.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import get_args
+from typing import TYPE_CHECKING, get_args
 
 from robobert.data.config import LanguageMode
+
+if TYPE_CHECKING:
+    import torch
 
 
 def standard_sentence(task: str) -> str:
@@ -72,3 +75,34 @@ class LanguagePool:
 
     def __repr__(self) -> str:
         return f"LanguagePool(mode={self.mode!r}, tasks={len(self._pools)}, sentences={len(self.sentences())})"
+
+
+class InstructionContrastSampler:
+    """The sentences of a stage's language pool, with task ids, for the instruction contrast
+    (:mod:`robobert.policy.instruction_contrast`; ``TrainConfig.instruction_contrast``).
+
+    ``sampler(step, micro, rank) -> (sentences, labels (N,) int64)``: every (task, sentence) pair of ``pool``
+    when there are at most ``n``, else ``n`` of them drawn without replacement, the same for the same
+    ``(seed, step, micro, rank)`` (so a resumed stage draws what it would have drawn). Task ids index
+    ``pool.tasks``. Raises ValueError for ``n < 2`` or a pool of one task (nothing to contrast).
+    """
+
+    def __init__(self, pool: LanguagePool, n: int, seed: int = 0) -> None:
+        if n < 2:
+            raise ValueError(f"instruction contrast needs at least 2 sentences per step, got {n}")
+        if len(pool.tasks) < 2:
+            raise ValueError(f"instruction contrast needs at least two tasks in the language pool, got {pool.tasks}")
+        self.pairs = [(i, s) for i, t in enumerate(pool.tasks) for s in pool[t]]
+        self.n = min(n, len(self.pairs))
+        self.seed = seed
+
+    def __call__(self, step: int, micro: int = 0, rank: int = 0) -> tuple[list[str], "torch.Tensor"]:
+        import numpy as np
+        import torch
+
+        if self.n == len(self.pairs):
+            chosen = self.pairs
+        else:
+            rng = np.random.default_rng([self.seed, step, micro, rank])
+            chosen = [self.pairs[k] for k in rng.choice(len(self.pairs), self.n, replace=False)]
+        return [s for _, s in chosen], torch.tensor([i for i, _ in chosen], dtype=torch.int64)

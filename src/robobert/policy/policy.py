@@ -30,6 +30,7 @@ from robobert.policy.freezing import Freezing
 from robobert.policy.fusion import FusionDecoder
 from robobert.policy.grounding import GroundingHead
 from robobert.policy.inputs import check_actions, check_finite, check_images, check_proprio
+from robobert.policy.instruction_contrast import supervised_contrast
 from robobert.policy.normalize import Normalizer
 from robobert.policy.session import Frame, Session
 from robobert.policy.text import InstructionEncoder, LanguageConnector
@@ -325,6 +326,14 @@ class RoboBERTPolicy(nn.Module):
         images = check_images(batch.get("images"), self.config.cameras, None)
         queries, query_mask, tokens = self._encode(batch, images, next(iter(images.values())).shape[0])
         return self._grounding_loss(tokens, batch, images, (queries, query_mask))
+
+    def instruction_contrast_loss(self, sentences: list[str], labels: torch.Tensor, temperature: float = 0.1
+                                  ) -> torch.Tensor:
+        """The instruction contrast (:mod:`robobert.policy.instruction_contrast`) of ``sentences`` (N) with task ids
+        ``labels`` (N,) int64 over the connector's output ``(N, Lq, d)``, flattened and masked. Scalar."""
+        queries, query_mask = self.connector(*self.encode_instructions(list(sentences)))
+        z = (queries * query_mask.to(queries.dtype)[..., None]).flatten(1)
+        return supervised_contrast(z, labels.to(z.device), temperature)
 
     def _encode(self, batch: Mapping[str, Any], images: Mapping[str, torch.Tensor], b: int
                 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:

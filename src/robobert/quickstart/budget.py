@@ -32,6 +32,9 @@ OBS_FRAME_SHARE = 0.27          # the share of that step that each observation f
                                 # To = 2 (benchmarks/train_profile.py --static-size 96, the step alone: 0.34)
 GROUNDING_STEP_FACTOR = 1.02   # a step with the grounding loss beside the action loss, relative to one without
                                 # (benchmarks/grounding_cost.py, alternating on one batch: 12.40 / 12.17 s)
+INSTRUCTION_CONTRAST_STEP_FACTOR = 1.07  # a step with the instruction contrast over 32 sentences beside it, relative to
+                                # one without (benchmarks/grounding_cost.py --contrast 32: +16 ms on a 0.355 s tiny step;
+                                # the quickstart's step, one frame and the narrow UNet, is about 0.23 s)
 SECONDS_PER_GROUNDING_FRAME = 0.020  # one labelled still frame rendered (robobert grounding-frames), per worker
 GROUNDING_FRAMES_STEP_FACTOR = 1.27  # a step with 16 grounding frames beside the batch, relative to one without them
                                     # (benchmarks/grounding_cost.py --threads 2 --frames 16 on an idle host: 0.959 /
@@ -71,8 +74,9 @@ def seconds_per_train_step(grounding_weight: float, frames_per_batch: int = 0, o
 
 
 def _step_seconds(cfg: QuickstartConfig) -> float:
-    return seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0,
+    step = seconds_per_train_step(cfg.grounding_weight, cfg.grounding_frames_per_batch if cfg.grounding_frames else 0,
                                   cfg.obs_steps, cfg.unet_widths)
+    return step * (INSTRUCTION_CONTRAST_STEP_FACTOR if cfg.instruction_contrast > 0 else 1.0)
 
 
 def _stage1_factor(cfg: QuickstartConfig) -> float:

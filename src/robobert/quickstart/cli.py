@@ -14,7 +14,7 @@ from robobert.policy.configuration import GROUNDING_CONDITIONS, GROUNDING_TARGET
 import robobert.quickstart.budget as budget
 from robobert.quickstart.config import (DEFAULT_BOUNDARY_REPEATS, DEFAULT_BUDGET_MINUTES, DEFAULT_FIXTURE_JITTER,
                                         DEFAULT_FIXTURE_SWAP, DEFAULT_GROUNDING_FRAMES, DEFAULT_GROUNDING_WEIGHT, DEFAULT_MIXUP,
-                                        DEFAULT_PROPRIO_DIM, DEFAULT_PROPRIO_DROPOUT, DEFAULT_RANDOM_LOOKS,
+                                        DEFAULT_INSTRUCTION_CONTRAST, DEFAULT_PROPRIO_DIM, DEFAULT_PROPRIO_DROPOUT, DEFAULT_RANDOM_LOOKS,
                                         DEFAULT_UNET_WIDTHS, LEARNING_RATE, QUICKSTART_CONFIG, QuickstartConfig)
 from robobert.quickstart.phases import run_quickstart
 
@@ -49,6 +49,10 @@ def register(subparsers) -> None:
                    help="replace a training sample's robot state by its mean with probability PROB, so that the "
                         f"policy must look rather than act from the state alone (not in the paper; default "
                         f"{DEFAULT_PROPRIO_DROPOUT:g}; 0: never)")
+    p.add_argument("--instruction-contrast", type=float, default=None, metavar="W",
+                   help="weight of the instruction contrast: the language connector learns to keep the tasks' "
+                        "instructions apart, so that a direction word reaches the action head (not in the paper; "
+                        f"default {DEFAULT_INSTRUCTION_CONTRAST:g}; 0: off)")
     p.add_argument("--lr", type=float, default=None, metavar="LR",
                    help=f"peak learning rate of both training stages (default {LEARNING_RATE:g})")
     p.add_argument("--tasks", default=None, help="'all' or comma-separated task names (default all)")

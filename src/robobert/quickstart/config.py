@@ -45,6 +45,10 @@ DEFAULT_PROPRIO_DIM = 7          # robot state values given to the policy (robot
 DEFAULT_PROPRIO_DROPOUT = 0.5    # robot state replaced by its mean in this share of the training samples: three pairs
                                 # on the same demonstrations and steps, 1.21/1.04, 1.03/0.97 and 1.06/0.89 in D; the
                                 # first subtask 65-66% against 55-57% (docs/results/2026-12-25-proprioception.md)
+DEFAULT_INSTRUCTION_CONTRAST = 0.1  # weight of the instruction contrast (TrainConfig.instruction_contrast): the
+                                # language connector keeps the tasks apart, "left" from "right": 1.40 in D against
+                                # 1.21 on the same demonstrations and steps, the pushes 23 of 28 against 12 of 33
+                                # (docs/results/2026-12-25-instruction-contrast.md)
 DEFAULT_UNET_WIDTHS = (32, 64, 128)  # the action head's UNet (tiny's: 64, 128, 256): on the demonstrations and in the
                                 # training time of the last default run, 1.10 and 1.02 in D over two trainings against
                                 # 1.15 and 0.89 (docs/results/2026-12-24-frozen-stage1.md)
@@ -63,7 +67,7 @@ class QuickstartConfig(Config):
     # plan's steps
     LEGACY_DEFAULTS = {"obs_steps": 2, "random_looks": 0.0, "mixup": True, "lr": 3e-4,
                        "pretrained_grounding": "none", "unet_widths": [64, 128, 256], "replan": False,
-                       "proprio_dim": 0, "proprio_dropout": 0.0}
+                       "proprio_dim": 0, "proprio_dropout": 0.0, "instruction_contrast": 0.0}
 
     out: str = "runs/quickstart"
     budget_minutes: float = DEFAULT_BUDGET_MINUTES
@@ -128,6 +132,10 @@ class QuickstartConfig(Config):
     """Probability that a training sample's robot state is replaced by its mean in both stages
     (``TrainConfig.proprio_dropout``; not in the paper): the policy cannot act from the state alone and must look;
     0: never. Without a robot state (``proprio_dim`` 0) there is nothing to drop and the stages get 0."""
+    instruction_contrast: float = DEFAULT_INSTRUCTION_CONTRAST
+    """Weight of the instruction contrast in both stages (``TrainConfig.instruction_contrast``; not in the paper):
+    the language connector is taught to keep the instructions of different tasks apart, so that a word only the
+    instruction carries (a push's or a rotation's direction) reaches the action head; 0: off."""
     unet_widths: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT_UNET_WIDTHS))
     """The action head's UNet channel widths, one per level (``UnetConfig.down_dims``; tiny's: 64, 128, 256)."""
     grounding_only_steps: int = 0
@@ -176,6 +184,7 @@ class QuickstartConfig(Config):
                 f"play table's 15 robot_obs values")
         require(0.0 <= self.proprio_dropout <= 1.0,
                 f"proprio_dropout is a probability in [0, 1], got {self.proprio_dropout}")
+        require(self.instruction_contrast >= 0, f"instruction_contrast must be >= 0, got {self.instruction_contrast}")
         require(0.0 <= self.mirror <= 1.0, f"mirror is a probability in [0, 1], got {self.mirror}")
         require(self.mirror == 0 or self.proprio_dim == 0,
                 f"the mirror augmentation does not transform the robot state the policy is given (proprio_dim "

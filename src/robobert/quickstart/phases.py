@@ -185,6 +185,7 @@ def train_policy(cfg: QuickstartConfig, store: Path, run: Path, policy_dir: Path
                                        checkpoint_every=max(50, (grounding_only + steps) // 10),
                                        grounding_weight=cfg.grounding_weight, grounding_only_steps=grounding_only,
                                        proprio_dropout=cfg.proprio_dropout if cfg.proprio_dim else 0.0,
+                                       instruction_contrast=cfg.instruction_contrast,
                                        grounding_frames=cfg.grounding_frames_per_batch if frames is not None else 0)
 
         pre = cfg.grounding_only_steps

@@ -65,10 +65,26 @@ class TrainStep(nn.Module):
 
     def forward(self, batch: dict[str, Any], grounding_weight: float = 0.0, action_loss: bool = True,
                 frames: dict[str, Any] | None = None, condition_dropout: float = 0.0, diffusion_samples: int = 1,
-                proprio_dropout: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+                proprio_dropout: float = 0.0, instructions: tuple[list[str], torch.Tensor] | None = None,
+                instruction_weight: float = 0.0, instruction_temperature: float = 0.1
+                ) -> tuple[torch.Tensor, dict[str, float]]:
         """``frames``: a batch of labelled still frames (:meth:`robobert.data.grounding_frames.GroundingFrames.batch`)
         whose grounding loss, times ``grounding_weight``, is added (augmented like the images, never mixed);
-        ``condition_dropout``, ``diffusion_samples``, ``proprio_dropout``: :meth:`RoboBERTPolicy.loss`'s."""
+        ``condition_dropout``, ``diffusion_samples``, ``proprio_dropout``: :meth:`RoboBERTPolicy.loss`'s;
+        ``instructions`` (sentences, task ids (N,)): their instruction contrast, times ``instruction_weight``, is
+        added (:meth:`RoboBERTPolicy.instruction_contrast_loss`)."""
+        loss, logs = self._losses(batch, grounding_weight, action_loss, frames, condition_dropout, diffusion_samples,
+                                  proprio_dropout)
+        if instructions is not None and instruction_weight > 0:
+            c = self.policy.instruction_contrast_loss(*instructions, temperature=instruction_temperature)
+            logs = dict(logs, instruction=float(c.detach()))
+            loss = loss + instruction_weight * c
+            logs["loss"] = float(loss.detach())
+        return loss, logs
+
+    def _losses(self, batch: dict[str, Any], grounding_weight: float, action_loss: bool,
+                frames: dict[str, Any] | None, condition_dropout: float, diffusion_samples: int,
+                proprio_dropout: float) -> tuple[torch.Tensor, dict[str, float]]:
         if self.augmenter is not None:
             batch = self.augmenter.images(batch, self.generator)
         batch = dict(batch)

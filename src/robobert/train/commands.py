@@ -125,6 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--proprio-dropout", type=float, metavar="P",
                    help="replace a training sample's robot state by its mean with probability P, so the action "
                         "head also learns to act from the images (not in the paper; default 0)")
+    p.add_argument("--instruction-contrast", type=float, metavar="W",
+                   help="weight of the instruction contrast: the language connector keeps the tasks of the stage's "
+                        "sentence pool apart (robobert.policy.instruction_contrast; 0: off)")
     p.add_argument("--diffusion-samples", type=int, metavar="K",
                    help="noise each sample's action chunk K times per step (own noise and diffusion step each) "
                         "after one pass of the encoders: more action-head updates per image (default 1)")
@@ -169,7 +172,8 @@ _OVERRIDES = {"batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr"
               "checkpoint_every": "checkpoint_every", "val_every": "val_every", "num_workers": "num_workers",
               "seed": "seed", "max_steps": "max_steps", "grounding_weight": "grounding_weight",
               "grounding_frames_per_batch": "grounding_frames", "condition_dropout": "condition_dropout",
-              "diffusion_samples": "diffusion_samples", "proprio_dropout": "proprio_dropout"}
+              "diffusion_samples": "diffusion_samples", "proprio_dropout": "proprio_dropout",
+              "instruction_contrast": "instruction_contrast"}
 
 
 def _policy_overrides(policy, args: argparse.Namespace):

@@ -94,6 +94,10 @@ class TrainConfig(Config):
                                              # mean (0 once standardised), so the head also acts from the images
     diffusion_samples: int = 1               # noisy copies of each sample's action chunk (own noise and diffusion
                                              # step each) the head denoises per step, after one pass of the encoders
+    instruction_contrast: float = 0.0        # weight of the instruction contrast (policy.instruction_contrast): the
+                                             # connector keeps the pool's tasks apart (0: off)
+    instruction_contrast_sentences: int = 32    # sentences of the stage's pool per micro-batch (all when fewer)
+    instruction_contrast_temperature: float = 0.1
 
     def validate(self) -> None:
         require(self.steps >= 1, f"train.steps must be >= 1, got {self.steps}")
@@ -129,6 +133,11 @@ class TrainConfig(Config):
         require(0.0 <= self.condition_dropout < 1.0,
                 f"train.condition_dropout is a probability in [0, 1), got {self.condition_dropout}")
         require(self.diffusion_samples >= 1, f"train.diffusion_samples must be >= 1, got {self.diffusion_samples}")
+        require(self.instruction_contrast >= 0, f"train.instruction_contrast must be >= 0, got {self.instruction_contrast}")
+        require(self.instruction_contrast_sentences >= 2,
+                f"train.instruction_contrast_sentences must be >= 2, got {self.instruction_contrast_sentences}")
+        require(self.instruction_contrast_temperature > 0,
+                f"train.instruction_contrast_temperature must be positive, got {self.instruction_contrast_temperature}")
 
     def resolve_steps(self, num_samples: int, world_size: int = 1) -> "TrainConfig":
         """This config with ``steps`` derived from ``epochs`` for a dataset of ``num_samples`` windows

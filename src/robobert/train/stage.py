@@ -54,6 +54,7 @@ class StageSetup:
     generators: dict[str, torch.Generator]   # saved with every checkpoint ("augment")
     rates: list[float]                   # each parameter group's base learning rate as configured
     frames: Any | None = None            # GroundingFrameSampler of train.grounding_frames (None: none)
+    instructions: Any | None = None      # InstructionContrastSampler of train.instruction_contrast (None: off)
 
     @property
     def ckpt_root(self) -> Path:
@@ -139,6 +140,19 @@ def grounding_frames(tc: Any, data_cfg: Any, policy: Any, dataset: Any) -> Any |
                                  data_cfg.image_sizes, seed=tc.seed, mirror=tc.grounding_frames_mirror)
 
 
+def instruction_contrast(tc: Any, dataset: Any) -> Any | None:
+    """The sampler of the instruction contrast's sentences from the stage's language pool (None when
+    ``tc.instruction_contrast`` is 0); refuses (ConfigError) a pool with one task."""
+    from robobert.data.language import InstructionContrastSampler
+
+    if not tc.instruction_contrast:
+        return None
+    try:
+        return InstructionContrastSampler(dataset.pool, tc.instruction_contrast_sentences, seed=tc.seed)
+    except ValueError as err:
+        raise ConfigError(f"train.instruction_contrast={tc.instruction_contrast}: {err}") from None
+
+
 def _saved_policy(run_cfg: RunConfig, init_from: str | Path, main: bool = True) -> Any:
     """The policy saved at ``init_from``, with the configuration saved there (its weights are built for it);
     where the run's ``policy`` section says otherwise, the main process names the fields not applied."""
@@ -190,6 +204,7 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     policy = _build_policy(run_cfg, saved, train_ds)
     check_grounding(tc, policy, train_ds)
     frames = grounding_frames(tc, data_cfg, policy, train_ds)
+    instructions = instruction_contrast(tc, train_ds)
     policy.demonstrations = record_of_store(train_ds.frames)  # exported with every policy folder
     policy.freeze(stage.freezing)
     groups = policy.parameter_groups(tc)
@@ -200,7 +215,7 @@ def build_stage(name: str, run_cfg: RunConfig, stage_dir: str | Path, accelerato
     step_module, optimizer = accelerator.prepare(TrainStep(policy, augmenter, aug_gen), optimizer)
     return StageSetup(name, run_cfg, stage, tc, Path(stage_dir), accelerator, train_ds, val_ds, policy, optimizer,
                       scheduler, EMA(policy, tc.ema), step_module, {"augment": aug_gen}, configured_rates(optimizer),
-                      frames)
+                      frames, instructions)
 
 
 def starting_point(setup: StageSetup, resume: bool) -> StartingPoint:

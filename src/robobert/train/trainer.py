@@ -237,12 +237,15 @@ class StageLoop:
             with contextlib.nullcontext() if sync else s.accelerator.no_sync(s.step_module):
                 frames = (to_device(s.frames(self.step, micro, s.rank), s.device) if s.frames is not None
                           else None)
+                instructions = s.instructions(self.step, micro, s.rank) if s.instructions is not None else None
                 with self.autocast():
                     loss, logs = s.step_module(batch, grounding_weight=tc.grounding_weight,
                                                action_loss=self.step >= tc.grounding_only_steps, frames=frames,
                                                condition_dropout=tc.condition_dropout,
                                                diffusion_samples=tc.diffusion_samples,
-                                               proprio_dropout=tc.proprio_dropout)
+                                               proprio_dropout=tc.proprio_dropout, instructions=instructions,
+                                               instruction_weight=tc.instruction_contrast,
+                                               instruction_temperature=tc.instruction_contrast_temperature)
                 value = self._finite_loss(loss, stop_flag)
                 s.accelerator.backward(loss / tc.grad_accum)
             losses.append(value)
