@@ -23,7 +23,8 @@ from pathlib import Path
 PAIRS = [("push_pink_block_left", "push_pink_block_right"), ("rotate_red_block_left", "rotate_red_block_right"),
          ("move_slider_left", "move_slider_right"), ("push_pink_block_left", "push_red_block_left"),
          ("rotate_red_block_left", "rotate_blue_block_left"), ("push_pink_block_left", "rotate_pink_block_left"),
-         ("turn_on_led", "turn_off_led"), ("open_drawer", "close_drawer"), ("stack_block", "place_in_slider")]
+         ("rotate_red_block_left", "lift_red_block_table"), ("turn_on_led", "turn_off_led"),
+         ("open_drawer", "close_drawer"), ("stack_block", "place_in_slider")]
 
 
 def cosine(a, b) -> float:
